@@ -1,0 +1,1 @@
+"""Readers, synthetic scenes, depth projection, zarr shards and loaders."""

@@ -1,0 +1,1 @@
+"""Backbone, Gaussian decoder, renderer and heads."""

@@ -1,0 +1,1 @@
+"""The stage graph, the content-keyed cache and the Ray executor."""
