@@ -1,0 +1,94 @@
+"""Camera images: checked JPEG decoding at reduced size, and the resize-then-crop that every camera gets.
+
+Pixel coordinates are continuous with pixel (i, j) covering [i, i+1) x [j, j+1) (centre at +0.5), the renderer's
+convention; a resize by s then maps u to s*u exactly, the way cv2.resize and libjpeg's DCT scaling sample.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ResizeCrop:
+    """Scale the image by `scale`, then cut the (out_h, out_w) window whose top-left corner is (crop_x, crop_y)."""
+
+    scale: float
+    crop_x: int
+    crop_y: int
+    out_h: int
+    out_w: int
+
+    @classmethod
+    def fit(cls, in_h: int, in_w: int, out_h: int, out_w: int) -> "ResizeCrop":
+        """The smallest scale that covers the output, centred horizontally and keeping the bottom rows (the road),
+        as BEVDet-style pipelines crop: 1600x900 -> 704x256 scales by 0.44 and drops the top 140 rows."""
+        scale = max(out_h / in_h, out_w / in_w)
+        new_h, new_w = round(in_h * scale), round(in_w * scale)
+        return cls(scale, (new_w - out_w) // 2, new_h - out_h, out_h, out_w)
+
+    def intrinsics(self, K: np.ndarray) -> np.ndarray:
+        """(3, 3) intrinsics of the original image -> those of the output image."""
+        K = np.asarray(K, dtype=np.float64).copy()
+        K[:2] *= self.scale
+        K[0, 2] -= self.crop_x
+        K[1, 2] -= self.crop_y
+        return K
+
+    def to_dict(self) -> dict:
+        return {"scale": self.scale, "crop_x": self.crop_x, "crop_y": self.crop_y,
+                "out_h": self.out_h, "out_w": self.out_w}
+
+
+def jpeg_size(data: bytes) -> tuple[int, int]:
+    """(height, width) from a JPEG's frame header, without decoding; ValueError if there is none."""
+    if data[:2] != b"\xff\xd8":
+        raise ValueError("not a JPEG (no start-of-image marker)")
+    i = 2
+    while i + 9 < len(data):
+        if data[i] != 0xFF:
+            raise ValueError(f"corrupt JPEG marker stream at byte {i}")
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7 or marker == 0xFF:
+            i += 1 if marker == 0xFF else 2
+            continue
+        length = int.from_bytes(data[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+        i += 2 + length
+    raise ValueError("truncated JPEG (no frame header)")
+
+
+def decode_jpeg(data: bytes, min_scale: float = 1.0) -> tuple[np.ndarray, int, int]:
+    """Decode to RGB uint8 (h, w, 3), letting libjpeg shrink by 2, 4 or 8 while it stays >= `min_scale` of full size.
+
+    Returns (image, full_height, full_width). Raises ValueError on a corrupt or truncated file: libjpeg would
+    otherwise return a truncated image padded with grey and only warn.
+    """
+    full_h, full_w = jpeg_size(data)
+    if b"\xff\xd9" not in data[-64:]:
+        raise ValueError("truncated JPEG (no end-of-image marker)")
+    factor = 1
+    while factor < 8 and 1.0 / (factor * 2) >= min_scale:
+        factor *= 2
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+            4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
+    if bgr is None:
+        raise ValueError("corrupt JPEG (the decoder rejected it)")
+    if bgr.shape[:2] != (math.ceil(full_h / factor), math.ceil(full_w / factor)):
+        raise ValueError(f"decoded {bgr.shape[:2]} from a {full_h}x{full_w} header")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), full_h, full_w
+
+
+def resize_crop(image: np.ndarray, full_h: int, full_w: int, rc: ResizeCrop) -> np.ndarray:
+    """Apply `rc` (defined on the full-size image) to `image`, which may be a reduced decode of it."""
+    new_h, new_w = round(full_h * rc.scale), round(full_w * rc.scale)
+    if image.shape[:2] != (new_h, new_w):
+        shrink = new_w < image.shape[1]
+        image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return np.ascontiguousarray(image[rc.crop_y:rc.crop_y + rc.out_h, rc.crop_x:rc.crop_x + rc.out_w])

@@ -1,0 +1,434 @@
+"""Ingest: a driving dataset -> zarr shards with projected LiDAR depth, one Ray task per shard.
+
+`ingest(source, fmt, out)` writes
+    out/shards/shard_<i>_<key>.zarr   one zarr v3 group per shard (see `sqs.data.shard`)
+    out/samples.parquet               one row per sample: token, scene, timestamp, split, shard, row, boxes
+    out/quarantine.parquet            every input that could not be used: sample, file, field, reason, action
+    out/manifest.json                 parameters, counts, shards, timings
+A shard's key hashes its sample tokens and the parameters, so a rerun skips the shards that are complete and
+rewrites only what changed. Bad input never stops the run: it is quarantined with its reason and the rest lands.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from sqs.data import mmdet3d, nuscenes
+from sqs.data.card import NUSCENES_CAMERAS
+from sqs.data.depth import project_depth
+from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
+from sqs.data.lidar import load_sweep
+from sqs.data.occupancy import GRID, NOISE, load_occupancy
+from sqs.data.sample import BadInput, BadInputError, Sample
+from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
+
+SKIPPED = "sample skipped"
+KEPT_WITHOUT_OCCUPANCY = "sample kept, occupancy set to ignore"
+
+
+@dataclass(frozen=True)
+class IngestParams:
+    """What determines a shard's content (and so its key)."""
+
+    image_size: tuple[int, int] = (256, 704)  # (H, W) of the shard images
+    depth_range: tuple[float, float] = (1.0, 50.0)  # metres, [near, far)
+    cameras: tuple[str, ...] = tuple(NUSCENES_CAMERAS)
+    source: str = "nuscenes"
+
+
+@dataclass
+class IngestSummary:
+    samples: int
+    shards: int
+    quarantined: int
+    skipped_shards: int
+    seconds: float
+    out: str
+    quarantine: list[dict] = field(default_factory=list)
+
+    @property
+    def samples_per_s(self) -> float:
+        return self.samples / self.seconds if self.seconds > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["samples_per_s"] = round(self.samples_per_s, 3)
+        return d
+
+    def __str__(self) -> str:
+        lines = [f"ingest: {self.samples} samples in {self.shards} shards ({self.skipped_shards} already complete) "
+                 f"in {self.seconds:.1f} s, {self.samples_per_s:.1f} samples/s -> {self.out}"]
+        if self.quarantined:
+            lines.append(f"ingest: {self.quarantined} inputs quarantined (see {self.out}/quarantine.parquet):")
+            lines += [f"  {q['sample'] or '?'}: {q['file'] or '-'} [{q['field']}]: {q['reason']} ({q['action']})"
+                      for q in self.quarantine[:20]]
+            if self.quarantined > 20:
+                lines.append(f"  ... and {self.quarantined - 20} more")
+        return "\n".join(lines)
+
+
+def read_source(source: str | Path, fmt: str, version: str | None = None, occupancy_root: str | Path | None = None,
+                cameras: list[str] | None = None) -> tuple[list[Sample], list[BadInput]]:
+    """The samples of a dataset and the inputs its reader could not use."""
+    if fmt == "nuscenes":
+        items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras)
+    elif fmt == "mmdet3d":
+        items = mmdet3d.read_samples(source, occupancy_root, cameras)
+    else:
+        raise ValueError(f"unknown ingest format {fmt!r}; expected 'nuscenes' or 'mmdet3d'")
+    samples, bad = [], []
+    for item in items:
+        (samples if isinstance(item, Sample) else bad).append(item)
+    return samples, bad
+
+
+def _only_version(root) -> str:
+    versions = sorted(p.name for p in Path(root).glob("v1.0-*") if p.is_dir())
+    if len(versions) != 1:
+        raise ValueError(f"{root}: found table folders {versions}; name one with --version")
+    return versions[0]
+
+
+def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 704), shard_size: int = 32,
+           workers: int | None = None, strict: bool = False, depth_range=(1.0, 50.0),
+           occupancy_root: str | Path | None = None, version: str | None = None,
+           cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True) -> IngestSummary:
+    """Turn `source` (nuScenes tables or mmdet3d infos) into shards under `out`; see the module docstring.
+
+    Runs one Ray task per shard, at most `workers` at once (default: the cluster's CPUs). Raises `ValueError`
+    after writing everything if `strict` and anything was quarantined.
+    """
+    import ray
+
+    start = time.perf_counter()
+    say = _printer(progress)
+    params = IngestParams(tuple(image_size), tuple(depth_range), tuple(cameras or NUSCENES_CAMERAS), fmt)
+    out = Path(out)
+    shard_dir = out / "shards"
+    shard_dir.mkdir(parents=True, exist_ok=True)
+    leftovers = remove_stale_temporaries(shard_dir)
+    if leftovers:
+        say(f"ingest: removed {len(leftovers)} partial shard(s) left by a killed writer")
+
+    samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras))
+    quarantine = [_record(b, SKIPPED) for b in bad]
+    groups = [samples[i:i + shard_size] for i in range(0, len(samples), shard_size)]
+    names = [f"shard_{i:05d}_{_shard_key(g, params)}.zarr" for i, g in enumerate(groups)]
+    say(f"ingest: {len(samples)} samples ({len(bad)} unreadable) from {source} -> {len(groups)} shards")
+
+    if not ray.is_initialized():
+        ray.init()
+    workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples))
+    _remove_other_shards(shard_dir, set(names))
+
+    rows = []
+    for name, group, result in zip(names, groups, results):
+        quarantine += result["quarantine"]
+        by_token = {s.token: s for s in group}
+        rows += [(by_token[t], name, r) for r, t in enumerate(result["tokens"])]
+    _write_samples_table(out / "samples.parquet", rows)
+    _write_quarantine_table(out / "quarantine.parquet", quarantine)
+    summary = IngestSummary(
+        samples=len(rows), shards=len(names), quarantined=len(quarantine), skipped_shards=skipped,
+        seconds=time.perf_counter() - start, out=str(out), quarantine=quarantine,
+    )
+    _write_manifest(out / "manifest.json", source, params, shard_size, names, summary)
+    say(str(summary))
+    if strict and quarantine:
+        raise ValueError(f"ingest --strict: {len(quarantine)} inputs quarantined, first: "
+                         f"{quarantine[0]['sample']}: {quarantine[0]['file']} [{quarantine[0]['field']}]: "
+                         f"{quarantine[0]['reason']}")
+    return summary
+
+
+def _printer(progress) -> Callable[[str], None]:
+    if callable(progress):
+        return progress
+    if progress:
+        return lambda line: print(line, file=sys.stderr, flush=True)
+    return lambda line: None
+
+
+def _shard_key(group: list[Sample], params: IngestParams) -> str:
+    h = hashlib.sha256(json.dumps([FORMAT_VERSION, asdict(params), [s.token for s in group],
+                                   [s.occupancy_path != "" for s in group]]).encode())
+    return h.hexdigest()[:10]
+
+
+def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: int, say, total: int):
+    """Write every missing shard with at most `workers` Ray tasks in flight; (per-shard results, skipped count)."""
+    import ray
+
+    results: list[dict | None] = [None] * len(groups)
+    todo = []
+    for i, name in enumerate(names):
+        existing = _existing(shard_dir / name)
+        if existing is None:
+            todo.append(i)
+        else:
+            results[i] = existing
+    done = sum(len(r["tokens"]) + _skipped_in(r) for r in results if r is not None)
+    counter = _Counter.remote() if todo else None
+    pending: dict = {}
+    tracker = _Progress(total, done, say)
+    task = ray.remote(num_cpus=1, max_retries=3)(_write_one_shard)
+    while todo or pending:
+        while todo and len(pending) < workers:
+            i = todo.pop(0)
+            pending[task.remote(groups[i], str(shard_dir / names[i]), params, counter)] = i
+        ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+        for ref in ready:
+            i = pending.pop(ref)
+            try:
+                results[i] = ray.get(ref)
+            except Exception as e:
+                raise RuntimeError(f"ingest: writing shard {names[i]} failed: {e}") from e
+        tracker.update(done + ray.get(counter.value.remote()) if counter else done)
+    return results, sum(1 for r in results if r["skipped"])
+
+
+def _skipped_in(result: dict) -> int:
+    return sum(1 for q in result["quarantine"] if q["action"] == SKIPPED)
+
+
+def _existing(path: Path) -> dict | None:
+    """The result of a complete shard already on disk, or None."""
+    if not path.is_dir():
+        return None
+    import zarr
+
+    try:
+        attrs = dict(zarr.open_group(str(path), mode="r").attrs)
+        return {"tokens": list(attrs["tokens"]), "quarantine": list(attrs.get("quarantine", [])), "skipped": True}
+    except Exception:
+        return None  # unreadable: rewrite it
+
+
+def _remove_other_shards(shard_dir: Path, keep: set[str]) -> None:
+    """Shards of an earlier ingest with other samples or parameters would be orphans beside samples.parquet."""
+    import shutil
+
+    for p in shard_dir.glob("shard_*.zarr"):
+        if p.name not in keep and TMP_MARK not in p.name:
+            shutil.rmtree(p, ignore_errors=True)
+
+
+class _Progress:
+    """samples/s and an ETA on one line, at most every 2 s."""
+
+    def __init__(self, total: int, done: int, say):
+        self.total, self.start_done, self.say = total, done, say
+        self.t0 = self.last = time.perf_counter()
+
+    def update(self, done: int) -> None:
+        now = time.perf_counter()
+        if now - self.last < 2.0 or done >= self.total:
+            return
+        self.last = now
+        rate = (done - self.start_done) / (now - self.t0)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        self.say(f"ingest: {done}/{self.total} samples, {rate:.1f} samples/s, ETA {eta:.0f} s")
+
+
+def _counter_class():
+    import ray
+
+    @ray.remote(num_cpus=0)
+    class Counter:
+        def __init__(self):
+            self.n = 0
+
+        def add(self, k: int = 1) -> None:
+            self.n += k
+
+        def value(self) -> int:
+            return self.n
+
+    return Counter
+
+
+class _LazyCounter:
+    """Defers `ray.remote` so importing this module does not import Ray."""
+
+    _cls = None
+
+    def remote(self):
+        if self._cls is None:
+            type(self)._cls = _counter_class()
+        return self._cls.remote()
+
+
+_Counter = _LazyCounter()
+
+
+def _write_one_shard(group: list[Sample], path: str, params: IngestParams, counter=None) -> dict:
+    """Ray task: decode, resize/crop, project and write one shard. Returns its tokens and quarantined inputs."""
+    import cv2
+
+    cv2.setNumThreads(1)  # one task per core; OpenCV's own threads would oversubscribe
+    kept, quarantine, converted = [], [], []
+    for sample in group:
+        try:
+            arrays, notes = convert_sample(sample, params)
+        except BadInputError as e:
+            quarantine.append(_record(e.bad, SKIPPED))
+        else:
+            kept.append(sample.token)
+            converted.append(arrays)
+            quarantine += notes
+        if counter is not None:
+            counter.add.remote(1)
+    if converted:
+        stacked = {k: np.stack([c[k] for c in converted]) for k in converted[0]}
+        write_shard(path, stacked, _attrs(params, kept, quarantine))
+    return {"tokens": kept, "quarantine": quarantine, "skipped": False}
+
+
+def _attrs(params: IngestParams, tokens: list[str], quarantine: list[dict]) -> dict:
+    h, w = params.image_size
+    return {
+        "tokens": tokens,
+        "cameras": list(params.cameras),
+        "image_size": [h, w],
+        "depth_range": list(params.depth_range),
+        "source": params.source,
+        "format_version": FORMAT_VERSION,
+        "occupancy_labels": OCCUPANCY_LABELS,
+        "quarantine": quarantine,
+    }
+
+
+def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """One sample's shard rows: images, depth, calibration (and occupancy); plus notes on inputs kept partially.
+
+    Raises BadInputError naming the file and field when the sample cannot be used.
+    """
+    out_h, out_w = params.image_size
+    points = _read(sample, sample.lidar_path, "lidar_path", load_sweep)
+    images, depths, Ks, cam2lidar = [], [], [], []
+    for cam in sample.cameras:
+        data = _read(sample, cam.path, f"{cam.channel}.filename", lambda p: Path(p).read_bytes())
+        try:
+            full_h, full_w = jpeg_size(data)
+            if cam.width and cam.height and (full_h, full_w) != (cam.height, cam.width):
+                raise ValueError(f"image is {full_w}x{full_h}, the tables say {cam.width}x{cam.height}")
+            rc = ResizeCrop.fit(full_h, full_w, out_h, out_w)
+            image, _, _ = decode_jpeg(data, rc.scale)
+        except ValueError as e:
+            raise BadInputError(BadInput(sample.token, cam.path, f"{cam.channel}.image", str(e))) from None
+        K = rc.intrinsics(cam.intrinsics)
+        images.append(resize_crop(image, full_h, full_w, rc))
+        depths.append(project_depth(points, cam.cam2lidar, K, out_h, out_w, params.depth_range).astype(np.float16))
+        Ks.append(K)
+        cam2lidar.append(cam.cam2lidar)
+    arrays = {
+        "images": np.stack(images),
+        "depth": np.stack(depths),
+        "intrinsics": np.stack(Ks),
+        "cam2lidar": np.stack(cam2lidar),
+        "lidar2ego": sample.lidar2ego,
+        "ego2global": sample.ego2global,
+        "timestamps": np.int64(sample.timestamp),
+    }
+    notes = []
+    if sample.occupancy_path:
+        try:
+            arrays["occupancy"] = load_occupancy(sample.occupancy_path)
+        except (OSError, ValueError) as e:
+            arrays["occupancy"] = np.full(GRID, NOISE, dtype=np.uint8)
+            notes.append(_record(BadInput(sample.token, sample.occupancy_path, "occupancy", _reason(e)),
+                                 KEPT_WITHOUT_OCCUPANCY))
+    return arrays, notes
+
+
+def _read(sample: Sample, path: str, field: str, load):
+    try:
+        return load(path)
+    except (OSError, ValueError) as e:
+        raise BadInputError(BadInput(sample.token, path, field, _reason(e))) from None
+
+
+def _reason(e: Exception) -> str:
+    if isinstance(e, FileNotFoundError):
+        return "file not found"
+    return str(e) or type(e).__name__
+
+
+def _record(bad: BadInput, action: str) -> dict:
+    return {"sample": bad.sample, "file": bad.file, "field": bad.field, "reason": bad.reason, "action": action}
+
+
+_VEC = lambda n: pa.list_(pa.list_(pa.float64(), n))  # noqa: E731
+
+SAMPLES_SCHEMA = pa.schema([
+    ("token", pa.string()), ("scene", pa.string()), ("timestamp", pa.int64()), ("split", pa.string()),
+    ("shard", pa.string()), ("row", pa.int32()),
+    ("box_center", _VEC(3)), ("box_size", _VEC(3)), ("box_yaw", pa.list_(pa.float64())),
+    ("box_velocity", _VEC(2)), ("box_label", pa.list_(pa.string())), ("box_category", pa.list_(pa.string())),
+    ("box_num_lidar_pts", pa.list_(pa.int64())), ("box_token", pa.list_(pa.string())),
+])
+
+QUARANTINE_SCHEMA = pa.schema([
+    ("sample", pa.string()), ("file", pa.string()), ("field", pa.string()), ("reason", pa.string()),
+    ("action", pa.string()),
+])
+
+
+def _write_samples_table(path: Path, rows: list[tuple[Sample, str, int]]) -> None:
+    """samples.parquet: boxes in the LiDAR frame as nested lists (centre, w/l/h, yaw, velocity, class...)."""
+    cols = {name: [] for name in SAMPLES_SCHEMA.names}
+    for s, shard, row in rows:
+        b = s.boxes
+        for name, value in [
+            ("token", s.token), ("scene", s.scene), ("timestamp", s.timestamp), ("split", s.split),
+            ("shard", shard), ("row", row), ("box_center", b.centers.tolist()), ("box_size", b.sizes.tolist()),
+            ("box_yaw", b.yaws.tolist()), ("box_velocity", b.velocities.tolist()), ("box_label", b.labels),
+            ("box_category", b.categories), ("box_num_lidar_pts", b.num_lidar_pts.tolist()),
+            ("box_token", b.tokens),
+        ]:
+            cols[name].append(value)
+    _atomic_parquet(pa.table(cols, schema=SAMPLES_SCHEMA), path)
+
+
+def _write_quarantine_table(path: Path, records: list[dict]) -> None:
+    cols = {name: [r[name] for r in records] for name in QUARANTINE_SCHEMA.names}
+    _atomic_parquet(pa.table(cols, schema=QUARANTINE_SCHEMA), path)
+
+
+def _atomic_parquet(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(path.name + TMP_MARK + str(os.getpid()))
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def _write_manifest(path: Path, source, params: IngestParams, shard_size: int, names: list[str],
+                    summary: IngestSummary) -> None:
+    import ray
+    import zarr
+
+    manifest = {
+        "stage": "ingest",
+        "source": str(source),
+        "params": {**asdict(params), "shard_size": shard_size},
+        "format_version": FORMAT_VERSION,
+        "shards": names,
+        "summary": {k: v for k, v in summary.to_dict().items() if k != "quarantine"},
+        "versions": {"python": platform.python_version(), "numpy": np.__version__, "zarr": zarr.__version__,
+                     "pyarrow": pa.__version__, "ray": ray.__version__},
+    }
+    tmp = path.with_name(path.name + TMP_MARK + str(os.getpid()))
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path)

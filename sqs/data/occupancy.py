@@ -1,0 +1,36 @@
+"""SurroundOcc occupancy: sparse (N, 4) [x_idx, y_idx, z_idx, label] `.npy` files, densified on a fixed grid."""
+
+from __future__ import annotations
+
+import numpy as np
+
+GRID = (200, 200, 16)  # voxels of 0.5 m over [-50, -50, -5, 50, 50, 3] m, LiDAR frame
+POINT_CLOUD_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+VOXEL_SIZE = 0.5
+NOISE = 255  # SurroundOcc's loader maps file label 0 (noise) to 255 = ignore; absent voxels are 0 = empty
+CLASSES = [
+    "empty", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
+    "traffic_cone", "trailer", "truck", "driveable_surface", "other_flat", "sidewalk", "terrain", "manmade",
+    "vegetation",
+]
+
+
+def load_occupancy(path: str) -> np.ndarray:
+    """Dense uint8 (200, 200, 16) labels of a SurroundOcc file; ValueError naming what is wrong."""
+    sparse = np.load(path, allow_pickle=False)
+    if sparse.ndim != 2 or sparse.shape[1] != 4 or not np.issubdtype(sparse.dtype, np.integer):
+        raise ValueError(f"expected an (N, 4) integer array, got {sparse.shape} {sparse.dtype}")
+    idx, label = sparse[:, :3], sparse[:, 3]
+    if (idx < 0).any() or (idx >= np.array(GRID)).any():
+        raise ValueError(f"voxel indices outside the {GRID} grid")
+    if (label < 0).any() or (label > 16).any():
+        raise ValueError("labels outside 0..16")
+    dense = np.zeros(GRID, dtype=np.uint8)
+    dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, NOISE, label).astype(np.uint8)
+    return dense
+
+
+def voxel_centres() -> np.ndarray:
+    """(200, 200, 16, 3) metres: the centre of every voxel in the LiDAR frame."""
+    axes = [lo + VOXEL_SIZE * (np.arange(n) + 0.5) for lo, n in zip(POINT_CLOUD_RANGE[:3], GRID)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
