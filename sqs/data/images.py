@@ -86,9 +86,15 @@ def decode_jpeg(data: bytes, min_scale: float = 1.0) -> tuple[np.ndarray, int, i
 
 
 def resize_crop(image: np.ndarray, full_h: int, full_w: int, rc: ResizeCrop) -> np.ndarray:
-    """Apply `rc` (defined on the full-size image) to `image`, which may be a reduced decode of it."""
-    new_h, new_w = round(full_h * rc.scale), round(full_w * rc.scale)
-    if image.shape[:2] != (new_h, new_w):
-        shrink = new_w < image.shape[1]
-        image = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-    return np.ascontiguousarray(image[rc.crop_y:rc.crop_y + rc.out_h, rc.crop_x:rc.crop_x + rc.out_w])
+    """Apply `rc` (defined on the full-size image) to `image`, which may be a reduced decode of it.
+
+    One bilinear warp maps output pixel centres onto the decoded image. libjpeg's reduced decode has already
+    done any large, anti-aliased shrink, so what is left is a factor in (0.5, 1], where bilinear does not alias.
+    """
+    s = rc.scale * full_w / image.shape[1]  # the decoded image's scale to the output
+    if s == 1.0 and rc.crop_x == 0 and rc.crop_y == 0 and image.shape[:2] == (rc.out_h, rc.out_w):
+        return np.ascontiguousarray(image)
+    # cv2 addresses pixel centres at integers: src = (dst + crop + 0.5) / s - 0.5
+    inverse = np.array([[1 / s, 0, (rc.crop_x + 0.5) / s - 0.5], [0, 1 / s, (rc.crop_y + 0.5) / s - 0.5]])
+    return cv2.warpAffine(image, inverse, (rc.out_w, rc.out_h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)

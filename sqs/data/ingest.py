@@ -27,7 +27,7 @@ import pyarrow.parquet as pq
 
 from sqs.data import mmdet3d, nuscenes
 from sqs.data.card import NUSCENES_CAMERAS
-from sqs.data.depth import project_depth
+from sqs.data.depth import project_depths
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
 from sqs.data.occupancy import GRID, NOISE, load_occupancy
@@ -318,7 +318,7 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
     """
     out_h, out_w = params.image_size
     points = _read(sample, sample.lidar_path, "lidar_path", load_sweep)
-    images, depths, Ks, cam2lidar = [], [], [], []
+    images, Ks, cam2lidar = [], [], []
     for cam in sample.cameras:
         data = _read(sample, cam.path, f"{cam.channel}.filename", lambda p: Path(p).read_bytes())
         try:
@@ -329,16 +329,16 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
             image, _, _ = decode_jpeg(data, rc.scale)
         except ValueError as e:
             raise BadInputError(BadInput(sample.token, cam.path, f"{cam.channel}.image", str(e))) from None
-        K = rc.intrinsics(cam.intrinsics)
         images.append(resize_crop(image, full_h, full_w, rc))
-        depths.append(project_depth(points, cam.cam2lidar, K, out_h, out_w, params.depth_range).astype(np.float16))
-        Ks.append(K)
+        Ks.append(rc.intrinsics(cam.intrinsics))
         cam2lidar.append(cam.cam2lidar)
+    Ks, cam2lidar = np.stack(Ks), np.stack(cam2lidar)
+    depth = project_depths(points, cam2lidar, Ks, out_h, out_w, params.depth_range)
     arrays = {
         "images": np.stack(images),
-        "depth": np.stack(depths),
-        "intrinsics": np.stack(Ks),
-        "cam2lidar": np.stack(cam2lidar),
+        "depth": depth.astype(np.float16),
+        "intrinsics": Ks,
+        "cam2lidar": cam2lidar,
         "lidar2ego": sample.lidar2ego,
         "ego2global": sample.ego2global,
         "timestamps": np.int64(sample.timestamp),

@@ -40,7 +40,9 @@ def write_shard(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict) ->
     for name, data in arrays.items():
         chunks = (1, *data.shape[1:])
         compressor = _IMAGE_CODEC if name == "images" else _DEPTH_CODEC
-        group.create_array(name, data=data, chunks=chunks, compressors=compressor, fill_value=0)
+        # write_empty_chunks: skip zarr's scan of every chunk for all-fill values (it costs more than the write)
+        group.create_array(name, data=data, chunks=chunks, compressors=compressor, fill_value=0,
+                           config={"write_empty_chunks": True})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "consolidated metadata is not part of the v3 spec": it is still read
         zarr.consolidate_metadata(str(tmp))

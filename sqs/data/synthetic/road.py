@@ -1,0 +1,128 @@
+"""The road of a synthetic scene: a circular arc on the ground plane, its cross-section and its markings.
+
+The global frame is nuScenes' map frame: x, y on the ground, z up, the ground is the plane z = 0. A point of the
+ground is addressed in road coordinates: `s`, metres of arc length along the centreline from the road's start, and
+`d`, metres of lateral offset, positive to the left of the travel direction (the ego drives towards +s on the right,
+d < 0). The cross-section is symmetric in d:
+
+    |d| <  7.0   driveable_surface  four 3.5 m lanes, lane centres at +-1.75 and +-5.25
+    |d| < 10.5   other_flat         a shoulder where vehicles park and barriers stand
+    |d| < 13.5   sidewalk           pedestrians walk here
+    beyond       terrain            trees, poles and hedges, then buildings from |d| = 21 m on
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from sqs.data.synthetic.classes import LABELS
+
+LANE_WIDTH = 3.5
+ROAD_HALF = 7.0
+SHOULDER_OUT = 10.5
+SIDEWALK_OUT = 13.5
+
+# Lane centres: d < 0 runs with the ego (+s), d > 0 against it.
+LANES = (-5.25, -1.75, 1.75, 5.25)
+EGO_LANE = -1.75
+
+# Paint, as intervals of |d| (metres): the yellow double centre line, the dashed white lane dividers, the solid edges.
+YELLOW_LINES = ((0.10, 0.25),)
+DASHED_LINES = ((3.42, 3.58),)
+EDGE_LINES = ((6.75, 6.90),)
+DASH_ON, DASH_PERIOD = 3.0, 9.0
+
+
+@dataclass(frozen=True)
+class Road:
+    """A circular arc: its start point and heading in the global frame and a signed curvature (1/m, + turns left).
+
+    The curvature is never 0 (a gentle curve of radius >= 150 m stands in for a straight road).
+    """
+
+    start_xy: tuple[float, float]
+    start_heading: float
+    curvature: float
+
+    @property
+    def radius(self) -> float:
+        """Signed radius 1/curvature (metres); the centre of the arc lies at `radius` along the start's left normal."""
+        return 1.0 / self.curvature
+
+    @property
+    def centre(self) -> np.ndarray:
+        """(2,) the arc's centre in the global frame."""
+        h = self.start_heading
+        return np.asarray(self.start_xy) + self.radius * np.array([-np.sin(h), np.cos(h)])
+
+    def heading(self, s) -> np.ndarray:
+        """Travel direction (radians, global yaw) at arc length `s` (any shape)."""
+        return self.start_heading + self.curvature * np.asarray(s, dtype=np.float64)
+
+    def to_global(self, s, d) -> np.ndarray:
+        """Road coordinates (any broadcastable shapes, metres) -> global xy (..., 2)."""
+        h = self.heading(s)
+        left = np.stack([-np.sin(h), np.cos(h)], axis=-1)
+        return self.centre - (self.radius - np.asarray(d, dtype=np.float64))[..., None] * left
+
+    def to_road(self, xy) -> tuple[np.ndarray, np.ndarray]:
+        """Global xy (..., 2) -> (s, d), each (...), metres. Valid within half a circle of the start."""
+        v = np.asarray(xy, dtype=np.float64) - self.centre
+        r = np.hypot(v[..., 0], v[..., 1])
+        sign = np.sign(self.curvature)
+        d = self.radius - sign * r
+        # The unit vector from the centre to the point is -left(h) * sign; solve it for the heading h.
+        h = np.arctan2(sign * v[..., 0], -sign * v[..., 1])
+        dh = np.angle(np.exp(1j * (h - self.start_heading)))
+        return dh / self.curvature, d
+
+
+def ground_label(d) -> np.ndarray:
+    """SurroundOcc label of the ground at lateral offset `d` (any shape): 11, 12, 13 or 14 (int64)."""
+    a = np.abs(np.asarray(d))
+    label = np.full(a.shape, LABELS["terrain"], dtype=np.int64)
+    label[a < SIDEWALK_OUT] = LABELS["sidewalk"]
+    label[a < SHOULDER_OUT] = LABELS["other_flat"]
+    label[a < ROAD_HALF] = LABELS["driveable_surface"]
+    return label
+
+
+def paint(s, d) -> tuple[np.ndarray, np.ndarray]:
+    """Lane markings at road coordinates (m,): (white, yellow) boolean masks."""
+    a = np.abs(d)
+
+    def within(intervals):
+        mask = np.zeros(a.shape, dtype=bool)
+        for lo, hi in intervals:
+            mask |= (a >= lo) & (a < hi)
+        return mask
+
+    dashed = within(DASHED_LINES) & (np.mod(s, DASH_PERIOD) < DASH_ON)
+    return dashed | within(EDGE_LINES), within(YELLOW_LINES)
+
+
+def drivable_mask(road: Road, s_range: tuple[float, float], resolution: float = 0.1) -> np.ndarray:
+    """The devkit's map mask of the road: (rows, cols) uint8, 255 on the road (|d| < ROAD_HALF), 0 elsewhere.
+
+    Pixel (row, col) covers global x = col * resolution, y = (rows - row) * resolution, as the devkit's
+    `MapMask.to_pixel_coords` reads it (origin at global (0, 0), y up). Only the bounding box of the road band between
+    `s_range` is rasterised; the rest is 0. The road must lie at positive global coordinates.
+    """
+    s = np.linspace(*s_range, 256)
+    band = np.concatenate([road.to_global(s, -ROAD_HALF), road.to_global(s, ROAD_HALF)])
+    lo = np.floor(band.min(axis=0) / resolution).astype(int) - 2
+    hi = np.ceil(band.max(axis=0) / resolution).astype(int) + 2
+    if (lo < 0).any():
+        raise ValueError(f"road band reaches negative global coordinates {band.min(axis=0)}; the map mask needs >= 0")
+    rows, cols = hi[1] + 1, hi[0] + 1
+    mask = np.zeros((rows, cols), dtype=np.uint8)
+    x = (np.arange(lo[0], hi[0]) + 0.5) * resolution
+    y = (np.arange(lo[1], hi[1]) + 0.5) * resolution
+    xy = np.stack(np.meshgrid(x, y, indexing="xy"), axis=-1)
+    s_px, d_px = road.to_road(xy)
+    on_road = (np.abs(d_px) < ROAD_HALF) & (s_px >= s_range[0]) & (s_px <= s_range[1])
+    row = rows - 1 - np.arange(lo[1], hi[1])
+    mask[row[:, None], np.arange(lo[0], hi[0])[None, :]] = np.where(on_road, 255, 0).astype(np.uint8)
+    return mask
