@@ -1,6 +1,6 @@
 """Ingest throughput: 1600x900 nuScenes keyframes -> 256x704 shards, beside two baselines measured in the same run.
 
-    python bench/ingest.py [--samples 64] [--shard-size 16] [--repeats 3]
+    python bench/ingest.py [--samples 64] [--shard-size 8] [--repeats 3]
 
 Prints JSON lines. Inputs are the real keyframe in ../shared/data/nuscenes-sample, listed `--samples` times in an
 mmdet3d info pickle (real JPEGs and a real sweep; the page cache holds them, as it would on a warm node).
@@ -105,7 +105,7 @@ def ingest_rate(pkl: Path, workers: int, shard_size: int, out: Path) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--samples", type=int, default=64)
-    parser.add_argument("--shard-size", type=int, default=16)
+    parser.add_argument("--shard-size", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
 

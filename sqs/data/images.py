@@ -47,7 +47,7 @@ class ResizeCrop:
 def jpeg_size(data: bytes) -> tuple[int, int]:
     """(height, width) from a JPEG's frame header, without decoding; ValueError if there is none."""
     if data[:2] != b"\xff\xd8":
-        raise ValueError("not a JPEG (no start-of-image marker)")
+        raise ValueError("corrupt JPEG (no start-of-image marker)")
     i = 2
     while i + 9 < len(data):
         if data[i] != 0xFF:

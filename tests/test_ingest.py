@@ -1,0 +1,214 @@
+"""Ingest on synthetic nuScenes-layout data: shards round-trip, reruns, killed writers and every kind of bad input."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from sqs.data.dataset import ShardDataset
+from sqs.data.ingest import KEPT_WITHOUT_OCCUPANCY, SKIPPED, ingest
+from sqs.data.shard import read_shard, write_shard
+
+IMAGE = (180, 320)  # synthetic camera images (H, W)
+SHARD = (64, 176)  # shard images
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    from sqs.data.synthetic import write_dataset
+
+    root = tmp_path_factory.mktemp("synthetic")
+    write_dataset(root, scenes=2, samples_per_scene=6, seed=3, image_size=IMAGE)
+    return root
+
+
+def _ingest(root, out, **kw):
+    kw.setdefault("image_size", SHARD)
+    kw.setdefault("shard_size", 4)
+    return ingest(root, "nuscenes", out, occupancy_root=root / "surroundocc" / "samples", progress=False, **kw)
+
+
+def test_shards_round_trip_exactly(tmp_path):
+    rng = np.random.default_rng(0)
+    arrays = {
+        "images": rng.integers(0, 256, (3, 6, 8, 12, 3), dtype=np.uint8),
+        "depth": rng.uniform(0, 50, (3, 6, 8, 12)).astype(np.float16),
+        "intrinsics": rng.normal(size=(3, 6, 3, 3)),
+        "cam2lidar": rng.normal(size=(3, 6, 4, 4)),
+        "occupancy": rng.integers(0, 17, (3, 4, 4, 2), dtype=np.uint8),
+    }
+    write_shard(tmp_path / "s.zarr", arrays, {"tokens": ["a", "b", "c"], "cameras": ["X"] * 6})
+    back, attrs = read_shard(tmp_path / "s.zarr")
+    assert set(back) == set(arrays)
+    for k, v in arrays.items():
+        assert back[k].dtype == v.dtype and np.array_equal(back[k], v), k
+    assert attrs["tokens"] == ["a", "b", "c"]
+    assert [p.name for p in tmp_path.iterdir()] == ["s.zarr"]
+
+
+def test_ingest_lands_every_sample_and_reruns_as_a_no_op(ray_session, synthetic, tmp_path):
+    out = tmp_path / "out"
+    first = _ingest(synthetic, out)
+    assert (first.samples, first.shards, first.quarantined, first.skipped_shards) == (12, 3, 0, 0)
+    table = pq.read_table(out / "samples.parquet").to_pylist()
+    assert len(table) == 12 and {r["split"] for r in table} == {"train", "val"}
+    assert all(r["box_label"] for r in table)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["summary"]["samples"] == 12 and len(manifest["shards"]) == 3
+    shards = sorted((out / "shards").iterdir())
+    stamps = [p.stat().st_mtime_ns for p in shards]
+
+    second = _ingest(synthetic, out)
+    assert (second.samples, second.skipped_shards) == (12, 3)
+    assert [p.stat().st_mtime_ns for p in sorted((out / "shards").iterdir())] == stamps
+    assert pq.read_table(out / "samples.parquet").to_pylist() == table
+
+    ds = ShardDataset(out, split="train")
+    item = ds[0]
+    assert item["images"].shape == (6, *SHARD, 3) and item["occupancy"].shape == (200, 200, 16)
+    assert (item["depth"] > 0).any()
+
+
+def test_changed_parameters_rewrite_the_shards(ray_session, synthetic, tmp_path):
+    out = tmp_path / "out"
+    _ingest(synthetic, out, shard_size=6)
+    changed = _ingest(synthetic, out, shard_size=6, depth_range=(1.0, 30.0))
+    assert changed.skipped_shards == 0 and changed.shards == 2
+    assert len(list((out / "shards").iterdir())) == 2  # the old shards are gone, not orphaned
+    depth = ShardDataset(out)[0]["depth"]
+    assert depth.max() < 30.1
+
+
+def test_a_writer_killed_mid_write_leaves_no_partial_shard(ray_session, synthetic, tmp_path):
+    """The task dies after writing its data but before the rename; Ray retries it; readers never see a part."""
+    import ray
+
+    marker = tmp_path / "died-once"
+    shard = tmp_path / "shards" / "shard_00000_x.zarr"
+    shard.parent.mkdir()
+
+    @ray.remote(num_cpus=1, max_retries=2)
+    def write_or_die(path, marker):
+        import os as _os
+
+        from sqs.data import shard as shard_module
+
+        rename = _os.rename
+
+        def die_first_time(src, dst):
+            if not Path(marker).exists():
+                Path(marker).touch()
+                assert any(".tmp-" in p.name for p in Path(src).parent.iterdir())
+                assert not Path(dst).exists()
+                _os._exit(1)  # the worker process dies here, as under SIGKILL or an OOM kill
+            rename(src, dst)
+
+        shard_module.os.rename = die_first_time
+        try:
+            shard_module.write_shard(path, {"images": np.ones((2, 1, 4, 4, 3), np.uint8)}, {"tokens": ["a", "b"]})
+        finally:
+            shard_module.os.rename = rename
+        return sorted(p.name for p in Path(path).parent.iterdir())
+
+    names = ray.get(write_or_die.remote(str(shard), str(marker)))
+    assert marker.exists()  # the first attempt died
+    assert "shard_00000_x.zarr" in names  # the retry completed it
+    leftovers = [n for n in names if ".tmp-" in n]
+    assert len(leftovers) == 1  # only the dead attempt's temporary, which no reader opens
+    # The next ingest into this folder clears such leftovers before it starts.
+    from sqs.data.shard import remove_stale_temporaries
+
+    assert remove_stale_temporaries(shard.parent) == leftovers
+    assert sorted(p.name for p in shard.parent.iterdir()) == ["shard_00000_x.zarr"]
+
+
+def _sample_files(root: Path, version="v1.0-mini"):
+    """sample token -> {channel: sample_data row} for the keyframes, in time order."""
+    tables = {n: json.loads((root / version / f"{n}.json").read_text())
+              for n in ("sample", "sample_data", "calibrated_sensor", "sensor")}
+    sensor = {s["token"]: s["channel"] for s in tables["sensor"]}
+    channel = {c["token"]: sensor[c["sensor_token"]] for c in tables["calibrated_sensor"]}
+    by_sample = {}
+    for sd in tables["sample_data"]:
+        if sd["is_key_frame"]:
+            by_sample.setdefault(sd["sample_token"], {})[channel[sd["calibrated_sensor_token"]]] = sd
+    order = sorted(tables["sample"], key=lambda s: (s["scene_token"], s["timestamp"]))
+    return [(s["token"], by_sample[s["token"]]) for s in order]
+
+
+def _edit_table(root: Path, name: str, edit, version="v1.0-mini"):
+    path = root / version / f"{name}.json"
+    rows = json.loads(path.read_text())
+    for row in rows:
+        edit(row)
+    path.write_text(json.dumps(rows))
+
+
+def test_every_kind_of_bad_input_is_quarantined_and_the_rest_lands(ray_session, synthetic, tmp_path):
+    import cv2
+
+    root = tmp_path / "broken"
+    shutil.copytree(synthetic, root)
+    samples = _sample_files(root)
+    assert len(samples) == 12
+    expected = {}  # sample token -> a phrase its quarantine reason must contain
+
+    def corrupt(i, what, phrase, fn):
+        token, files = samples[i]
+        fn(token, files)
+        expected[token] = (what, phrase)
+
+    cam = lambda files: root / files["CAM_FRONT"]["filename"]  # noqa: E731
+    lidar = lambda files: root / files["LIDAR_TOP"]["filename"]  # noqa: E731
+    corrupt(0, "corrupt jpeg", "corrupt JPEG", lambda t, f: cam(f).write_bytes(bytes(range(256)) * 12))
+    corrupt(1, "truncated jpeg", "truncated", lambda t, f: cam(f).write_bytes(cam(f).read_bytes()[:2000]))
+    corrupt(2, "missing jpeg", "not found", lambda t, f: cam(f).unlink())
+    corrupt(3, "truncated sweep", "truncated LiDAR", lambda t, f: lidar(f).write_bytes(lidar(f).read_bytes()[:-7]))
+    corrupt(4, "empty sweep", "empty LiDAR", lambda t, f: lidar(f).write_bytes(b""))
+    small = cv2.imencode(".jpg", np.zeros((IMAGE[0] // 2, IMAGE[1] // 2, 3), np.uint8))[1].tobytes()
+    corrupt(5, "image size", "the tables say", lambda t, f: cam(f).write_bytes(small))
+
+    def nan_pose(t, f):
+        pose = f["CAM_BACK"]["ego_pose_token"]
+        _edit_table(root, "ego_pose", lambda r: r.update(rotation=[float("nan")] * 4) if r["token"] == pose else 0)
+
+    corrupt(6, "non-finite calibration", "finite", nan_pose)
+
+    def dangling(t, f):
+        sd = f["CAM_FRONT_LEFT"]["token"]
+        _edit_table(root, "sample_data", lambda r: r.update(ego_pose_token="f" * 32) if r["token"] == sd else 0)
+
+    corrupt(7, "dangling token", "dangling token", dangling)
+
+    def escape(t, f):
+        sd = f["CAM_BACK_LEFT"]["token"]
+        _edit_table(root, "sample_data",
+                    lambda r: r.update(filename="../../../etc/passwd") if r["token"] == sd else 0)
+
+    corrupt(8, "path escape", "escapes the data root", escape)
+    # An occupancy file that is missing costs the sample its labels, not the sample.
+    occ_token, occ_files = samples[9]
+    (root / "surroundocc" / "samples" / (Path(occ_files["LIDAR_TOP"]["filename"]).name + ".npy")).unlink()
+
+    out = tmp_path / "out"
+    summary = _ingest(root, out)
+    quarantine = pq.read_table(out / "quarantine.parquet").to_pylist()
+    by_sample = {q["sample"]: q for q in quarantine}
+    for token, (what, phrase) in expected.items():
+        assert token in by_sample, f"{what} was not quarantined"
+        q = by_sample[token]
+        assert phrase in q["reason"], f"{what}: {q}"
+        assert q["action"] == SKIPPED and q["field"]
+    assert by_sample[occ_token]["action"] == KEPT_WITHOUT_OCCUPANCY
+    assert by_sample[occ_token]["field"] == "occupancy"
+    landed = {r["token"] for r in pq.read_table(out / "samples.parquet").to_pylist()}
+    assert landed == {t for t, _ in samples} - set(expected)
+    assert summary.samples == 3 and summary.quarantined == 10
+    assert "quarantined" in str(summary)
+
+    with pytest.raises(ValueError, match="--strict: 10 inputs quarantined"):
+        _ingest(root, tmp_path / "strict", strict=True)
+    assert len(pq.read_table(tmp_path / "strict" / "samples.parquet")) == 3  # written before it failed
