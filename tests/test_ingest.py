@@ -64,7 +64,7 @@ def test_ingest_lands_every_sample_and_reruns_as_a_no_op(ray_session, synthetic,
     second = _ingest(synthetic, out)
     assert (second.samples, second.skipped_shards) == (12, 3)
     assert [p.stat().st_mtime_ns for p in sorted((out / "shards").iterdir())] == stamps
-    assert pq.read_table(out / "samples.parquet").to_pylist() == table
+    assert repr(pq.read_table(out / "samples.parquet").to_pylist()) == repr(table)  # repr: nan == nan
 
     ds = ShardDataset(out, split="train")
     item = ds[0]
@@ -212,3 +212,63 @@ def test_every_kind_of_bad_input_is_quarantined_and_the_rest_lands(ray_session, 
     with pytest.raises(ValueError, match="--strict: 10 inputs quarantined"):
         _ingest(root, tmp_path / "strict", strict=True)
     assert len(pq.read_table(tmp_path / "strict" / "samples.parquet")) == 3  # written before it failed
+
+
+def test_dataset_is_safe_in_dataloader_workers(ray_session, synthetic, tmp_path):
+    import torch
+
+    out = tmp_path / "out"
+    _ingest(synthetic, out)
+    ds = ShardDataset(out, flip_prob=0.5, seed=1)
+    ds[0]  # open a store in the parent first: workers must not reuse it across the fork
+    direct = [ds[i] for i in range(len(ds))]
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2, shuffle=False)
+    for a, b in zip(direct, loader):
+        assert a["token"] == b["token"] and a["flipped"] == b["flipped"]
+        assert torch.equal(a["images"], b["images"]) and torch.equal(a["depth"], b["depth"])
+    assert 0 < sum(d["flipped"] for d in direct) < len(direct)
+
+
+def _lidar_winners(points, cam2lidar, K, depth):
+    """uv (M, 2) and z (M,) of the returns that won their pixel of `depth` (H, W)."""
+    from sqs.data.depth import project_points
+
+    u, v, z = project_points(points, cam2lidar, K)
+    h, w = depth.shape
+    inside = (z >= 1.0) & (z < 50.0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z = u[inside], v[inside], z[inside]
+    won = depth[v.astype(int), u.astype(int)] == z.astype(np.float32)
+    return np.stack([u[won], v[won]], axis=1), z[won]
+
+
+def test_projected_depth_matches_the_ray_cast_scene(synthetic):
+    """Each depth pixel holds the return whose ray, cast from the camera at its own time, hits the scene at that z."""
+    from sqs.data.depth import project_depths
+    from sqs.data.geometry import invert
+    from sqs.data.images import ResizeCrop
+    from sqs.data.lidar import load_sweep
+    from sqs.data.nuscenes import read_samples
+    from sqs.data.synthetic import load_scene, raycast_depth_at
+
+    rc = ResizeCrop.fit(IMAGE[0], IMAGE[1], *SHARD)
+    errors, naive_errors = [], []
+    for s in list(read_samples(synthetic, "v1.0-mini"))[:3]:
+        points = load_sweep(s.lidar_path)
+        scene, _ = load_scene(synthetic, s.token)
+        Ks = np.stack([rc.intrinsics(c.intrinsics) for c in s.cameras])
+        c2l = np.stack([c.cam2lidar for c in s.cameras])
+        depth = project_depths(points, c2l, Ks, *SHARD)
+        for c, cam in enumerate(s.cameras):
+            uv, z = _lidar_winners(points, c2l[c], Ks[c], depth[c])
+            errors.append(np.abs(raycast_depth_at(synthetic, s.token, cam.channel, uv, intrinsics=Ks[c]) - z))
+            # Without the ego motion between the LiDAR and camera times the same check must fail visibly,
+            # or this test could not tell the devkit's chain from a naive one.
+            naive = invert(s.lidar2ego) @ scene.rig[cam.channel].sensor2ego
+            uv, z = _lidar_winners(points, naive, Ks[c], project_depths(points, naive[None], Ks[c:c + 1], *SHARD)[0])
+            naive_errors.append(np.abs(raycast_depth_at(synthetic, s.token, cam.channel, uv, intrinsics=Ks[c]) - z))
+    errors, naive_errors = np.concatenate(errors), np.concatenate(naive_errors)
+    assert errors.size > 500
+    assert np.median(errors) < 0.01, f"median |depth - ray-cast| = {np.median(errors):.4f} m"
+    assert np.mean(errors < 0.01) > 0.9  # the rest: returns the camera cannot see (parallax between the sensors)
+    # A flat road looks the same from a camera a few decimetres along it, so only part of the naive error shows.
+    assert np.mean(naive_errors < 0.01) < np.mean(errors < 0.01) - 0.1

@@ -95,36 +95,33 @@ def _jitter(rng, size):
     return tuple(float(v) for v in np.asarray(size) * rng.uniform(1 - SIZE_JITTER, 1 + SIZE_JITTER, 3))
 
 
-def _salt(rng) -> int:
+def new_salt(rng) -> int:
     return int(rng.integers(1, 2**30))
 
 
 def _actor_material(rng, category: str) -> Material:
     label = OBJECTS[category][0]
     if category == "movable_object.trafficcone":
-        return Material(label, (0.95, 0.42, 0.05), (0.92, 0.92, 0.90), "stripes", 0.18, 110.0, _salt(rng))
+        return Material(label, (0.95, 0.42, 0.05), (0.92, 0.92, 0.90), "stripes", 0.18, 110.0, new_salt(rng))
     if category == "movable_object.barrier":
-        return Material(label, (0.85, 0.12, 0.10), (0.93, 0.93, 0.93), "checker", 0.45, 70.0, _salt(rng))
+        return Material(label, (0.85, 0.12, 0.10), (0.93, 0.93, 0.93), "checker", 0.45, 70.0, new_salt(rng))
     if category == "human.pedestrian.adult":
         top, bottom = rng.uniform(0.1, 0.9, 3), rng.uniform(0.05, 0.5, 3)
         return Material(label, tuple(top), tuple(bottom), "stripes", float(rng.uniform(0.2, 0.45)), 35.0,
-                        _salt(rng))
+                        new_salt(rng))
     paint = np.asarray(VEHICLE_PAINT[rng.integers(len(VEHICLE_PAINT))])
     trim = paint * rng.uniform(0.35, 0.7) if rng.random() < 0.7 else rng.uniform(0.1, 0.9, 3)
     pattern = str(rng.choice(["stripes", "checker", "noise"]))
     return Material(label, tuple(paint), tuple(trim), pattern, float(rng.uniform(0.25, 0.9)),
-                    float(rng.uniform(20.0, 45.0)), _salt(rng))
+                    float(rng.uniform(20.0, 45.0)), new_salt(rng))
 
 
 def _line(rng, s_lo: float, s_hi: float, gap: tuple[float, float], make) -> list:
-    """Items one after another along s in [s_lo, s_hi]: `make(s_start)` returns (item, extent along s) or None."""
+    """Items one after another along s in [s_lo, s_hi]: `make(s_start)` returns (item, its extent along s)."""
     items = []
     s = s_lo + rng.uniform(0, gap[1])
     while s < s_hi:
-        made = make(s)
-        if made is None:
-            break
-        item, extent = made
+        item, extent = make(s)
         items.append(item)
         s += extent + rng.uniform(*gap)
     return items
@@ -178,29 +175,29 @@ def make_actors(rng: np.random.Generator, ego_speed: float, duration: float) -> 
     for d in (1.75, 5.25):
         line(d, -rng.uniform(4.0, 12.0), LANE_CLASSES, False, (6.0, 35.0))
     for side in (-1.0, 1.0):
-        line(side * 8.75, 0.0, SHOULDER_CLASSES, True, (1.0, 15.0))
+        line(side * 8.75, 0.0, SHOULDER_CLASSES, True, (2.0, 18.0))
         for d in (11.25, 12.75):
             speed = 0.0 if rng.random() < 0.3 else float(rng.choice([-1, 1]) * rng.uniform(0.8, 1.6))
-            line(side * d, speed, SIDEWALK_CLASSES, False, (1.5, 12.0))
+            line(side * d, speed, SIDEWALK_CLASSES, False, (4.0, 30.0))
     return actors
 
 
 def _verge_item(rng, s: float, side: float, road: roads.Road):
     """A tree (trunk + crown), a pole or a hedge starting at arc length `s` on one side."""
     kind = _choose(rng, {"tree": 0.55, "pole": 0.2, "hedge": 0.25})
-    green = Material(LABELS["vegetation"], (0.16, 0.34, 0.10), (0.30, 0.42, 0.14), "noise", 0.25, 18.0, _salt(rng))
+    green = Material(LABELS["vegetation"], (0.16, 0.34, 0.10), (0.30, 0.42, 0.14), "noise", 0.25, 18.0, new_salt(rng))
     if kind == "tree":
         crown = float(rng.uniform(1.2, 2.2))
         trunk_r, trunk_h = float(rng.uniform(0.2, 0.3)), float(rng.uniform(2.5, 3.5))
         s_c, d = s + crown, side * (roads.SIDEWALK_OUT + crown + rng.uniform(0.3, 1.5))
         x, y = (float(v) for v in road.to_global(s_c, d))
-        bark = Material(LABELS["vegetation"], (0.30, 0.22, 0.14), (0.22, 0.16, 0.10), "noise", 0.1, 25.0, _salt(rng))
+        bark = Material(LABELS["vegetation"], (0.30, 0.22, 0.14), (0.22, 0.16, 0.10), "noise", 0.1, 25.0, new_salt(rng))
         shapes = [(Cylinder((x, y), trunk_r, 0.0, trunk_h), bark),
                   (Sphere((x, y, trunk_h + 0.6 * crown), crown), green)]
         return shapes, 2 * crown
     if kind == "pole":
         x, y = (float(v) for v in road.to_global(s + 0.2, side * 13.9))
-        metal = Material(LABELS["manmade"], (0.55, 0.56, 0.58), (0.40, 0.41, 0.43), "stripes", 0.5, 50.0, _salt(rng))
+        metal = Material(LABELS["manmade"], (0.55, 0.56, 0.58), (0.40, 0.41, 0.43), "stripes", 0.5, 50.0, new_salt(rng))
         return [(Cylinder((x, y), 0.2, 0.0, float(rng.uniform(5.0, 8.0))), metal)], 0.4
     length, width, height = rng.uniform(3.0, 8.0), rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.4)
     s_c, d = s + 0.5 * length, side * (roads.SIDEWALK_OUT + 0.5 * width + rng.uniform(0.3, 1.0))
@@ -216,7 +213,7 @@ def _building(rng, s: float, side: float, road: roads.Road):
     wall = np.asarray(FACADES[rng.integers(len(FACADES))]) * rng.uniform(0.85, 1.1)
     glass = (0.16, 0.20, 0.26)
     material = Material(LABELS["manmade"], tuple(np.clip(wall, 0, 1)), glass, "windows", float(rng.uniform(2.5, 4.0)),
-                        40.0, _salt(rng))
+                        40.0, new_salt(rng))
     box = Box((float(x), float(y), 0.5 * height), (0.5 * length, 0.5 * depth, 0.5 * height), float(road.heading(s_c)))
     return [(box, material)], float(length)
 

@@ -49,10 +49,12 @@ def cast(shapes: list, origin: np.ndarray, dirs: np.ndarray, select) -> Hits:
         covered[i] = np.count_nonzero(t_shape < np.inf)
         if covered[i] == 0:
             continue
-        t_now = t[where]
+        t_now, which_now = t[where], which[where]  # views for slices, copies for index arrays
         closer = t_shape < t_now
-        t[where] = np.where(closer, t_shape, t_now)
-        which[where] = np.where(closer, np.int16(i), which[where])
+        np.copyto(t_now, t_shape, where=closer)
+        which_now[closer] = i
+        if not isinstance(where[0], slice) or not isinstance(where[1], slice):
+            t[where], which[where] = t_now, which_now
     return Hits(t, which, covered)
 
 
@@ -67,33 +69,54 @@ def groups(shape_index: np.ndarray):
             yield int(flat[run[0]]), run
 
 
-def camera_select(world2cam: np.ndarray, K: np.ndarray, height: int, width: int):
-    """A `select` for a pinhole camera: the pixel rectangle around the projection of a shape's bounding box.
+def _footprint(shape, world2cam: np.ndarray, K: np.ndarray):
+    """(u0, u1, v0, v1) pixel bounds of the projection of a shape's bounding box, or None when it is behind.
 
     Parts of the box behind the camera are clipped away first (their points cannot be seen), so a box the camera
     stands beside still projects to a bounded rectangle.
     """
-    R, t = world2cam[:3, :3], world2cam[:3, 3]
+    corners = box_corners(*shape.bounds) @ world2cam[:3, :3].T + world2cam[:3, 3]
+    z = corners[:, 2]
+    front = z >= NEAR
+    if not front.any():
+        return None
+    points = [corners[front]]
+    for a, b in BOX_EDGES:
+        if front[a] != front[b]:
+            w = (NEAR - z[a]) / (z[b] - z[a])
+            points.append((corners[a] + w * (corners[b] - corners[a]))[None])
+    p = np.concatenate(points)
+    u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 1] * p[:, 1] / p[:, 2] + K[0, 2]
+    v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+    return u.min(), u.max(), v.min(), v.max()
+
+
+def camera_select(world2cam: np.ndarray, K: np.ndarray, height: int, width: int):
+    """A `select` for a pinhole camera's pixel grid: the pixel rectangle around a shape's projected bounding box."""
 
     def select(shape):
-        corners = box_corners(*shape.bounds) @ R.T + t
-        z = corners[:, 2]
-        front = z >= NEAR
-        if not front.any():
+        box = _footprint(shape, world2cam, K)
+        if box is None:
             return None
-        points = [corners[front]]
-        for a, b in BOX_EDGES:
-            if front[a] != front[b]:
-                w = (NEAR - z[a]) / (z[b] - z[a])
-                points.append(corners[a] + w * (corners[b] - corners[a]))
-        p = np.concatenate([np.atleast_2d(q) for q in points])
-        u = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 1] * p[:, 1] / p[:, 2] + K[0, 2]
-        v = K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
-        u0, u1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 1, width)
-        v0, v1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 1, height)
+        u0, u1 = max(int(np.floor(box[0])) - 1, 0), min(int(np.ceil(box[1])) + 1, width)
+        v0, v1 = max(int(np.floor(box[2])) - 1, 0), min(int(np.ceil(box[3])) + 1, height)
         if u0 >= u1 or v0 >= v1:
             return None
         return slice(v0, v1), slice(u0, u1)
+
+    return select
+
+
+def points_select(world2cam: np.ndarray, K: np.ndarray, uv: np.ndarray):
+    """A `select` for rays through arbitrary image points uv (N, 2), cast as an (N, 1) grid."""
+
+    def select(shape):
+        box = _footprint(shape, world2cam, K)
+        if box is None:
+            return None
+        inside = (uv[:, 0] >= box[0] - 1) & (uv[:, 0] <= box[1] + 1) & (uv[:, 1] >= box[2] - 1) & (uv[:, 1] <= box[3] + 1)
+        rows = np.flatnonzero(inside)
+        return (rows, slice(None)) if len(rows) else None
 
     return select
 

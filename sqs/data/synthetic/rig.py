@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sqs.data.geometry import matrix_to_quat, quat_to_matrix, transform
+from sqs.data.geometry import matrix_to_quat, transform
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 LIDAR = "LIDAR_TOP"
@@ -119,15 +119,25 @@ def camera_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
     Pixel (i, j) covers [j, j+1) x [i, i+1) in image coordinates (u right, v down), so its ray passes through
     u = j + 0.5, v = i + 0.5; a hit at t along it has camera-space depth z = t.
     """
-    return pixel_rays(K, np.stack(np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5), axis=-1))
+    u = np.arange(width, dtype=np.float64) + 0.5
+    v = np.arange(height, dtype=np.float64) + 0.5
+    rays = np.empty((height, width, 3), dtype=np.float32)
+    y = (v - K[1, 2]) / K[1, 1]
+    rays[..., 0] = (u[None, :] - K[0, 2] - K[0, 1] * y[:, None]) / K[0, 0]
+    rays[..., 1] = y[:, None]
+    rays[..., 2] = 1.0
+    return rays
 
 
 def pixel_rays(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(..., 3) float32 camera-frame rays with z = 1 through image points uv (..., 2) (pixels, u right, v down)."""
-    Kinv = np.linalg.inv(K)
-    uv1 = np.concatenate([uv, np.ones(uv.shape[:-1] + (1,))], axis=-1)
-    rays = uv1 @ Kinv.T
-    return (rays / rays[..., 2:3]).astype(np.float32)
+    """(..., 3) float64 camera-frame rays with z = 1 through image points uv (..., 2) (pixels, u right, v down).
+
+    K must be a pinhole matrix (upper triangular, K[2] = [0, 0, 1]), as nuScenes' camera_intrinsic is.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
+    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, np.ones_like(x)], axis=-1)
 
 
 def lidar_rays() -> np.ndarray:
@@ -136,8 +146,3 @@ def lidar_rays() -> np.ndarray:
     az = (2 * np.pi / LIDAR_AZIMUTH_STEPS) * np.arange(LIDAR_AZIMUTH_STEPS)[None, :]
     return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)),
                     axis=-1).astype(np.float32)
-
-
-def rotation_of(sensor: Sensor) -> np.ndarray:
-    """(3, 3) sensor -> ego rotation from the stored quaternion."""
-    return quat_to_matrix(np.asarray(sensor.rotation))

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from sqs.data.synthetic.classes import LABELS
@@ -68,8 +69,13 @@ class Road:
         return self.centre - (self.radius - np.asarray(d, dtype=np.float64))[..., None] * left
 
     def to_road(self, xy) -> tuple[np.ndarray, np.ndarray]:
-        """Global xy (..., 2) -> (s, d), each (...), metres. Valid within half a circle of the start."""
-        v = np.asarray(xy, dtype=np.float64) - self.centre
+        """Global xy (..., 2) -> (s, d), each (...), metres, in the dtype of `xy` (float32 or float64).
+
+        Valid within half a circle of the start.
+        """
+        xy = np.asarray(xy)
+        xy = xy if xy.dtype in (np.float32, np.float64) else xy.astype(np.float64)
+        v = xy - self.centre.astype(xy.dtype)
         r = np.hypot(v[..., 0], v[..., 1])
         sign = np.sign(self.curvature)
         d = self.radius - sign * r
@@ -106,23 +112,16 @@ def paint(s, d) -> tuple[np.ndarray, np.ndarray]:
 def drivable_mask(road: Road, s_range: tuple[float, float], resolution: float = 0.1) -> np.ndarray:
     """The devkit's map mask of the road: (rows, cols) uint8, 255 on the road (|d| < ROAD_HALF), 0 elsewhere.
 
-    Pixel (row, col) covers global x = col * resolution, y = (rows - row) * resolution, as the devkit's
-    `MapMask.to_pixel_coords` reads it (origin at global (0, 0), y up). Only the bounding box of the road band between
-    `s_range` is rasterised; the rest is 0. The road must lie at positive global coordinates.
+    Pixel (row, col) holds global x = col * resolution, y = (rows - row) * resolution, as the devkit's
+    `MapMask.to_pixel_coords` reads it (origin at global (0, 0), y up). The road band between `s_range` is drawn as
+    a polygon of 1 m chords (their sagitta is under a millimetre). The road must lie at positive global coordinates.
     """
-    s = np.linspace(*s_range, 256)
-    band = np.concatenate([road.to_global(s, -ROAD_HALF), road.to_global(s, ROAD_HALF)])
-    lo = np.floor(band.min(axis=0) / resolution).astype(int) - 2
-    hi = np.ceil(band.max(axis=0) / resolution).astype(int) + 2
-    if (lo < 0).any():
-        raise ValueError(f"road band reaches negative global coordinates {band.min(axis=0)}; the map mask needs >= 0")
-    rows, cols = hi[1] + 1, hi[0] + 1
+    s = np.linspace(*s_range, max(2, int(np.ceil(s_range[1] - s_range[0])) + 1))
+    outline = np.concatenate([road.to_global(s, -ROAD_HALF), road.to_global(s[::-1], ROAD_HALF)])
+    if (outline < 0).any():
+        raise ValueError(f"road band reaches negative global coordinates {outline.min(axis=0)}; the map mask needs >= 0")
+    cols, rows = (np.ceil(outline.max(axis=0) / resolution) + 2).astype(int)
+    pixels = np.stack([outline[:, 0] / resolution, rows - outline[:, 1] / resolution], axis=1)
     mask = np.zeros((rows, cols), dtype=np.uint8)
-    x = (np.arange(lo[0], hi[0]) + 0.5) * resolution
-    y = (np.arange(lo[1], hi[1]) + 0.5) * resolution
-    xy = np.stack(np.meshgrid(x, y, indexing="xy"), axis=-1)
-    s_px, d_px = road.to_road(xy)
-    on_road = (np.abs(d_px) < ROAD_HALF) & (s_px >= s_range[0]) & (s_px <= s_range[1])
-    row = rows - 1 - np.arange(lo[1], hi[1])
-    mask[row[:, None], np.arange(lo[0], hi[0])[None, :]] = np.where(on_road, 255, 0).astype(np.uint8)
+    cv2.fillPoly(mask, [np.round(pixels * 16).astype(np.int32)], 255, lineType=cv2.LINE_8, shift=4)
     return mask

@@ -14,9 +14,9 @@ import numpy as np
 from sqs.data.synthetic import road as roads
 
 AMBIENT, DIFFUSE = 0.45, 0.70
-SKY_HORIZON = np.array([0.80, 0.86, 0.93])
-SKY_ZENITH = np.array([0.30, 0.50, 0.86])
-HAZE = np.array([0.74, 0.79, 0.85])
+SKY_HORIZON = np.array([0.80, 0.86, 0.93], dtype=np.float32)
+SKY_ZENITH = np.array([0.30, 0.50, 0.86], dtype=np.float32)
+HAZE = np.array([0.74, 0.79, 0.85], dtype=np.float32)
 HAZE_DISTANCE = 350.0  # metres; the visibility of the haze
 
 PATTERNS = ("stripes", "checker", "noise", "windows")
@@ -41,93 +41,114 @@ class Material:
 
 
 def hash01(cells: np.ndarray, salt: int) -> np.ndarray:
-    """A deterministic pseudo-random value in [0, 1) per integer cell: (..., 3) int64 -> (...)."""
-    h = cells[..., 0] * 73856093 ^ cells[..., 1] * 19349663 ^ cells[..., 2] * 83492791 ^ (salt * 2654435761)
+    """A deterministic pseudo-random float32 in [0, 1) per integer cell: (..., 3) int32 -> (...).
+
+    Integer arithmetic wraps around on purpose (it is a hash).
+    """
+    mix = (salt * 2654435761) & 0x7FFFFFFF
+    h = cells[..., 0] * 73856093 ^ cells[..., 1] * 19349663 ^ cells[..., 2] * 83492791 ^ mix
     h = (h ^ (h >> 13)) * 1274126177
     h = h ^ (h >> 16)
-    return (h & 0xFFFFFF) / float(0x1000000)
+    return (h & 0xFFFFFF).astype(np.float32) * np.float32(1.0 / 0x1000000)
 
 
 def _cells(p: np.ndarray, size: float) -> np.ndarray:
-    return np.floor(p / size).astype(np.int64)
+    return np.floor(p * np.float32(1.0 / size)).astype(np.int32)
 
 
 def _grain(p: np.ndarray, salt: int, amount: float) -> np.ndarray:
     """Fine multiplicative grain (centimetre cells) so every surface has texture to match."""
-    return 1.0 + amount * (hash01(_cells(p, 0.04), salt + 7) - 0.5)
+    return np.float32(1.0 - 0.5 * amount) + np.float32(amount) * hash01(_cells(p, 0.04), salt + 7)
+
+
+def _rgb(*v) -> np.ndarray:
+    return np.array(v, dtype=np.float32)
 
 
 def albedo(material: Material, local: np.ndarray) -> np.ndarray:
-    """(m, 3) albedo of a material at (m, 3) points in its shape's frame (metres)."""
+    """(m, 3) float32 albedo of a material at (m, 3) float32 points in its shape's frame (metres)."""
     s = material.scale
     if material.pattern == "stripes":
-        mix = np.floor(local[:, 2] / s) % 2
+        mix = (_cells(local[:, 2], s) & 1).astype(np.float32)
     elif material.pattern == "checker":
-        mix = _cells(local, s).sum(axis=1) % 2
+        mix = (_cells(local, s).sum(axis=1) & 1).astype(np.float32)
     elif material.pattern == "noise":
         mix = hash01(_cells(local, s), material.salt)
     elif material.pattern == "windows":
         # A facade: window panes on a grid along both horizontal axes (whichever face is hit) and in height.
-        along = np.mod((local[:, 0] + local[:, 1]) / s, 1.0)
-        up = np.mod(local[:, 2] / (1.1 * s), 1.0)
-        mix = ((along > 0.3) & (along < 0.75) & (up > 0.35) & (up < 0.8)).astype(np.float64)
+        along = np.mod((local[:, 0] + local[:, 1]) * np.float32(1 / s), np.float32(1.0))
+        up = np.mod(local[:, 2] * np.float32(1 / (1.1 * s)), np.float32(1.0))
+        mix = ((along > 0.3) & (along < 0.75) & (up > 0.35) & (up < 0.8)).astype(np.float32)
     else:
         raise ValueError(f"material pattern {material.pattern!r} is not one of {PATTERNS}")
-    a, b = np.asarray(material.colour_a), np.asarray(material.colour_b)
+    a, b = _rgb(*material.colour_a), _rgb(*material.colour_b)
     colour = a + mix[:, None] * (b - a)
     return colour * _grain(local, material.salt, 0.16)[:, None]
 
 
 def ground_albedo(road: roads.Road, points: np.ndarray, salt: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ground at (m, 3) global points: (m, 3) albedo and (m,) LiDAR reflectivity.
+    """The ground at (m, 3) float32 global points: (m, 3) float32 albedo and (m,) LiDAR reflectivity.
 
     Asphalt with painted markings, a concrete shoulder, paved sidewalk tiles and grass, by the road's cross-section.
+    (float32 global coordinates resolve 0.1 mm at a kilometre, plenty for texture.)
     """
     s, d = road.to_road(points[:, :2])
     label = roads.ground_label(d)
-    sd = np.stack([s, d, np.zeros_like(s)], axis=1)
     blotch = hash01(_cells(points, 0.6), salt)
-    colour = np.empty((len(points), 3))
-    refl = np.empty(len(points))
+    colour = np.empty((len(points), 3), dtype=np.float32)
+    refl = np.empty(len(points), dtype=np.float32)
 
     asphalt = label == roads.LABELS["driveable_surface"]
-    colour[asphalt] = (0.25 + 0.07 * blotch[asphalt])[:, None] * np.array([1.0, 1.0, 1.03])
+    colour[asphalt] = (0.25 + 0.07 * blotch[asphalt])[:, None] * _rgb(1.0, 1.0, 1.03)
     refl[asphalt] = 8.0
     white, yellow = roads.paint(s, d)
-    colour[white & asphalt] = (0.86, 0.86, 0.84)
-    colour[yellow & asphalt] = (0.86, 0.70, 0.22)
+    colour[white & asphalt] = _rgb(0.86, 0.86, 0.84)
+    colour[yellow & asphalt] = _rgb(0.86, 0.70, 0.22)
     refl[(white | yellow) & asphalt] = 90.0
 
     shoulder = label == roads.LABELS["other_flat"]
-    colour[shoulder] = (0.42 + 0.08 * blotch[shoulder])[:, None] * np.array([1.0, 0.97, 0.9])
+    colour[shoulder] = (0.42 + 0.08 * blotch[shoulder])[:, None] * _rgb(1.0, 0.97, 0.9)
     refl[shoulder] = 22.0
 
     walk = label == roads.LABELS["sidewalk"]
-    tile = hash01(_cells(sd[walk], 0.6), salt + 1)
-    joint = (np.mod(sd[walk, :2], 0.6) < 0.03).any(axis=1)
-    tone = np.where(joint, 0.38, 0.55 + 0.12 * tile)
-    colour[walk] = tone[:, None] * np.array([1.0, 0.96, 0.9])
+    sd = np.stack([s[walk], d[walk]], axis=1)
+    tile = hash01(np.concatenate([_cells(sd, 0.6), np.zeros((len(sd), 1), np.int32)], axis=1), salt + 1)
+    joint = (np.mod(sd, np.float32(0.6)) < 0.03).any(axis=1)
+    tone = np.where(joint, np.float32(0.38), 0.55 + 0.12 * tile)
+    colour[walk] = tone[:, None] * _rgb(1.0, 0.96, 0.9)
     refl[walk] = 30.0
 
     grass = label == roads.LABELS["terrain"]
-    mix = hash01(_cells(points[grass], 0.8), salt + 2)[:, None]
-    colour[grass] = np.array([0.20, 0.36, 0.12]) + mix * np.array([0.16, -0.03, 0.06])
+    colour[grass] = _rgb(0.20, 0.36, 0.12) + blotch[grass, None] * _rgb(0.16, -0.03, 0.06)
     refl[grass] = 14.0
     return colour * _grain(points, salt, 0.2)[:, None], refl
 
 
 def sky(dirs: np.ndarray) -> np.ndarray:
-    """(..., 3) sky colour along global directions (..., 3): pale at the horizon, blue at the zenith."""
+    """(..., 3) float32 sky colour along global directions (..., 3): pale at the horizon, blue at the zenith."""
     up = np.clip(dirs[..., 2] / np.linalg.norm(dirs, axis=-1), 0.0, 1.0)
     w = np.sqrt(up)[..., None]
     return SKY_HORIZON + w * (SKY_ZENITH - SKY_HORIZON)
 
 
-def lambert(albedo_rgb: np.ndarray, normals: np.ndarray, sun: np.ndarray, distance: np.ndarray) -> np.ndarray:
-    """(m, 3) shaded colour: albedo x (ambient + diffuse max(0, n . sun)), faded into haze with `distance` (m,)."""
-    light = AMBIENT + DIFFUSE * np.clip(normals @ sun, 0.0, None)
-    fade = np.exp(-distance / HAZE_DISTANCE)[:, None]
-    return fade * albedo_rgb * light[:, None] + (1 - fade) * HAZE
+def camera_pixels(albedo_rgb: np.ndarray, normals: np.ndarray, distance: np.ndarray, dirs: np.ndarray,
+                  sun: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 RGB: Lambertian albedo x (ambient + diffuse max(0, n . sun)) faded into haze with `distance`
+    (N,) metres; sky where distance is inf. `albedo_rgb`, `normals`, `dirs` (N, 3) float32, global frame."""
+    light = normals @ sun.astype(np.float32)
+    np.clip(light, 0.0, None, out=light)
+    light *= np.float32(255.0 * DIFFUSE)
+    light += np.float32(255.0 * AMBIENT)
+    fade = np.exp(distance * np.float32(-1.0 / HAZE_DISTANCE))  # 0 for the sky's infinite distance
+    light *= fade
+    colour = albedo_rgb * light[:, None]
+    fade -= np.float32(1.0)
+    colour -= fade[:, None] * (np.float32(255.0) * HAZE)
+    sky_px = ~np.isfinite(distance)
+    colour[sky_px] = np.float32(255.0) * sky(dirs[sky_px])
+    colour += np.float32(0.5)
+    np.clip(colour, 0.0, 255.0, out=colour)
+    return colour.astype(np.uint8)
 
 
 def lidar_intensity(reflectivity: np.ndarray, normals: np.ndarray, unit_dirs: np.ndarray) -> np.ndarray:

@@ -2,13 +2,14 @@
 
 Every shape answers the same questions:
     intersect(origin, dirs)  ray parameter t of the first hit, inf where the ray misses;
-    normal(points)           outward unit normals at surface points;
-    local(points)            coordinates in the shape's own frame, for solid textures;
+    local(points, origin)    coordinates in the shape's own frame, for solid textures;
+    normal(local)            outward unit normals (global frame) at surface points given in the shape's frame;
     inside(points)           which points lie in the solid (for voxelisation);
     bounds                   an oriented box around the shape (centre, half extents, yaw), for culling.
 `origin` is (3,) float64; `dirs` (..., 3) in any float dtype and of any length: a hit is at origin + t * dir, so
 directions with camera-space z = 1 give t = depth and unit directions give t = range. The arithmetic runs in the
 dtype of `dirs`, relative to the origin, so float32 rays stay accurate to micrometres far from the global origin.
+`local` likewise takes points (..., 3) relative to a global `origin` (default: global points) and keeps their dtype.
 """
 
 from __future__ import annotations
@@ -27,6 +28,13 @@ def box_corners(centre, half, yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return np.asarray(centre, dtype=np.float64) + (_SIGNS * np.asarray(half, dtype=np.float64)) @ R.T
+
+
+def _relative(points, anchor, origin) -> np.ndarray:
+    """points - anchor, for points given relative to `origin` (None: global), in the points' dtype."""
+    points = np.asarray(points)
+    offset = np.asarray(anchor, dtype=np.float64) - (0.0 if origin is None else np.asarray(origin, dtype=np.float64))
+    return points - offset.astype(points.dtype)
 
 
 def _rotate_in(x, y, yaw: float):
@@ -48,32 +56,39 @@ class Box:
         return self.centre, self.half, self.yaw
 
     def intersect(self, origin, dirs) -> np.ndarray:
+        # Slabs: the ray is inside the box between the largest entry and the smallest exit over the three axes.
         o = np.asarray(origin, dtype=np.float64) - self.centre
         ox, oy = _rotate_in(o[0], o[1], self.yaw)
         dx, dy = _rotate_in(dirs[..., 0], dirs[..., 1], self.yaw)
-        near = np.full(dirs.shape[:-1], -np.inf, dtype=dirs.dtype)
-        far = np.full(dirs.shape[:-1], np.inf, dtype=dirs.dtype)
+        near = far = None
         with np.errstate(divide="ignore", invalid="ignore"):
             for o_k, d_k, h_k in ((ox, dx, self.half[0]), (oy, dy, self.half[1]), (o[2], dirs[..., 2], self.half[2])):
-                inv = 1.0 / d_k
+                inv = np.divide(1.0, d_k, dtype=dirs.dtype)
                 t1 = (-h_k - float(o_k)) * inv
-                t2 = (h_k - float(o_k)) * inv
-                near = np.maximum(near, np.minimum(t1, t2))
-                far = np.minimum(far, np.maximum(t1, t2))
-        return np.where((near <= far) & (near > 0), near, np.inf)
+                t2 = np.multiply(inv, h_k - float(o_k), out=inv)
+                entry, leave = np.minimum(t1, t2), np.maximum(t1, t2, out=t1)
+                if near is None:
+                    near, far = entry, leave
+                else:
+                    np.maximum(near, entry, out=near)
+                    np.minimum(far, leave, out=far)
+        miss = near > far
+        miss |= near <= 0
+        near[miss] = np.inf
+        return near
 
-    def local(self, points) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64) - self.centre
+    def local(self, points, origin=None) -> np.ndarray:
+        p = _relative(points, self.centre, origin)
         x, y = _rotate_in(p[..., 0], p[..., 1], self.yaw)
         return np.stack([x, y, p[..., 2]], axis=-1)
 
-    def normal(self, points) -> np.ndarray:
-        p = self.local(points)
-        axis = np.argmax(np.abs(p) / np.asarray(self.half), axis=-1)
-        n = np.zeros_like(p)
-        np.put_along_axis(n, axis[..., None], np.sign(np.take_along_axis(p, axis[..., None], axis=-1)), axis=-1)
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return np.stack([c * n[..., 0] - s * n[..., 1], s * n[..., 0] + c * n[..., 1], n[..., 2]], axis=-1)
+    def normal(self, p) -> np.ndarray:
+        # The face hit is the axis where the point is furthest out relative to the half extent.
+        axis = np.argmax(np.abs(p) / np.asarray(self.half, dtype=p.dtype), axis=-1)
+        side = np.sign(np.take_along_axis(p, axis[..., None], axis=-1))[..., 0]
+        faces = np.array([[float(np.cos(self.yaw)), float(np.sin(self.yaw)), 0.0],
+                          [-float(np.sin(self.yaw)), float(np.cos(self.yaw)), 0.0], [0.0, 0.0, 1.0]], dtype=p.dtype)
+        return faces[axis] * side[..., None]
 
     def inside(self, points) -> np.ndarray:
         return (np.abs(self.local(points)) <= np.asarray(self.half)).all(axis=-1)
@@ -112,18 +127,17 @@ class Cylinder:
                 t = np.where(on_cap & (t_cap < t), t_cap, t)
         return t
 
-    def local(self, points) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64) - (self.xy[0], self.xy[1], 0.0)
+    def local(self, points, origin=None) -> np.ndarray:
+        return _relative(points, (self.xy[0], self.xy[1], 0.0), origin)
 
-    def normal(self, points) -> np.ndarray:
-        p = self.local(points)
+    def normal(self, p) -> np.ndarray:
         radial = np.hypot(p[..., 0], p[..., 1])
         on_side = radial > self.radius * (1 - 1e-5)
         up = np.where(p[..., 2] > 0.5 * (self.z0 + self.z1), 1.0, -1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             n = np.stack([p[..., 0] / radial, p[..., 1] / radial, np.zeros_like(radial)], axis=-1)
         cap = np.stack([np.zeros_like(up), np.zeros_like(up), up], axis=-1)
-        return np.where(on_side[..., None], n, cap)
+        return np.where(on_side[..., None], n, cap).astype(p.dtype)
 
     def inside(self, points) -> np.ndarray:
         p = self.local(points)
@@ -152,11 +166,11 @@ class Sphere:
             t = tc - np.sqrt((self.radius ** 2 - (px * px + py * py + pz * pz)) / a)
         return np.where(t > 0, t, np.inf)
 
-    def local(self, points) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64) - self.centre
+    def local(self, points, origin=None) -> np.ndarray:
+        return _relative(points, self.centre, origin)
 
-    def normal(self, points) -> np.ndarray:
-        return self.local(points) / self.radius
+    def normal(self, p) -> np.ndarray:
+        return p * (1.0 / self.radius)
 
     def inside(self, points) -> np.ndarray:
         return (self.local(points) ** 2).sum(axis=-1) <= self.radius ** 2
@@ -173,11 +187,11 @@ class Ground:
             t = -float(origin[2]) / dirs[..., 2]
         return np.where(t > 0, t, np.inf)
 
-    def local(self, points) -> np.ndarray:
-        return np.asarray(points, dtype=np.float64)
+    def local(self, points, origin=None) -> np.ndarray:
+        return _relative(points, (0.0, 0.0, 0.0), origin)
 
-    def normal(self, points) -> np.ndarray:
-        n = np.zeros(np.shape(points), dtype=np.float64)
+    def normal(self, p) -> np.ndarray:
+        n = np.zeros(np.shape(p), dtype=np.asarray(p).dtype)
         n[..., 2] = 1.0
         return n
 
