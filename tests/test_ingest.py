@@ -272,3 +272,57 @@ def test_projected_depth_matches_the_ray_cast_scene(synthetic):
     assert np.mean(errors < 0.01) > 0.9  # the rest: returns the camera cannot see (parallax between the sensors)
     # A flat road looks the same from a camera a few decimetres along it, so only part of the naive error shows.
     assert np.mean(naive_errors < 0.01) < np.mean(errors < 0.01) - 0.1
+
+
+def _corners(centre, size, yaw):
+    """(8, 3) corners of a box: centre (3,), size (w, l, h), yaw about z."""
+    w, l, h = size
+    x, y, z = np.meshgrid([-l / 2, l / 2], [-w / 2, w / 2], [-h / 2, h / 2], indexing="ij")
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    return local @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + centre
+
+
+def test_boxes_are_where_the_scene_put_them(synthetic):
+    """Reader boxes (LiDAR frame) equal the scene's actors, and each actor's pixels lie inside its projected box."""
+    from sqs.data.depth import project_points
+    from sqs.data.geometry import apply, invert
+    from sqs.data.nuscenes import read_samples
+    from sqs.data.synthetic import load_scene
+
+    checked = 0
+    for s in list(read_samples(synthetic, "v1.0-mini"))[:2]:
+        scene, k = load_scene(synthetic, s.token)
+        global2lidar = invert(scene.sensor2global(k, "LIDAR_TOP"))
+        shapes, _, actor_of_shape = scene.shapes(k)
+        t = scene.keyframe_seconds(k)
+        actors = scene.annotated_actors(k)
+        assert len(s.boxes) == len(actors)
+        box_of_actor = {}
+        for a in actors:
+            truth = scene.world.actors[a].box(scene.road, t)
+            centre = apply(global2lidar, np.asarray(truth.centre)[None])[0]
+            j = int(np.argmin(np.linalg.norm(s.boxes.centers - centre, axis=1)))
+            np.testing.assert_allclose(s.boxes.centers[j], centre, atol=1e-6)
+            l, w, h = 2 * np.asarray(truth.half)
+            np.testing.assert_allclose(s.boxes.sizes[j], [w, l, h], atol=1e-6)
+            yaw = truth.yaw + np.arctan2(global2lidar[1, 0], global2lidar[0, 0])
+            assert np.cos(s.boxes.yaws[j] - yaw) > 1 - 1e-9
+            box_of_actor[a] = j
+        for cam in s.cameras:
+            cam2global = scene.sensor2global(k, cam.channel)
+            hits, _ = scene.cast_camera(k, cam2global, cam.intrinsics, cam.height, cam.width)
+            shape_index = hits.shape.reshape(cam.height, cam.width)
+            actor_image = np.where(shape_index >= 0, np.asarray(actor_of_shape)[np.maximum(shape_index, 0)], -1)
+            for a, j in box_of_actor.items():
+                rows, cols = np.nonzero(actor_image == a)
+                if len(rows) < 5:
+                    continue
+                u, v, z = project_points(_corners(s.boxes.centers[j], s.boxes.sizes[j], s.boxes.yaws[j]),
+                                         cam.cam2lidar, cam.intrinsics)
+                if (z <= 0.1).any():
+                    continue  # a box straddling the image plane has no bounded projection
+                assert cols.min() + 0.5 >= u.min() - 1 and cols.max() + 0.5 <= u.max() + 1, (cam.channel, a)
+                assert rows.min() + 0.5 >= v.min() - 1 and rows.max() + 0.5 <= v.max() + 1, (cam.channel, a)
+                checked += 1
+    assert checked >= 5
