@@ -1,5 +1,6 @@
 """The real nuScenes keyframe in ../shared (mmdet3d info format): projection, alignment, flip, box conventions."""
 
+import os
 import pickle
 from pathlib import Path
 
@@ -120,11 +121,11 @@ def test_flip_agrees_with_projection_and_round_trips(sample, points):
 def test_restricted_unpickler_refuses_code(tmp_path):
     class Evil:
         def __reduce__(self):
-            return (print, ("owned",))
+            return (os.system, ("echo owned",))
 
     bad = tmp_path / "evil.pkl"
     bad.write_bytes(pickle.dumps({"data_list": [Evil()]}))
-    with pytest.raises(ValueError, match="refusing to unpickle builtins.print"):
+    with pytest.raises(ValueError, match=r"refusing to unpickle (posix|nt)\.system"):
         load_infos(bad)
     assert load_infos(PKL)["metainfo"]["info_version"] == "1.1"
 

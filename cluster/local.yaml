@@ -1,0 +1,43 @@
+# Ray cluster launcher config for on-premise machines (the `local` provider, Ray 2.61): the launcher SSHes into
+# the listed hosts and starts Ray in the same Docker image on each.
+#   ray up cluster/local.yaml
+#   cluster/submit.sh pipelines/<file>.toml --root /mnt/shared/runs
+#   ray down cluster/local.yaml
+# Every host needs Docker (with the NVIDIA container toolkit on GPU hosts), SSH access with the key below, and
+# a shared filesystem (NFS, Lustre, ...) mounted at /mnt/shared: the run root.
+cluster_name: sqs-onprem
+auth_mode: token  # `ray up` ships your ~/.ray/auth_token to the head
+
+provider:
+  type: local
+  head_ip: 10.0.0.10  # replace with your machines
+  worker_ips: [10.0.0.11, 10.0.0.12, 10.0.0.13]
+
+auth:
+  ssh_user: ubuntu
+  ssh_private_key: ~/.ssh/id_ed25519
+
+# With the local provider every listed worker joins; the autoscaler may release idle ones after this long.
+idle_timeout_minutes: 30
+
+docker:
+  image: rayproject/ray:2.61.0-py311-gpu
+  container_name: ray_container
+  pull_before_run: true
+  run_options:
+    - --ulimit nofile=65536:65536
+    - --shm-size=16g
+    - -v /mnt/shared:/mnt/shared
+
+setup_commands:
+  - pip install -q "zarr>=3.0" "opencv-python-headless>=4.9" "mcap>=1.2" "torch>=2.4" "pyarrow>=15"
+  - mkdir -p /mnt/shared/runs /mnt/shared/scratch
+
+# The head only schedules (0 CPUs), as on AWS; drop --num-cpus=0 to let it run stages too.
+head_start_ray_commands:
+  - ray stop
+  - ulimit -n 65536; SQS_SCRATCH=/mnt/shared/scratch ray start --head --port=6379 --num-cpus=0 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=0.0.0.0
+
+worker_start_ray_commands:
+  - ray stop
+  - ulimit -n 65536; SQS_SCRATCH=/mnt/shared/scratch ray start --address=$RAY_HEAD_IP:6379

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# Submit `sqs run PIPELINE.toml ...` to a running Ray cluster as a Ray job, shipping this checkout as the
+# job's working directory (so the cluster runs exactly the code you have here).
+#
+#   cluster/submit.sh [--address URL] [--k8s-secret NAME] [--no-wait] [--dry-run] PIPELINE.toml [sqs run options]
+#   cluster/submit.sh pipelines/smoke.toml --root /mnt/shared/runs --set ingest.shard_size=16
+#
+# Address: --address, else $RAY_API_SERVER_ADDRESS, else $RAY_ADDRESS, else http://127.0.0.1:8265 (the
+# dashboard port: `ray dashboard cluster/aws.yaml` or `kubectl port-forward svc/sqs-head-svc 8265:8265`).
+#
+# Auth: Ray 2.61 clusters use token auth by default. `ray job submit` sends the token from $RAY_AUTH_TOKEN,
+# else the file $RAY_AUTH_TOKEN_PATH, else ~/.ray/auth_token. A cluster started with `ray up` has this machine's
+# ~/.ray/auth_token (the launcher ships it), so nothing more is needed. For KubeRay, --k8s-secret NAME reads the
+# token from the cluster's secret (key auth_token). A cluster started with RAY_AUTH_MODE=disabled needs
+# RAY_AUTH_MODE=disabled here too.
+#
+# Needs `ray[default]` on this machine (the job client). Exit status: ray job submit's; 2 on bad usage.
+set -euo pipefail
+
+usage() { awk 'NR == 1 { next } /^#/ { sub(/^# ?/, ""); print; next } { exit }' "$0"; }
+die() { echo "submit.sh: $*" >&2; exit 2; }
+
+address="${RAY_API_SERVER_ADDRESS:-${RAY_ADDRESS:-http://127.0.0.1:8265}}"
+secret="" wait_flag="" dry_run=0
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --address) [[ $# -ge 2 ]] || die "--address needs a URL"; address="$2"; shift 2 ;;
+    --k8s-secret) [[ $# -ge 2 ]] || die "--k8s-secret needs a secret name"; secret="$2"; shift 2 ;;
+    --no-wait) wait_flag="--no-wait"; shift ;;
+    --dry-run) dry_run=1; shift ;;
+    -h|--help) usage; exit 0 ;;
+    --) shift; break ;;
+    -*) die "unknown option $1 (see --help)" ;;
+    *) break ;;
+  esac
+done
+[[ $# -ge 1 ]] || { usage >&2; die "missing PIPELINE.toml"; }
+[[ -f "$1" ]] || die "no pipeline file $1"
+repo="$(cd "$(dirname "$0")/.." && pwd -P)"
+pipeline="$(cd "$(dirname "$1")" && pwd -P)/$(basename "$1")"
+[[ "$pipeline" == "$repo"/* ]] || die "$1 is outside $repo, the working dir the job ships"
+pipeline="${pipeline#"$repo"/}"  # relative to the working dir, where the job runs
+shift
+cd "$repo"
+[[ "$address" == *://* ]] || address="http://$address"  # RAY_ADDRESS may be host:port
+
+if [[ -n "$secret" ]]; then
+  if [[ $dry_run -eq 1 ]]; then
+    echo "# would read the auth token from: kubectl get secret $secret -o jsonpath='{.data.auth_token}' | base64 -d"
+  else
+    RAY_AUTH_TOKEN="$(kubectl get secret "$secret" -o jsonpath='{.data.auth_token}' | base64 -d)"
+    [[ -n "$RAY_AUTH_TOKEN" ]] || die "secret $secret has no auth_token"
+    export RAY_AUTH_TOKEN
+  fi
+fi
+if [[ "${RAY_AUTH_MODE:-token}" != "disabled" ]]; then
+  export RAY_AUTH_MODE=token
+  if [[ -z "${RAY_AUTH_TOKEN:-}" && -z "$secret" && ! -s "${RAY_AUTH_TOKEN_PATH:-$HOME/.ray/auth_token}" ]]; then
+    echo "submit.sh: warning: no auth token (RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH, ~/.ray/auth_token);" \
+         "a cluster with token auth will refuse the job (run 'ray get-auth-token' on its head)" >&2
+  fi
+fi
+
+if [[ " $* " != *" --root "* ]]; then
+  echo "submit.sh: warning: no --root; a relative root in $pipeline lands in the job's temporary working dir" \
+       "on the head: pass --root /mnt/shared/runs (a shared volume) or s3://BUCKET/runs" >&2
+fi
+
+stem="$(basename "$pipeline" .toml)"
+submission_id="sqs-${stem}-$(date +%Y%m%d-%H%M%S)"
+# .gitignore'd paths (.venv, runs, *.zarr) are left out by Ray itself; these are the rest worth skipping.
+runtime_env='{"excludes": [".git", ".venv*", "runs", "out", "*.zarr", "__pycache__"]}'
+# `python -m sqs.cli` (not the `sqs` script) runs the shipped code on the head, as the stage tasks do.
+cmd=(ray job submit --address "$address" --working-dir . --submission-id "$submission_id"
+     --entrypoint-num-cpus 0 --runtime-env-json "$runtime_env")
+[[ -n "$wait_flag" ]] && cmd+=("$wait_flag")
+cmd+=(-- python -m sqs.cli run "$pipeline" "$@")
+
+if [[ $dry_run -eq 1 ]]; then
+  printf '%q ' "${cmd[@]}"; echo
+  exit 0
+fi
+echo "submit.sh: job $submission_id to $address; follow: ray job logs -f --address $address $submission_id" >&2
+exec "${cmd[@]}"

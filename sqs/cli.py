@@ -1,0 +1,191 @@
+"""The `sqs` command line: one verb per job, each with --help.
+
+    sqs synth  --out DIR [--scenes N] [--samples-per-scene M] [--seed S] [--image-size HxW]
+    sqs ingest --source DIR --format nuscenes|mmdet3d --out DIR [--image-size HxW] [--shard-size N] ...
+    sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
+    sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
+    sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+
+Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
+message names the failing stage, sample or file).
+"""
+
+import argparse
+import json
+import sys
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """`HxW`, e.g. 256x704."""
+    h, sep, w = text.lower().partition("x")
+    if not sep or not h.isdigit() or not w.isdigit() or int(h) <= 0 or int(w) <= 0:
+        raise argparse.ArgumentTypeError(f"expected HxW in pixels, e.g. 256x704, got {text!r}")
+    return int(h), int(w)
+
+
+def positive_int(text: str) -> int:
+    if not text.isdigit() or int(text) <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return int(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="sqs", description="SQS pre-training and fine-tuning as a DAG on Ray.")
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    p = verbs.add_parser("synth", help="write a synthetic nuScenes-layout dataset",
+                         description="Write procedural driving scenes in the nuScenes layout (with occupancy).")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--scenes", type=positive_int, default=2)
+    p.add_argument("--samples-per-scene", type=positive_int, default=4, help="keyframes per scene")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=image_size, default=(900, 1600), metavar="HxW", help="camera images (900x1600)")
+    p.set_defaults(func=cmd_synth)
+
+    p = verbs.add_parser("ingest", help="dataset -> zarr shards with LiDAR depth",
+                         description="Convert nuScenes tables or mmdet3d infos into zarr shards, samples.parquet, "
+                                     "quarantine.parquet and manifest.json under --out.")
+    p.add_argument("--source", required=True, help="dataset root")
+    p.add_argument("--format", required=True, choices=["nuscenes", "mmdet3d"])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--image-size", type=image_size, default=(256, 704), metavar="HxW", help="shard images (256x704)")
+    p.add_argument("--shard-size", type=positive_int, default=32, help="samples per shard (32)")
+    p.add_argument("--workers", type=positive_int, default=None, help="shard tasks at once (default: the CPUs)")
+    p.add_argument("--strict", action="store_true", help="exit 1 if any input was quarantined")
+    p.add_argument("--occupancy-root", default=None, help="SurroundOcc samples folder")
+    p.add_argument("--version", default=None, help="nuScenes table folder, e.g. v1.0-trainval")
+    p.set_defaults(func=cmd_ingest)
+
+    def pipeline_options(p, positional: bool):
+        if positional:
+            p.add_argument("pipeline", metavar="PIPELINE.toml", help="pipeline file")
+        else:
+            p.add_argument("-p", "--pipeline", required=True, metavar="PIPELINE.toml", help="pipeline file")
+        p.add_argument("--root", default=None, metavar="DIR|URI", help="run root (default: the file's `root`)")
+        p.add_argument("--set", action="append", default=[], metavar="STAGE.KEY=VALUE",
+                       help="override a stage parameter (TOML value); repeatable")
+
+    p = verbs.add_parser("run", help="run a pipeline on Ray",
+                         description="Run the pipeline's stages as Ray tasks; finished stages are cache hits.")
+    pipeline_options(p, positional=True)
+    p.add_argument("--only", action="append", default=[], metavar="STAGE",
+                   help="run only this stage and what it needs; repeatable")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE",
+                   help="recompute this stage and everything downstream of it; repeatable")
+    p.set_defaults(func=cmd_run)
+
+    p = verbs.add_parser("stage", help="run one stage locally, in this process",
+                         description="Run one stage in this process (no Ray task for it) on its cached inputs, "
+                                     "computing missing inputs first. The stage always runs.")
+    p.add_argument("name", metavar="NAME", help="stage name, or node id such as finetune[sqs]")
+    pipeline_options(p, positional=False)
+    p.set_defaults(func=cmd_stage)
+
+    p = verbs.add_parser("status", help="done / cached / stale / missing per stage",
+                         description="Show, per stage, whether its output for the current parameters exists.")
+    pipeline_options(p, positional=True)
+    p.set_defaults(func=cmd_status)
+    return parser
+
+
+def main(argv=None, stages=None) -> int:
+    """Entry point of the `sqs` script. `stages` replaces sqs.pipeline.stages.STAGES (tests pass toy stages)."""
+    args = build_parser().parse_args(argv)  # exits 2 on bad usage
+    from sqs.pipeline.executor import StageFailed
+    from sqs.pipeline.graph import PipelineError
+
+    try:
+        return args.func(args, stages)
+    except PipelineError as e:
+        print(f"sqs {args.verb}: {e}", file=sys.stderr)
+        return 2
+    except StageFailed as e:
+        print(f"sqs {args.verb}: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"sqs {args.verb}: interrupted; finished stages are cached, rerun to resume", file=sys.stderr)
+        return 130
+    except Exception as e:  # synth/ingest errors name their file or sample
+        print(f"sqs {args.verb}: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+def cmd_synth(args, stages=None) -> int:
+    from sqs.data.synthetic import write_dataset
+
+    summary = write_dataset(args.out, scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed,
+                            image_size=args.image_size)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def cmd_ingest(args, stages=None) -> int:
+    from sqs.data.ingest import ingest
+
+    # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
+    # --strict once everything is written if anything was quarantined.
+    _init_ray()
+    ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
+           workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+    return 0
+
+
+def cmd_run(args, stages=None) -> int:
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.executor import run_pipeline
+    from sqs.pipeline.graph import load
+
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    store = Store.from_uri(graph.root)
+    graph.select(args.only + args.force)  # a wrong stage name is bad usage, before Ray starts
+    _init_ray()
+    result = run_pipeline(graph, store, stages=stages, only=args.only, force=args.force)
+    ran = [n for n, s in result.states.items() if s == "finished"]
+    print(f"{graph.name}: {len(ran)} stage(s) computed, {len(result.states) - len(ran)} cached; "
+          f"outputs in {store.uri}; events: {result.events}")
+    return 0
+
+
+def cmd_stage(args, stages=None) -> int:
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.executor import run_local
+    from sqs.pipeline.graph import PipelineError, load
+
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    chosen = graph.select([args.name])
+    if len(chosen) > 1:
+        raise PipelineError(f"{args.pipeline}: stage {args.name!r} has branches {', '.join(chosen)}: name one")
+    store = Store.from_uri(graph.root)
+    manifest = run_local(graph, chosen[0], store, stages=stages)
+    print(f"{chosen[0]}: finished in {manifest['timings']['seconds']:.1f} s -> "
+          f"{store.location(manifest['stage'], manifest['key'])}")
+    print(json.dumps(manifest["metrics"], indent=2, default=str))
+    return 0
+
+
+def cmd_status(args, stages=None) -> int:
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.graph import load
+    from sqs.pipeline.status import format_status, pipeline_status
+
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    store = Store.from_uri(graph.root)
+    print(f"{graph.name} in {store.uri}")
+    run_id, rows = pipeline_status(graph, store)
+    print(format_status(rows, run_id))
+    return 0
+
+
+def _init_ray() -> None:
+    """Join the cluster a `ray job submit` or RAY_ADDRESS points at, else start a local Ray."""
+    import logging
+
+    import ray
+
+    if not ray.is_initialized():
+        # Stage output goes to each stage's log file; keeping it off the driver keeps the progress line readable.
+        ray.init(log_to_driver=False, logging_level=logging.WARNING)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,267 @@
+"""The content-keyed stage cache: keys, manifests, and publishing stage outputs into a run root.
+
+A stage's output lives at `<root>/<stage>/<key>/`. The key hashes what determines the output: the stage's name
+and kind, its resolved parameters, its variant, its inputs' keys, the dataset card, and KEY_VERSION. The folder
+is complete exactly when its `manifest.json` exists, so the manifest is written last and its presence is the
+cache hit.
+
+The root is a local path or a URI (`s3://`, `gs://`, `hdfs://`, `file://` through pyarrow; any other fsspec
+protocol through pyarrow's fsspec handler). Stages never see the root directly: they write into a local folder
+and read their inputs from local folders, and the Store moves outputs between those folders and the root.
+
+- Local root: a stage writes into `<root>/<stage>/.tmp-<key>-<random>/` (the same filesystem, so nothing is
+  copied) and the folder, manifest included, is renamed into place in one step.
+- Remote root: a stage writes into the local scratch folder (`$SQS_SCRATCH` as the driver sees it, default
+  `<tmp>/sqs-scratch`; the Store carries it to every task), the files are uploaded to `<root>/<stage>/<key>/`,
+  and `manifest.json` is uploaded last. Object stores have no atomic folder rename; a half-uploaded folder has
+  no manifest, is a cache miss, and is replaced on the next run. Inputs are downloaded once per machine into
+  `<scratch>/inputs/<stage>/<key>/` and reused while their manifest's build id matches. A stage whose own Ray
+  tasks write into its output folder from other machines (ingest's shard tasks) needs `$SQS_SCRATCH` on a
+  volume all nodes share.
+"""
+
+import hashlib
+import importlib.metadata
+import json
+import os
+import platform
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+KEY_VERSION = 1  # bump when the key recipe or the manifest layout changes: every cached output is then a miss
+MANIFEST = "manifest.json"
+RUNS = "_runs"  # <root>/_runs/<run id>/: events.jsonl and logs/<node>.log (no stage is named like this)
+CHECKSUMS = "files.sha256"  # every output file, in `sha256sum -c` format
+PACKAGES = ("sqs", "ray", "torch", "numpy", "pyarrow", "zarr", "opencv-python-headless", "mcap", "gsplat")
+
+
+def stage_key(stage: str, kind: str, params: dict, variant: dict, input_keys: dict, card: dict | None) -> str:
+    """The cache key: 16 hex digits of the SHA-256 of everything that determines the stage's output."""
+    recipe = {"v": KEY_VERSION, "stage": stage, "kind": kind, "params": params, "variant": variant,
+              "inputs": input_keys, "card": card}
+    blob = json.dumps(recipe, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def scratch_root() -> Path:
+    """Local folder where stages compute when the root is remote, and where downloaded inputs are kept."""
+    return Path(os.environ.get("SQS_SCRATCH") or Path(tempfile.gettempdir()) / "sqs-scratch")
+
+
+def package_versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for name in PACKAGES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+class Store:
+    """A run root: a pyarrow filesystem and the root's path inside it."""
+
+    def __init__(self, fs: pafs.FileSystem, base: str, uri: str | None = None, scratch: str | Path | None = None):
+        self.fs, self.base = fs, base.rstrip("/")
+        self.uri = uri or self.base
+        # Fixed where the Store is made (the driver) and shipped with it, so every stage task uses the same one.
+        self.scratch = Path(scratch) if scratch else scratch_root()
+        # Only a plain local filesystem lets a stage write in place and publish by rename.
+        self.is_local = isinstance(fs, pafs.LocalFileSystem)
+
+    @classmethod
+    def from_uri(cls, root: str, scratch: str | Path | None = None) -> "Store":
+        """`runs/x`, `/abs/runs`, `file:///abs/runs`, `s3://bucket/runs`, `gs://...`, or any fsspec URI."""
+        if "://" not in root:
+            path = str(Path(root).expanduser().resolve())
+            return cls(pafs.LocalFileSystem(), path, path, scratch)
+        try:
+            fs, path = pafs.FileSystem.from_uri(root)
+        except ValueError:  # pyarrow's ArrowInvalid: a protocol it does not know
+            import fsspec  # protocols pyarrow lacks (memory://, az:// with adlfs, ...)
+
+            ffs, path = fsspec.core.url_to_fs(root)
+            fs = pafs.PyFileSystem(pafs.FSSpecHandler(ffs))
+        return cls(fs, path, root, scratch)
+
+    def __repr__(self):
+        return f"Store({self.uri!r})"
+
+    # -- paths ------------------------------------------------------------------------------------------------
+
+    def path(self, *parts: str) -> str:
+        return "/".join([self.base, *parts])
+
+    def location(self, stage: str, key: str) -> str:
+        """Human- and tool-readable address of a stage output (a local path or a URI)."""
+        return f"{self.uri.rstrip('/')}/{stage}/{key}"
+
+    def run_path(self, run_id: str, *parts: str) -> str:
+        """`<root>/_runs/<run_id>/...`: a run's event log and its stages' logs."""
+        return self.path(RUNS, run_id, *parts)
+
+    def local_run_dir(self, run_id: str) -> Path:
+        """Where this machine writes a run's logs: in the root itself when it is local, else in the scratch
+        folder (then uploaded to `run_path`)."""
+        return Path(self.run_path(run_id)) if self.is_local else self.scratch / RUNS / run_id
+
+    def work_path(self, stage: str, key: str) -> str:
+        """Persistent folder (in `self.fs`) for state that must survive a failed attempt, e.g. Ray Train
+        checkpoints: `<root>/<stage>/<key>.work`. Removed once the stage succeeds."""
+        return self.path(stage, key + ".work")
+
+    # -- reading ------------------------------------------------------------------------------------------------
+
+    def exists(self, path: str) -> bool:
+        return self.fs.get_file_info(path).type != pafs.FileType.NotFound
+
+    def read_json(self, path: str) -> dict | None:
+        try:
+            with self.fs.open_input_stream(path) as f:  # one request on an object store, not two
+                return json.loads(f.read())
+        except FileNotFoundError:
+            return None
+
+    def manifest(self, stage: str, key: str) -> dict | None:
+        """The manifest of a finished stage output, or None (a cache miss)."""
+        return self.read_json(self.path(stage, key, MANIFEST))
+
+    def keys(self, stage: str) -> list[str]:
+        """Keys of the finished outputs of `stage` in this root (any parameters)."""
+        sel = pafs.FileSelector(self.path(stage), allow_not_found=True)
+        found = []
+        for info in self.fs.get_file_info(sel):
+            name = info.base_name  # keys have no dot: .tmp-*, .old-* and *.work folders are not outputs
+            is_key = info.type == pafs.FileType.Directory and "." not in name
+            if is_key and self.exists(self.path(stage, name, MANIFEST)):
+                found.append(name)
+        return sorted(found)
+
+    def local_dir(self, manifest: dict) -> Path:
+        """A local folder holding the outputs that `manifest` describes, downloading them if the root is remote."""
+        stage, key = manifest["stage"], manifest["key"]
+        if self.is_local:
+            return Path(self.path(stage, key))
+        cached = self.scratch / "inputs" / stage / key
+        if _build_id(cached) == manifest["build"]:
+            return cached
+        tmp = cached.with_name(f".tmp-{key}-{uuid.uuid4().hex[:8]}")
+        tmp.parent.mkdir(parents=True, exist_ok=True)
+        pafs.copy_files(self.path(stage, key), str(tmp), source_filesystem=self.fs,
+                        destination_filesystem=pafs.LocalFileSystem())
+        if _build_id(cached) == manifest["build"]:  # another task on this machine got there first
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            _replace_dir(tmp, cached)
+        return cached
+
+    # -- writing ------------------------------------------------------------------------------------------------
+
+    def begin(self, stage: str, key: str) -> Path:
+        """A fresh, empty local folder for the stage to write its outputs into."""
+        tag = f".tmp-{key}-{uuid.uuid4().hex[:8]}"
+        if self.is_local:
+            folder = Path(self.path(stage)) / tag
+            for stale in folder.parent.glob(f".tmp-{key}-*"):  # left by an interrupted attempt
+                shutil.rmtree(stale, ignore_errors=True)
+        else:
+            folder = self.scratch / "build" / stage / tag
+        folder.mkdir(parents=True)
+        return folder
+
+    def publish(self, folder: Path, manifest: dict) -> dict:
+        """Make `folder` the output `<root>/<stage>/<key>/`: checksums, then manifest last. Returns the manifest."""
+        stage, key = manifest["stage"], manifest["key"]
+        manifest = dict(manifest, build=uuid.uuid4().hex, outputs=write_checksums(folder))
+        text = json.dumps(manifest, indent=2, sort_keys=True, default=str)
+        if self.is_local:
+            (folder / MANIFEST).write_text(text)
+            _replace_dir(folder, Path(self.path(stage, key)))
+        else:
+            dest = self.path(stage, key)
+            if self.exists(dest):  # a forced rerun or a half-uploaded folder: the old manifest goes first
+                if self.exists(self.path(stage, key, MANIFEST)):
+                    self.fs.delete_file(self.path(stage, key, MANIFEST))
+                self.fs.delete_dir(dest)
+            self.fs.create_dir(dest, recursive=True)
+            pafs.copy_files(str(folder), dest, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs)
+            self.write_text(self.path(stage, key, MANIFEST), text)
+            # Keep the local copy as this machine's input cache for the stages downstream.
+            (folder / MANIFEST).write_text(text)
+            _replace_dir(folder, self.scratch / "inputs" / stage / key)
+        work = self.work_path(stage, key)
+        if self.exists(work):
+            self.fs.delete_dir(work)
+        return manifest
+
+    def write_text(self, path: str, text: str) -> None:
+        parent = path.rsplit("/", 1)[0]
+        self.fs.create_dir(parent, recursive=True)
+        with self.fs.open_output_stream(path) as f:
+            f.write(text.encode())
+
+    def upload(self, local: Path, path: str) -> None:
+        """Copy one local file to `path` in the root (logs, event logs)."""
+        if self.is_local and Path(path).resolve() == Path(local).resolve():
+            return
+        self.fs.create_dir(path.rsplit("/", 1)[0], recursive=True)
+        pafs.copy_files(str(local), path, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs)
+
+
+def write_checksums(folder: Path) -> list[dict]:
+    """Hash every file under `folder` into `files.sha256`; return one entry per top-level output.
+
+    A top-level file's entry carries its own SHA-256. A top-level folder (a zarr store, say) carries its total
+    size, its file count and the SHA-256 of its lines in `files.sha256`, so the manifest stays small however many
+    chunk files the folder holds.
+    """
+    lines, entries = [], {}
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        rel = path.relative_to(folder).as_posix()
+        if rel in (MANIFEST, CHECKSUMS):
+            continue
+        digest, size = _sha256(path), path.stat().st_size
+        lines.append(f"{digest}  {rel}\n")
+        top = rel.split("/", 1)[0]
+        entry = entries.setdefault(top, {"path": top, "bytes": 0, "files": 0, "sha256": hashlib.sha256()})
+        entry["bytes"] += size
+        entry["files"] += 1
+        entry["sha256"].update(lines[-1].encode())
+        if rel == top:
+            entry["sha256"] = digest
+    (folder / CHECKSUMS).write_text("".join(lines))
+    for entry in entries.values():
+        if not isinstance(entry["sha256"], str):
+            entry["sha256"] = entry["sha256"].hexdigest()
+    return list(entries.values())
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _build_id(folder: Path) -> str | None:
+    try:
+        return json.loads((folder / MANIFEST).read_text())["build"]
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _replace_dir(src: Path, dest: Path) -> None:
+    """Rename `src` to `dest`, replacing what is there: `dest` is never a half-written folder."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    old = None
+    if dest.exists():
+        old = dest.with_name(f".old-{dest.name}-{uuid.uuid4().hex[:8]}")
+        os.rename(dest, old)
+    os.rename(src, dest)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

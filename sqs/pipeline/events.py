@@ -1,0 +1,62 @@
+"""A run's event log (JSON lines) and its one-line progress of the DAG.
+
+Every event is one JSON object per line in `<root>/_runs/<run_id>/events.jsonl`:
+`{"t": unix seconds, "run": id, "event": ..., "node": ..., ...}` with events `run_started`, `cached`,
+`started`, `finished` (with `started`, `finished`, `seconds`, `key`), `failed` (with `error`), `skipped` (an
+upstream failed), and `run_finished` / `run_failed` / `run_interrupted`. Only the driver writes the file; stage
+tasks report `started` through the executor.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+# The progress mark of each node state, and the state each node event puts a node in.
+MARKS = {"waiting": ".", "running": ">", "cached": "=", "finished": "+", "failed": "!", "skipped": "-"}
+STATE_OF = {"started": "running", "cached": "cached", "finished": "finished", "failed": "failed", "skipped": "skipped"}
+
+
+class EventLog:
+    def __init__(self, path: Path, run_id: str, nodes, stream=None, title: str = ""):
+        self.path, self.run_id, self.title = Path(path), run_id, title or run_id
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.state = {n: "waiting" for n in nodes}
+        self.stream = sys.stderr if stream is None else stream
+        self.t0 = time.time()
+        self._shown = None  # the states last printed
+
+    def emit(self, event: str, node: str | None = None, **fields) -> dict:
+        record = {"t": round(time.time(), 3), "run": self.run_id, "event": event}
+        if node is not None:
+            record["node"] = node
+        record.update(fields)
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, default=str) + "\n")
+        if node in self.state and event in STATE_OF:
+            self.state[node] = STATE_OF[event]
+            if event != "cached":  # cache hits are decided together, before anything runs: shown once
+                self.show()
+        return record
+
+    def progress(self) -> str:
+        """`smoke 12s 1/2 done: synth= ingest>` (= cached, + finished, > running, . waiting, ! failed, - skipped)."""
+        done = sum(s in ("cached", "finished") for s in self.state.values())
+        nodes = " ".join(f"{n}{MARKS[s]}" for n, s in self.state.items())
+        return f"{self.title} {time.time() - self.t0:.0f}s {done}/{len(self.state)} done: {nodes}"
+
+    def show(self, final: bool = False) -> None:
+        """Redraw the progress line in place on a terminal; elsewhere print it when a node changes state."""
+        states = tuple(self.state.values())
+        if getattr(self.stream, "isatty", lambda: False)():
+            self.stream.write("\r\033[K" + self.progress() + ("\n" if final else ""))
+        elif states != self._shown:
+            self.stream.write(self.progress() + "\n")
+        self._shown = states
+        self.stream.flush()
+
+
+def read_events(path) -> list:
+    """The events of one run, oldest first."""
+    with open(path) as f:
+        return [json.loads(line) for line in f if line.strip()]

@@ -1,0 +1,203 @@
+"""Run a stage graph on Ray: one task per stage to compute, ObjectRefs to manifests as the edges.
+
+The driver decides from the cache what must run, submits every stage that must run at once with its inputs'
+ObjectRefs as arguments, and lets Ray order them: a stage starts when its inputs' manifests exist, and
+independent branches run side by side as far as resources allow. A failing stage fails its dependants without
+running them; every other stage still finishes and is cached, so the rerun computes only the failed stage and
+what depends on it.
+"""
+
+import time
+import uuid
+from dataclasses import dataclass
+
+import ray
+from ray.util.queue import Queue
+
+from sqs.pipeline.cache import Store
+from sqs.pipeline.events import EventLog
+from sqs.pipeline.graph import Graph
+from sqs.pipeline.runner import run_stage
+
+
+@dataclass
+class RunResult:
+    run_id: str
+    manifests: dict  # node id -> manifest, for every node the run needed
+    states: dict  # node id -> "cached" | "finished"
+    events: str  # the event log, in the run root
+
+
+class StageFailed(RuntimeError):
+    """One or more stages raised; `errors` maps each failed node to its original exception (or Ray's error)."""
+
+    def __init__(self, errors: dict, logs: dict, run_id: str):
+        self.errors, self.logs, self.run_id = errors, logs, run_id
+        super().__init__("; ".join(f"stage {n} failed: {describe(e)} (log: {logs[n]})" for n, e in errors.items()))
+
+
+def describe(error: BaseException) -> str:
+    return f"{type(error).__name__}: {error}"
+
+
+def new_run_id(name: str) -> str:
+    return f"{name}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:4]}"
+
+
+def plan(graph: Graph, store: Store, only=(), force=()) -> dict:
+    """node id -> its manifest if it is a cache hit, None if it must run; in dependency order.
+
+    `only` names the stages wanted (default: all); a stage that must run needs its inputs, a cache hit needs
+    nothing. `force` names stages to recompute, with everything downstream of them.
+    """
+    wanted = graph.select(only) if only else list(graph.nodes)
+    forced = set(graph.select(force))
+    forced |= graph.descendants(forced)
+    needed, steps = set(wanted), {}
+    for node in reversed(graph.nodes.values()):
+        if node.id in needed:
+            steps[node.id] = None if node.id in forced else store.manifest(node.stage, node.key)
+            if steps[node.id] is None:
+                needed.update(node.inputs.values())
+    return {n: steps[n] for n in graph.nodes if n in steps}
+
+
+def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=(), force=(),
+                 stream=None) -> RunResult:
+    """Run what `only`/`force` and the cache say must run; raise StageFailed naming every stage that failed."""
+    if stages is None:
+        from sqs.pipeline.stages import STAGES as stages
+    store = store or Store.from_uri(graph.root)
+    steps = plan(graph, store, only, force)
+    log = _open_log(graph, store, steps, stream, only=list(only), force=list(force))
+    run_id = log.run_id
+    # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none.
+    queue = Queue(actor_options={"num_cpus": 0}) if None in steps.values() else None
+    refs, manifests, states = {}, {}, {}
+    for node_id, manifest in steps.items():
+        node = graph.nodes[node_id]
+        if manifest is not None:
+            refs[node_id] = manifests[node_id] = manifest  # a plain value: Ray passes it through
+            states[node_id] = "cached"
+            _log_cached(log, node, manifest)
+            continue
+        task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None))
+        refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
+                                    list(node.inputs), *[refs[up] for up in node.inputs.values()])
+    log.show()
+    pending = {ref: n for n, ref in refs.items() if isinstance(ref, ray.ObjectRef)}
+    order = list(graph.nodes)
+    errors = {}
+    try:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
+            news = [(e["started"], "started", e["node"], {"started": e["started"]}) for e in _drain(queue)]
+            for ref in sorted(ready, key=lambda r: order.index(pending[r])):  # upstream before downstream
+                node = graph.nodes[pending.pop(ref)]
+                try:
+                    manifest = ray.get(ref)
+                except ray.exceptions.RayError as e:
+                    upstream = [u for u in node.inputs.values() if u in errors or states.get(u) == "skipped"]
+                    if upstream:
+                        states[node.id] = "skipped"
+                        news.append((time.time(), "skipped", node.id, {"because": upstream}))
+                    else:
+                        errors[node.id] = _original(e)
+                        news.append((time.time(), "failed", node.id, {
+                            "key": node.key, "error": describe(errors[node.id]),
+                            "log": store.run_path(run_id, "logs", f"{node.id}.log")}))
+                    continue
+                manifests[node.id], states[node.id] = manifest, "finished"
+                news.append((manifest["timings"]["finished"], "finished", node.id,
+                             {"key": node.key, **manifest["timings"]}))
+            for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
+                log.emit(event, node_id, **fields)
+    except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
+        for ref in pending:
+            ray.cancel(ref)
+        log.emit("run_interrupted", pending=list(pending.values()))
+        raise
+    else:
+        if errors:
+            log.emit("run_failed", failed=list(errors))
+        else:
+            log.emit("run_finished", seconds=round(time.time() - log.t0, 3))
+    finally:
+        log.show(final=True)
+        if queue is not None:
+            queue.shutdown()
+        store.upload(log.path, store.run_path(run_id, "events.jsonl"))
+    if errors:
+        raise StageFailed(errors, {n: store.run_path(run_id, "logs", f"{n}.log") for n in errors}, run_id)
+    return RunResult(run_id, manifests, states, store.run_path(run_id, "events.jsonl"))
+
+
+def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None) -> dict:
+    """Run one stage in this process, without a Ray task for it, on its cached inputs (computing, here too,
+    any input that is missing). The stage always runs; what it publishes replaces a cached output of the same
+    key. Returns its manifest; raises StageFailed naming the stage that failed."""
+    if stages is None:
+        from sqs.pipeline.stages import STAGES as stages
+    store = store or Store.from_uri(graph.root)
+    steps = plan(graph, store, only=[target], force=[target])
+    log = _open_log(graph, store, steps, stream, only=[target], local=True)
+    run_id = log.run_id
+    manifests = {}
+    try:
+        for node_id, manifest in steps.items():
+            node = graph.nodes[node_id]
+            if manifest is not None:
+                manifests[node_id] = manifest
+                _log_cached(log, node, manifest)
+                continue
+            inputs = {name: manifests[up] for name, up in node.inputs.items()}
+            try:
+                manifests[node_id] = run_stage(node, stages[node.kind], store, inputs, graph.card, graph.card_path,
+                                               run_id, lambda t: log.emit("started", node_id, started=t))
+            except Exception as e:
+                log_path = store.run_path(run_id, "logs", f"{node_id}.log")
+                log.emit("failed", node_id, key=node.key, error=describe(e), log=log_path)
+                log.emit("run_failed", failed=[node_id])
+                raise StageFailed({node_id: e}, {node_id: log_path}, run_id) from e
+            log.emit("finished", node_id, key=node.key, **manifests[node_id]["timings"])
+        log.emit("run_finished", seconds=round(time.time() - log.t0, 3))
+    finally:
+        log.show(final=True)
+        store.upload(log.path, store.run_path(run_id, "events.jsonl"))
+    return manifests[target]
+
+
+@ray.remote
+def _stage_task(node, fn, store, card, card_path, run_id, queue, names, *upstream):
+    """One stage as a Ray task: its upstream manifests arrive resolved from their ObjectRefs."""
+
+    def report_start(started):
+        try:
+            queue.put_nowait({"node": node.id, "started": started})
+        except Exception:  # progress reporting must never fail a stage
+            pass
+
+    return run_stage(node, fn, store, dict(zip(names, upstream)), card, card_path, run_id, report_start)
+
+
+def _open_log(graph: Graph, store: Store, steps: dict, stream, **fields) -> EventLog:
+    run_id = new_run_id(graph.name)
+    log = EventLog(store.local_run_dir(run_id) / "events.jsonl", run_id, steps, stream, title=graph.name)
+    log.emit("run_started", pipeline=graph.path, root=store.uri, **fields)
+    return log
+
+
+def _log_cached(log: EventLog, node, manifest: dict) -> None:
+    log.emit("cached", node.id, key=node.key, seconds=manifest["timings"]["seconds"], from_run=manifest["run"])
+
+
+def _drain(queue: Queue) -> list:
+    """The `started` reports the stage tasks have sent since the last call."""
+    n = queue.qsize()
+    return queue.get_nowait_batch(n) if n else []
+
+
+def _original(error: ray.exceptions.RayError) -> BaseException:
+    """The exception the stage itself raised, when Ray carried one; else Ray's own error (a crashed worker...)."""
+    cause = getattr(error, "cause", None)
+    return cause if isinstance(cause, BaseException) else error

@@ -1,0 +1,142 @@
+"""cluster/: launcher YAMLs against the schema inside Ray, KubeRay manifests against the operator's required
+fields, and the submit wrapper's command line (dry run: no cluster here)."""
+
+import copy
+import os
+import re
+import shlex
+import subprocess
+from pathlib import Path
+
+import pytest
+import ray
+import yaml
+from ray.autoscaler._private.util import prepare_config, validate_config
+
+CLUSTER = Path(__file__).resolve().parents[1] / "cluster"
+REPO = CLUSTER.parent
+IMAGE_TAG = re.compile(r"^rayproject/ray:(\d+\.\d+\.\d+)-py311(-gpu)?$")
+
+# Spec keys of the ray.io/v1 CRDs (KubeRay 1.5): anything else is a typo the operator would prune or reject.
+RAYJOB_SPEC = {"activeDeadlineSeconds", "backoffLimit", "clusterSelector", "deletionStrategy", "entrypoint",
+               "entrypointNumCpus", "entrypointNumGpus", "entrypointResources", "jobId", "managedBy", "metadata",
+               "preRunningDeadlineSeconds", "rayClusterSpec", "runtimeEnvYAML", "shutdownAfterJobFinishes",
+               "submissionMode", "submitterConfig", "submitterPodTemplate", "suspend", "ttlSecondsAfterFinished"}
+RAYCLUSTER_SPEC = {"authOptions", "autoscalerOptions", "enableInTreeAutoscaling", "gcsFaultToleranceOptions",
+                   "headGroupSpec", "headServiceAnnotations", "managedBy", "rayVersion", "suspend",
+                   "workerGroupSpecs"}
+WORKER_GROUP = {"groupName", "replicas", "minReplicas", "maxReplicas", "rayStartParams", "template", "numOfHosts",
+                "idleTimeoutSeconds", "scaleStrategy", "suspend"}
+
+
+def launcher(name):
+    return yaml.safe_load((CLUSTER / name).read_text())
+
+
+@pytest.mark.parametrize("name", ["aws.yaml", "local.yaml"])
+def test_launcher_yaml_validates_against_rays_schema(name):
+    raw = launcher(name)
+    validate_config(prepare_config(copy.deepcopy(raw)))  # raises on any schema or semantic error
+    assert raw["auth_mode"] == "token"
+    assert IMAGE_TAG.match(raw["docker"]["image"]).group(1) == ray.__version__
+
+
+def test_the_schema_check_catches_a_typo():
+    raw = launcher("aws.yaml")
+    raw["available_node_types"]["gpu"]["max_worker"] = 2
+    with pytest.raises(Exception, match="max_worker"):
+        validate_config(prepare_config(raw))
+
+
+def test_aws_cluster_has_a_cpu_free_head_and_bounded_cpu_and_gpu_workers():
+    raw = launcher("aws.yaml")
+    types = raw["available_node_types"]
+    assert types[raw["head_node_type"]]["resources"] == {"CPU": 0}
+    assert types["cpu"]["node_config"]["InstanceType"].startswith("c")
+    assert types["gpu"]["node_config"]["InstanceType"].startswith(("g", "p"))
+    workers = [t for n, t in types.items() if n != raw["head_node_type"]]
+    assert all(0 <= t["min_workers"] <= t["max_workers"] for t in workers)
+    assert sum(t["max_workers"] for t in workers) <= raw["max_workers"]
+    assert "--num-cpus=0" in " ".join(launcher("local.yaml")["head_start_ray_commands"])
+
+
+def kube(name):
+    return [d for d in yaml.safe_load_all((CLUSTER / name).read_text()) if d]
+
+
+def cluster_spec(doc):
+    return doc["spec"]["rayClusterSpec"] if doc["kind"] == "RayJob" else doc["spec"]
+
+
+@pytest.mark.parametrize("name,kind", [("raycluster.yaml", "RayCluster"), ("rayjob.yaml", "RayJob")])
+def test_kuberay_manifests_carry_the_fields_the_operator_requires(name, kind):
+    (doc,) = kube(name)
+    assert doc["apiVersion"] == "ray.io/v1" and doc["kind"] == kind and doc["metadata"]["name"]
+    spec = cluster_spec(doc)
+    assert set(spec) <= RAYCLUSTER_SPEC
+    assert spec["rayVersion"] == ray.__version__
+    assert spec["authOptions"]["mode"] == "token"
+    assert spec["headGroupSpec"]["rayStartParams"]["num-cpus"] == "0"
+    head = spec["headGroupSpec"]["template"]["spec"]["containers"]
+    assert head and head[0]["image"] and {p["containerPort"] for p in head[0]["ports"]} >= {6379, 8265, 10001}
+    groups = spec["workerGroupSpecs"]
+    assert all(set(g) <= WORKER_GROUP and g["groupName"] for g in groups)
+    assert all(g["minReplicas"] <= g["replicas"] <= g["maxReplicas"] for g in groups)
+    assert len({g["groupName"] for g in groups}) == len(groups)
+    gpu = [g for g in groups if "nvidia.com/gpu" in g["template"]["spec"]["containers"][0]["resources"]["limits"]]
+    assert gpu, "no GPU worker group"
+    claims = {v["persistentVolumeClaim"]["claimName"] for pod in [spec["headGroupSpec"], *groups]
+              for v in pod["template"]["spec"]["volumes"] if "persistentVolumeClaim" in v}
+    assert claims == {kube("pvc.yaml")[0]["metadata"]["name"]}
+    assert kube("pvc.yaml")[0]["spec"]["accessModes"] == ["ReadWriteMany"]
+
+
+def test_rayjob_runs_sqs_run_on_a_pipeline_file_of_this_repository_with_a_shared_root():
+    (job,) = kube("rayjob.yaml")
+    assert set(job["spec"]) <= RAYJOB_SPEC
+    argv = shlex.split(job["spec"]["entrypoint"])
+    assert argv[:2] == ["sqs", "run"]
+    assert (REPO / Path(argv[2]).relative_to("/home/ray/sqs")).is_file()
+    assert argv[argv.index("--root") + 1].startswith("/mnt/shared/")
+    (cluster,) = kube("raycluster.yaml")
+    assert job["spec"]["rayClusterSpec"] == cluster["spec"]  # one cluster shape, written twice
+
+
+def test_dockerfile_builds_on_the_ray_image_of_the_manifests():
+    base = re.search(r"^FROM (\S+)", (CLUSTER / "Dockerfile").read_text(), re.M).group(1)
+    assert IMAGE_TAG.match(base).group(1) == ray.__version__
+    assert "WORKDIR /home/ray/sqs" in (CLUSTER / "Dockerfile").read_text()
+
+
+def submit(*args, env=None):
+    full_env = {k: v for k, v in os.environ.items() if not k.startswith(("RAY_ADDRESS", "RAY_API_SERVER"))}
+    full_env.update(env or {})
+    return subprocess.run(["bash", str(CLUSTER / "submit.sh"), *args], capture_output=True, text=True,
+                          env=full_env, cwd="/")
+
+
+def test_submit_wraps_ray_job_submit_with_working_dir_and_address():
+    done = submit("--dry-run", "--address", "http://head:8265", str(REPO / "pipelines" / "smoke.toml"),
+                  "--root", "s3://bucket/runs", "--set", "ingest.shard_size=16")
+    assert done.returncode == 0, done.stderr
+    argv = shlex.split(done.stdout.strip().splitlines()[-1])
+    assert argv[:3] == ["ray", "job", "submit"]
+    assert argv[argv.index("--address") + 1] == "http://head:8265"
+    assert argv[argv.index("--working-dir") + 1] == "."
+    assert argv[argv.index("--entrypoint-num-cpus") + 1] == "0"
+    assert argv[argv.index("--") + 1:] == ["python", "-m", "sqs.cli", "run", "pipelines/smoke.toml",
+                                          "--root", "s3://bucket/runs", "--set", "ingest.shard_size=16"]
+
+
+def test_submit_takes_the_address_from_the_environment_and_checks_its_arguments():
+    done = submit("--dry-run", str(REPO / "pipelines" / "smoke.toml"), "--root", "/mnt/shared/runs",
+                  env={"RAY_ADDRESS": "10.0.0.10:8265"})
+    assert "--address http://10.0.0.10:8265 " in done.stdout
+    done = submit("--dry-run", str(REPO / "pipelines" / "smoke.toml"), env={"RAY_API_SERVER_ADDRESS": "http://a:1",
+                                                                             "RAY_ADDRESS": "b:2"})
+    assert "--address http://a:1 " in done.stdout and "no --root" in done.stderr
+    assert submit("--dry-run").returncode == 2
+    assert submit("--dry-run", "/no/such.toml").returncode == 2
+    assert submit("--dry-run", "/etc/hostname").returncode == 2  # outside the working dir the job ships
+    assert submit("--frobnicate", "x.toml").returncode == 2
+    assert submit("--help").returncode == 0
