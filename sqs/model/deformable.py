@@ -1,0 +1,203 @@
+"""Deformable cross-attention from Gaussian queries to multi-camera, multi-level image features.
+
+GaussianFormer's `DeformableFeatureAggregation` with its CUDA op re-stated in plain torch
+(reference/model.md §2.4), step by step:
+1. key points: P = 7 fixed offsets ((0,0,0), ±0.45 along each axis) plus 2 learned ones
+   (sigmoid(Linear(query)) - 0.5), in units of the Gaussian's scales, rotated by its rotation and added to its
+   mean: p = μ + R (o ⊙ s), metres in the LiDAR frame;
+2. projection into every camera with lidar2img = K @ inv(cam2lidar) (the shard's `intrinsics` and
+   `cam2lidar`): (u, v) = (x, y) / z in pixels of the input image; a projection is valid iff z > eps and
+   0 < u < W, 0 < v < H (behind or outside a camera is masked);
+3. attention weights: Linear(query + anchor embedding + camera embedding) -> (levels, points, groups) logits per
+   camera; the camera embedding is an MLP of the raw 12 numbers of the camera's 3x4 lidar2img; masked and
+   (in training) randomly dropped entries get -inf; softmax jointly over points x cameras x levels per group;
+   a group with no valid entry gets all-zero weights; `weights_fc` starts at zero (uniform attention);
+4. bilinear sampling of every level at every valid projection (`F.grid_sample`, align_corners=False,
+   zeros outside: the CUDA kernel's exact rule, with pixel centres at +0.5 as in the renderer), weighted and
+   summed over points, cameras and levels, each group of C / G channels with its own weights;
+5. output = cat([Linear(aggregated), query]) (GaussianFormer's residual_mode="cat"), width 2D.
+
+Departures, both deliberate:
+- key points are rotated by R (Σ = R S Sᵀ Rᵀ, the renderer's and SQS's convention) where GaussianFormer uses Rᵀ
+  (its Σ = Rᵀ S² R); one convention for the Gaussians that are both rendered and attended from;
+- a level of stride s and size (H_l, W_l) is sampled at (u / s, v / s) of its own pixels, where GaussianFormer
+  stretches (u / W, v / H) over the whole map; the two agree when the image size divides by s.
+
+Memory: the samples of one level, (B, N, D, K, P) floats, are kept for backward, i.e. 4 N L D K P bytes per
+layer in total (2.8 GB for 6 cameras, 4 levels, D = 128, K = 25,600, P = 9); a fused kernel (GaussianFormer's
+DAF) avoids that.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sqs.model.gaussians import Gaussians
+
+FIXED_KEY_POINTS = ((0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, -0.45, 0.0),
+                    (0.0, 0.0, 0.45), (0.0, 0.0, -0.45))  # fmt: skip
+PROJECTION_EPS = 1e-5  # metres; GaussianFormer's depth threshold
+
+
+def linear_relu_ln(embed_dims: int, in_loops: int, out_loops: int, input_dims: int | None = None) -> list[nn.Module]:
+    """GaussianFormer's MLP block: out_loops x ([Linear, ReLU] x in_loops, LayerNorm); the first Linear reads
+    input_dims (default embed_dims) features."""
+    layers: list[nn.Module] = []
+    dims = embed_dims if input_dims is None else input_dims
+    for _ in range(out_loops):
+        for _ in range(in_loops):
+            layers += [nn.Linear(dims, embed_dims), nn.ReLU(inplace=True)]
+            dims = embed_dims
+        layers.append(nn.LayerNorm(embed_dims))
+    return layers
+
+
+def quat_to_rotmat(quats: Tensor) -> Tensor:
+    """Unit quaternions (..., 4) w, x, y, z -> rotation matrices (..., 3, 3)."""
+    w, x, y, z = quats.unbind(-1)
+    rows = (
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
+    return torch.stack(rows, dim=-1).unflatten(-1, (3, 3))
+
+
+def key_points(means: Tensor, quats: Tensor, scales: Tensor, offsets: Tensor) -> Tensor:
+    """μ + R (o ⊙ s). means, scales (B, K, 3) metres; quats (B, K, 4); offsets (B, K, P, 3) in scale units.
+
+    Returns (B, K, P, 3) metres, LiDAR frame.
+    """
+    local = offsets * scales[:, :, None]
+    return means[:, :, None] + torch.einsum("bkij,bkpj->bkpi", quat_to_rotmat(quats), local)
+
+
+def lidar_to_image(intrinsics: Tensor, cam2lidar: Tensor) -> Tensor:
+    """intrinsics (B, N, 3, 3) pixels, cam2lidar (B, N, 4, 4) -> lidar2img (B, N, 3, 4) = K @ inv(cam2lidar)[:3]."""
+    return intrinsics @ torch.linalg.inv(cam2lidar)[..., :3, :]
+
+
+def project(points: Tensor, lidar2img: Tensor, image_hw: Sequence[int], eps: float = PROJECTION_EPS):
+    """Project points into every camera.
+
+    points (B, K, P, 3) metres; lidar2img (B, N, 3, 4); image_hw (H, W) pixels.
+    Returns uv (B, N, K, P, 2) pixel coordinates (pixel (i, j) covers [j, j+1) x [i, i+1)) and valid
+    (B, N, K, P): in front of the camera (z > eps) and strictly inside the image.
+    """
+    height, width = image_hw
+    cam = torch.einsum("bnij,bkpj->bnkpi", lidar2img[..., :3], points) + lidar2img[:, :, None, None, :, 3]
+    z = cam[..., 2]
+    uv = cam[..., :2] / z.clamp_min(eps)[..., None]
+    u, v = uv.unbind(-1)
+    valid = (z > eps) & (u > 0) & (u < width) & (v > 0) & (v < height)
+    return uv, valid
+
+
+def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor) -> Tensor:
+    """Weighted sum of bilinear samples over points, cameras and levels.
+
+    feature_maps: L tensors (B, N, C, H_l, W_l); strides: L pixel strides; uv (B, N, K, P, 2) pixels;
+    weights (B, K, P, N, L, G), zero where a projection is invalid. Returns (B, K, C); channel c uses group
+    c // (C / G)'s weights.
+    """
+    b, k, p, n, _, g = weights.shape
+    out = None
+    for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
+        c, h, w = fmap.shape[2:]
+        # align_corners=False: grid -1 / +1 are the map's outer edges, i.e. image pixels 0 and s * W_l.
+        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1], -1)
+        sampled = F.grid_sample(fmap.flatten(0, 1), grid.reshape(b * n, k, p, 2), mode="bilinear",
+                                padding_mode="zeros", align_corners=False)  # fmt: skip
+        sampled = sampled.reshape(b, n, g, c // g, k, p)
+        term = torch.einsum("bngckp,bkpng->bkgc", sampled, weights[:, :, :, :, level])
+        out = term if out is None else out + term
+    return out.flatten(2)
+
+
+class DeformableAggregation(nn.Module):
+    """Gaussian queries attend to image features around their projected key points.
+
+    Args:
+        embed_dims: D (divisible by num_groups).
+        strides: pixel stride of each feature level (the FPN's strides).
+        num_groups: G weight groups over the channels (GaussianFormer: 4).
+        fixed_points: fixed key-point offsets in units of the Gaussian's scales.
+        num_learnable_points: learned offsets per Gaussian, each in [-0.5, 0.5] scale units (GaussianFormer: 2).
+        attn_drop: training-time probability of dropping an attention entry (GaussianFormer: 0.15).
+
+    forward(queries (B, K, D), anchor_embed (B, K, D), gaussians (means, quats, scales used),
+            feature_maps [L x (B, N, D, H_l, W_l)], intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
+            image_hw (H, W)) -> (B, K, 2D) = cat([aggregated, queries]).
+    """
+
+    def __init__(self, embed_dims: int, strides: Sequence[int], num_groups: int = 4,
+                 fixed_points: Sequence[Sequence[float]] = FIXED_KEY_POINTS, num_learnable_points: int = 2,
+                 attn_drop: float = 0.15):  # fmt: skip
+        super().__init__()
+        if embed_dims % num_groups:
+            raise ValueError(f"embed_dims ({embed_dims}) must divide by num_groups ({num_groups})")
+        self.strides, self.num_groups, self.attn_drop = tuple(strides), num_groups, attn_drop
+        self.register_buffer("fixed_points", torch.tensor(fixed_points, dtype=torch.float32), persistent=False)
+        self.num_learnable_points = num_learnable_points
+        self.num_points = len(fixed_points) + num_learnable_points
+        self.learnable_fc = nn.Linear(embed_dims, 3 * num_learnable_points) if num_learnable_points else None
+        self.camera_encoder = nn.Sequential(*linear_relu_ln(embed_dims, 1, 2, input_dims=12))
+        self.weights_fc = nn.Linear(embed_dims, len(self.strides) * self.num_points * num_groups)
+        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        for m in self.camera_encoder:
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+        if self.learnable_fc is not None:
+            nn.init.xavier_uniform_(self.learnable_fc.weight)
+            nn.init.zeros_(self.learnable_fc.bias)
+        nn.init.zeros_(self.weights_fc.weight)  # uniform attention at the start
+        nn.init.zeros_(self.weights_fc.bias)
+        nn.init.xavier_uniform_(self.output_proj.weight)
+        nn.init.zeros_(self.output_proj.bias)
+
+    def offsets(self, queries: Tensor) -> Tensor:
+        """(B, K, D) -> (B, K, P, 3) key-point offsets in scale units: the fixed ones, then the learned ones."""
+        b, k = queries.shape[:2]
+        fixed = self.fixed_points.to(queries.dtype).expand(b, k, -1, -1)
+        if self.learnable_fc is None:
+            return fixed
+        learned = torch.sigmoid(self.learnable_fc(queries)).unflatten(-1, (self.num_learnable_points, 3)) - 0.5
+        return torch.cat([fixed, learned], dim=2)
+
+    def attention_weights(self, queries: Tensor, anchor_embed: Tensor, lidar2img: Tensor, valid: Tensor) -> Tensor:
+        """Softmax weights (B, K, P, N, L, G) over P x N x L per group; zero where invalid or dropped.
+
+        queries, anchor_embed (B, K, D); lidar2img (B, N, 3, 4); valid (B, N, K, P).
+        """
+        b, k = queries.shape[:2]
+        n, num_levels = lidar2img.shape[1], len(self.strides)
+        cam_embed = self.camera_encoder(lidar2img.flatten(-2))  # (B, N, D)
+        logits = self.weights_fc((queries + anchor_embed)[:, :, None] + cam_embed[:, None])  # (B, K, N, L*P*G)
+        logits = logits.reshape(b, k, n, num_levels, self.num_points, self.num_groups).permute(0, 1, 4, 2, 3, 5)
+        keep = valid.permute(0, 2, 3, 1)[..., None, None]  # (B, K, P, N, 1, 1)
+        keep = keep.expand_as(logits)
+        if self.training and self.attn_drop > 0:
+            keep = keep & (torch.rand_like(logits) > self.attn_drop)
+        missing = ~keep.flatten(2, 4).any(dim=2)  # (B, K, G): no entry left in the group
+        logits = logits.masked_fill(~keep, float("-inf")).masked_fill(missing[:, :, None, None, None], 0.0)
+        weights = logits.flatten(2, 4).softmax(dim=2).reshape(logits.shape)
+        return weights * (~missing)[:, :, None, None, None].to(weights.dtype)
+
+    def forward(self, queries: Tensor, anchor_embed: Tensor, gaussians: Gaussians, feature_maps: Sequence[Tensor],
+                intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int]) -> Tensor:  # fmt: skip
+        if len(feature_maps) != len(self.strides):
+            raise ValueError(f"feature_maps: expected {len(self.strides)} levels (strides {self.strides}), "
+                             f"got {len(feature_maps)}")  # fmt: skip
+        points = key_points(gaussians.means, gaussians.quats, gaussians.scales, self.offsets(queries))
+        lidar2img = lidar_to_image(intrinsics, cam2lidar)
+        uv, valid = project(points, lidar2img, image_hw)
+        weights = self.attention_weights(queries, anchor_embed, lidar2img, valid)
+        sampled = aggregate(feature_maps, self.strides, uv, weights)
+        return torch.cat([self.output_proj(sampled), queries], dim=-1)

@@ -1,0 +1,174 @@
+"""The reconstruction loss of SQS pre-training (paper Eq. 6), its targets, and two metrics.
+
+    L = ω₁ · L1(rendered RGB, image) + ω₂ · L1(rendered depth, LiDAR depth at pixels with a return)
+
+ω₁ = 1.0 and ω₂ = 0.05 (paper; the SQS fork's PhotometricLoss and DepthLoss). `objective` picks the terms
+("rgb", "depth" or "both", the paper's Table 3); both terms are always computed for logging.
+
+The last layer's Gaussians are rendered into every camera at `render_size` with the renderer
+`sqs.model.splat.render` (viewmats = inverse(cam2lidar), black background, near/far 0.1/64 m as in the fork's
+GaussianReconHead). Targets at render size:
+- RGB: the input image resized with bilinear, antialiased interpolation, in [0, 1] (the fork resizes with
+  OpenCV's bilinear without antialiasing: a departure that avoids aliasing at 4x downsampling);
+- depth: LiDAR depths outside `depth_range` are dropped (the fork keeps [1, 50) m), then each render pixel keeps
+  the nearest (minimum) non-zero depth of the input pixels whose centres it covers; 0 = no return. The fork
+  projects the points straight to the render grid and keeps the nearest, which this reproduces from the shard's
+  depth map;
+- intrinsics: scaled by the size ratio (K[0] *= w / W, K[1] *= h / H), exact under the pixel-centre convention
+  (pixel (i, j) covers [j, j+1) x [i, i+1)).
+The rendered depth is Σ z α T (not divided by alpha), compared as is, as in the fork.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from sqs.model.gaussians import Gaussians
+from sqs.model.splat import RenderOutput, render
+
+OBJECTIVES = ("rgb", "depth", "both")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
+    depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
+    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
+
+    objective: str = "both"
+    rgb_weight: float = 1.0
+    depth_weight: float = 0.05
+    render_size: tuple[int, int] = (432, 800)
+    depth_range: tuple[float, float] = (1.0, 50.0)
+    near: float = 0.1
+    far: float = 64.0
+    backend: str = "auto"
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {self.objective!r}")
+
+
+# Render sizes of the two model presets (sqs.model.pretrainer.PRESETS): half of 864 x 1600, a quarter of 256 x 704.
+PRESETS: dict[str, LossConfig] = {
+    "paper": LossConfig(render_size=(432, 800)),
+    "demo": LossConfig(render_size=(64, 176)),
+}
+
+
+@dataclass
+class LossOutput:
+    """total: the weighted loss of the chosen objective; rgb, depth: the two L1 terms (unweighted);
+    render: what was rendered ((B, N, h, w, 3) rgb, (B, N, h, w) depth and alpha); target_rgb (B, N, h, w, 3)
+    and target_depth (B, N, h, w) (0 = no return)."""
+
+    total: Tensor
+    rgb: Tensor
+    depth: Tensor
+    render: RenderOutput
+    target_rgb: Tensor
+    target_depth: Tensor
+
+
+def resize_images(images: Tensor, size: Sequence[int]) -> Tensor:
+    """(B, N, H, W, 3) uint8 (0..255) or float ([0, 1]) -> (B, N, h, w, 3) float32 in [0, 1]."""
+    b, n, h_in, w_in = images.shape[:4]
+    x = images.flatten(0, 1).permute(0, 3, 1, 2).float()
+    if images.dtype == torch.uint8:
+        x = x / 255.0
+    if (h_in, w_in) != tuple(size):
+        x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
+    return x.permute(0, 2, 3, 1).unflatten(0, (b, n))
+
+
+def downsample_depth(depth: Tensor, size: Sequence[int], depth_range: Sequence[float] = (0.0, float("inf"))) -> Tensor:
+    """Sparse depth maps (..., H, W) metres, 0 = none -> (..., h, w): the nearest valid depth per output pixel.
+
+    Input pixel (y, x) belongs to output pixel (floor((y + 0.5) h / H), floor((x + 0.5) w / W)), the one
+    containing its centre; depths outside [depth_range[0], depth_range[1]) are ignored. Works for any sizes.
+    """
+    h_in, w_in = depth.shape[-2:]
+    h, w = size
+    lo, hi = depth_range
+    rows = ((torch.arange(h_in, device=depth.device) + 0.5) * h / h_in).long().clamp_max(h - 1)
+    cols = ((torch.arange(w_in, device=depth.device) + 0.5) * w / w_in).long().clamp_max(w - 1)
+    target = (rows[:, None] * w + cols[None, :]).flatten()  # output pixel of each input pixel
+    flat = depth.flatten(-2)
+    usable = (flat > 0) & (flat >= lo) & (flat < hi)
+    values = torch.where(usable, flat, torch.full_like(flat, float("inf")))
+    out = torch.full((*flat.shape[:-1], h * w), float("inf"), dtype=depth.dtype, device=depth.device)
+    out.scatter_reduce_(-1, target.expand_as(values), values, reduce="amin")
+    out = torch.where(torch.isinf(out), torch.zeros_like(out), out)
+    return out.unflatten(-1, (h, w))
+
+
+def scale_intrinsics(intrinsics: Tensor, from_hw: Sequence[int], to_hw: Sequence[int]) -> Tensor:
+    """(..., 3, 3) pixels of a from_hw image -> the same cameras in pixels of a to_hw image (K[0] *= w'/w,
+    K[1] *= h'/h)."""
+    scale = intrinsics.new_tensor([to_hw[1] / from_hw[1], to_hw[0] / from_hw[0], 1.0])
+    return intrinsics * scale[:, None]
+
+
+def render_views(gaussians: Gaussians, intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int],
+                 cfg: LossConfig) -> RenderOutput:  # fmt: skip
+    """Render (B, K) Gaussians into the (B, N) cameras at cfg.render_size.
+
+    intrinsics (B, N, 3, 3) in pixels of the image_hw input images; cam2lidar (B, N, 4, 4).
+    Returns rgb (B, N, h, w, 3), depth (B, N, h, w) = Σ z α T, alpha (B, N, h, w).
+    """
+    dtype = gaussians.means.dtype
+    h, w = cfg.render_size
+    ks = scale_intrinsics(intrinsics.to(dtype), image_hw, (h, w))
+    viewmats = torch.linalg.inv(cam2lidar.to(dtype))
+    g = gaussians
+    return render(g.means, g.quats, g.scales, g.opacities, g.colors, viewmats, ks, w, h, near=cfg.near, far=cfg.far,
+                  backend=cfg.backend)  # fmt: skip
+
+
+def reconstruction_loss(gaussians: Gaussians, images: Tensor, depth: Tensor, intrinsics: Tensor, cam2lidar: Tensor,
+                        cfg: LossConfig) -> LossOutput:  # fmt: skip
+    """The pre-training loss for one batch.
+
+    gaussians: (B, K) Gaussians (the model's last layer); images (B, N, H, W, 3) uint8 RGB; depth (B, N, H, W)
+    metres, 0 = no return; intrinsics (B, N, 3, 3) pixels of H x W; cam2lidar (B, N, 4, 4).
+    """
+    image_hw = tuple(images.shape[2:4])
+    rendered = render_views(gaussians, intrinsics, cam2lidar, image_hw, cfg)
+    target_rgb = resize_images(images, cfg.render_size).to(rendered.rgb.dtype)
+    target_depth = downsample_depth(depth.to(rendered.depth.dtype), cfg.render_size, cfg.depth_range)
+    rgb = (rendered.rgb - target_rgb).abs().mean()
+    depth_term = masked_l1(rendered.depth, target_depth)
+    total = rendered.rgb.new_zeros(())
+    if cfg.objective in ("rgb", "both"):
+        total = total + cfg.rgb_weight * rgb
+    if cfg.objective in ("depth", "both"):
+        total = total + cfg.depth_weight * depth_term
+    return LossOutput(total=total, rgb=rgb, depth=depth_term, render=rendered, target_rgb=target_rgb,
+                      target_depth=target_depth)  # fmt: skip
+
+
+def masked_l1(pred: Tensor, target: Tensor) -> Tensor:
+    """Mean |pred - target| over pixels with target > 0; 0 (still differentiable) when there are none."""
+    mask = target > 0
+    if not bool(mask.any()):
+        return (pred * 0).sum()
+    return (pred[mask] - target[mask]).abs().mean()
+
+
+def psnr(pred: Tensor, target: Tensor) -> Tensor:
+    """Peak signal-to-noise ratio in dB of images in [0, 1] (pred is clamped to [0, 1] first): -10 log10(MSE)
+    over all elements."""
+    mse = (pred.detach().clamp(0, 1) - target).square().mean()
+    return -10.0 * torch.log10(mse.clamp_min(1e-10))
+
+
+def depth_abs_rel(pred: Tensor, target: Tensor) -> Tensor:
+    """Mean |pred - target| / target over pixels with target > 0 (NaN when there are none). pred is the rendered
+    depth as trained (Σ z α T)."""
+    mask = target > 0
+    return ((pred.detach()[mask] - target[mask]).abs() / target[mask]).mean()

@@ -1,0 +1,145 @@
+"""The image encoder: ResNet with torchvision's names, checkpoint key maps, frozen options, and the FPN."""
+
+import pytest
+import torch
+
+from sqs.model.backbone import FrozenBatchNorm2d, ResNet, from_mmdet, from_torchvision
+from sqs.model.fpn import FPN
+
+# torchvision's resnet{18,34,50,101}: parameter counts including the 1000-class classifier (its model docs).
+TORCHVISION_PARAMS = {18: 11_689_512, 34: 21_797_672, 50: 25_557_032, 101: 44_549_160}
+BLOCKS = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3), 50: (3, 4, 6, 3), 101: (3, 4, 23, 3)}
+BN_KEYS = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+
+
+def torchvision_keys(depth: int) -> list[str]:
+    """torchvision's ResNet state-dict keys, written out from its naming rules (not from our model)."""
+    bottleneck = depth >= 50
+    keys = ["conv1.weight"] + [f"bn1.{k}" for k in BN_KEYS]
+    for stage, blocks in enumerate(BLOCKS[depth], start=1):
+        for i in range(blocks):
+            p = f"layer{stage}.{i}"
+            for j in (1, 2, 3) if bottleneck else (1, 2):
+                keys += [f"{p}.conv{j}.weight"] + [f"{p}.bn{j}.{k}" for k in BN_KEYS]
+            if i == 0 and (stage > 1 or bottleneck):
+                keys += [f"{p}.downsample.0.weight"] + [f"{p}.downsample.1.{k}" for k in BN_KEYS]
+    return keys + ["fc.weight", "fc.bias"]
+
+
+@pytest.mark.parametrize("depth", [18, 34, 50, 101])
+def test_names_and_sizes_match_torchvision(depth):
+    with torch.device("meta"):
+        model = ResNet(depth)
+    expected = [k for k in torchvision_keys(depth) if not k.startswith("fc.")]
+    assert list(model.state_dict()) == expected
+    fc = 513_000 if depth < 50 else 2_049_000
+    assert sum(p.numel() for p in model.parameters()) == TORCHVISION_PARAMS[depth] - fc
+    assert model.out_channels == ((64, 128, 256, 512) if depth < 50 else (256, 512, 1024, 2048))
+
+
+def _random_state(model: torch.nn.Module) -> dict:
+    state = {}
+    for k, v in model.state_dict().items():
+        if k.endswith("num_batches_tracked"):
+            state[k] = torch.tensor(7)
+        elif k.endswith("running_var"):
+            state[k] = torch.rand_like(v) + 0.5
+        else:
+            state[k] = torch.randn_like(v) * 0.1
+    return state
+
+
+def test_torchvision_state_dict_round_trip():
+    source = ResNet(18)
+    checkpoint = {**_random_state(source), "fc.weight": torch.randn(1000, 512), "fc.bias": torch.randn(1000)}
+    state, dropped = from_torchvision(checkpoint)
+    assert dropped == ["fc.weight", "fc.bias"]
+    target = ResNet(18)
+    target.load_state_dict(state, strict=True)
+    for k, v in target.state_dict().items():
+        assert torch.equal(v, checkpoint[k]), k
+    # The same checkpoint loads strictly into the frozen-BN variant, which then computes what eval-mode BN does.
+    frozen = ResNet(18, norm="frozen")
+    frozen.load_state_dict(state, strict=True)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in frozen.modules())
+    x = torch.randn(1, 3, 64, 96)
+    target.eval()
+    for a, b in zip(target(x), frozen(x)):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_mmdet_checkpoint_key_map():
+    source = ResNet(50)
+    weights = _random_state(source)
+    offset = torch.randn(27, 256, 3, 3)
+    state_dict = {f"backbone.{k}": v for k, v in weights.items()}
+    state_dict["backbone.layer3.0.conv2.conv_offset.weight"] = offset  # a DCNv2 offset branch
+    state_dict["backbone.layer3.0.conv2.conv_offset.bias"] = torch.zeros(27)
+    state_dict["neck.lateral_convs.0.conv.weight"] = torch.randn(256, 512, 1, 1)
+    checkpoint = {"meta": {"epoch": 12}, "state_dict": state_dict}
+    state, dropped = from_mmdet(checkpoint)
+    assert dropped == ["backbone.layer3.0.conv2.conv_offset.weight", "backbone.layer3.0.conv2.conv_offset.bias",
+                       "neck.lateral_convs.0.conv.weight"]  # fmt: skip
+    target = ResNet(50, style="caffe")
+    target.load_state_dict(state, strict=True)
+    assert torch.equal(target.layer4[2].bn3.running_var, weights["layer4.2.bn3.running_var"])
+    # GaussianFormer's segmentor names its backbone img_backbone.
+    state2, _ = from_mmdet({f"img_backbone.{k}": v for k, v in weights.items()}, prefix="img_backbone.")
+    assert state2.keys() == weights.keys()
+
+
+def test_caffe_style_moves_the_stride():
+    pytorch, caffe = ResNet(50, style="pytorch"), ResNet(50, style="caffe")
+    assert pytorch.layer2[0].conv1.stride == (1, 1) and pytorch.layer2[0].conv2.stride == (2, 2)
+    assert caffe.layer2[0].conv1.stride == (2, 2) and caffe.layer2[0].conv2.stride == (1, 1)
+    outs = caffe(torch.randn(2, 3, 64, 96))
+    assert [tuple(o.shape) for o in outs] == [(2, 256, 16, 24), (2, 512, 8, 12), (2, 1024, 4, 6), (2, 2048, 2, 3)]
+
+
+def test_frozen_stages_stop_gradients_and_statistics():
+    model = ResNet(18, frozen_stages=2).train()
+    frozen = [model.conv1, model.bn1, model.layer1, model.layer2]
+    assert all(not p.requires_grad for m in frozen for p in m.parameters())
+    assert all(p.requires_grad for m in (model.layer3, model.layer4) for p in m.parameters())
+    before_frozen = model.layer2[0].bn1.running_mean.clone()
+    before_free = model.layer3[0].bn1.running_mean.clone()
+    outs = model(torch.randn(2, 3, 64, 64))
+    sum(o.mean() for o in outs).backward()
+    assert torch.equal(model.layer2[0].bn1.running_mean, before_frozen)  # eval mode kept
+    assert not torch.equal(model.layer3[0].bn1.running_mean, before_free)
+    assert model.layer1[0].conv1.weight.grad is None and model.layer3[0].conv1.weight.grad is not None
+
+
+def test_frozen_batchnorm_ignores_num_batches_tracked():
+    bn = torch.nn.BatchNorm2d(4)
+    frozen = FrozenBatchNorm2d(4)
+    frozen.load_state_dict(bn.state_dict(), strict=True)
+    assert "num_batches_tracked" not in frozen.state_dict()
+
+
+def test_grad_checkpoint_gives_the_same_gradients():
+    torch.manual_seed(0)
+    plain = ResNet(18)
+    ckpt = ResNet(18, grad_checkpoint=True)
+    ckpt.load_state_dict(plain.state_dict())
+    x = torch.randn(2, 3, 32, 32)
+    for model in (plain, ckpt):
+        sum(o.square().mean() for o in model(x)).backward()
+    torch.testing.assert_close(plain.layer2[0].conv1.weight.grad, ckpt.layer2[0].conv1.weight.grad)
+
+
+@pytest.mark.parametrize(
+    ("strides", "sizes"),
+    [((4, 8, 16, 32), [(16, 22), (8, 11), (4, 6), (2, 3)]), ((8, 16, 32, 64), [(8, 11), (4, 6), (2, 3), (1, 2)])],
+)
+def test_fpn_levels(strides, sizes):
+    backbone = ResNet(18)
+    fpn = FPN(backbone.out_channels, 32, strides)
+    outs = fpn(backbone(torch.randn(2, 3, 64, 88)))
+    assert [tuple(o.shape) for o in outs] == [(2, 32, h, w) for h, w in sizes]
+    assert len(fpn.extra_convs) == (1 if strides[-1] == 64 else 0)
+
+
+def test_fpn_rejects_bad_strides():
+    with pytest.raises(ValueError, match="strides"):
+        FPN((64, 128, 256, 512), 32, (4, 16, 32, 64))
