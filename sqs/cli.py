@@ -115,7 +115,10 @@ def cmd_synth(args, stages=None) -> int:
 
     summary = write_dataset(args.out, scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed,
                             image_size=args.image_size)
-    print(json.dumps(summary, indent=2, default=str))
+    h, w = summary["image_size"]
+    tables = ", ".join(f"{n} {summary['tables'][n]}" for n in ("scene", "sample", "sample_data", "sample_annotation"))
+    print(f"synth: {summary['keyframes']} keyframes ({args.scenes} scenes x {args.samples_per_scene}), six {w}x{h} "
+          f"cameras and LIDAR_TOP, in {summary['seconds']:.1f} s -> {args.out} ({summary['version']}: {tables})")
     return 0
 
 
