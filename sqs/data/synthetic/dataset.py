@@ -54,7 +54,8 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
     tables = Tables()
     add_vocabulary(tables, {**{c: "camera" for c in rigs.CAMERAS}, rigs.LIDAR: "lidar"})
     names = []
-    threads = max(1, min(MAX_THREADS, len(os.sched_getaffinity(0))))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    threads = max(1, min(MAX_THREADS, cores))
     with ThreadPoolExecutor(threads) as pool:
         for index in range(scenes):
             scene = SyntheticScene(seed, index, samples_per_scene, image_size)

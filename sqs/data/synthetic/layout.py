@@ -182,6 +182,15 @@ def make_actors(rng: np.random.Generator, ego_speed: float, duration: float) -> 
     return actors
 
 
+def _along(road: roads.Road, length: float, d_far: float) -> float:
+    """Arc length of the centreline that an object `length` metres long reaches over at offset `d_far`.
+
+    On the inside of the curve a metre of centreline is shorter than a metre (1 - curvature * d of it), so an
+    object there spans more of the centreline than its own length.
+    """
+    return length / min(1.0, 1.0 - road.curvature * d_far)
+
+
 def _verge_item(rng, s: float, side: float, road: roads.Road):
     """A tree (trunk + crown), a pole or a hedge starting at arc length `s` on one side."""
     kind = _choose(rng, {"tree": 0.55, "pole": 0.2, "hedge": 0.25})
@@ -189,33 +198,40 @@ def _verge_item(rng, s: float, side: float, road: roads.Road):
     if kind == "tree":
         crown = float(rng.uniform(1.2, 2.2))
         trunk_r, trunk_h = float(rng.uniform(0.2, 0.3)), float(rng.uniform(2.5, 3.5))
-        s_c, d = s + crown, side * (roads.SIDEWALK_OUT + crown + rng.uniform(0.3, 1.5))
-        x, y = (float(v) for v in road.to_global(s_c, d))
+        d = side * (roads.SIDEWALK_OUT + crown + rng.uniform(0.3, 1.5))
+        extent = _along(road, 2 * crown, d + side * crown)
+        x, y = (float(v) for v in road.to_global(s + 0.5 * extent, d))
         bark = Material(LABELS["vegetation"], (0.30, 0.22, 0.14), (0.22, 0.16, 0.10), "noise", 0.1, 25.0, new_salt(rng))
         shapes = [(Cylinder((x, y), trunk_r, 0.0, trunk_h), bark),
                   (Sphere((x, y, trunk_h + 0.6 * crown), crown), green)]
-        return shapes, 2 * crown
+        return shapes, extent
     if kind == "pole":
         x, y = (float(v) for v in road.to_global(s + 0.2, side * 13.9))
         metal = Material(LABELS["manmade"], (0.55, 0.56, 0.58), (0.40, 0.41, 0.43), "stripes", 0.5, 50.0, new_salt(rng))
         return [(Cylinder((x, y), 0.2, 0.0, float(rng.uniform(5.0, 8.0))), metal)], 0.4
     length, width, height = rng.uniform(3.0, 8.0), rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.4)
-    s_c, d = s + 0.5 * length, side * (roads.SIDEWALK_OUT + 0.5 * width + rng.uniform(0.3, 1.0))
-    x, y = road.to_global(s_c, d)
-    box = Box((float(x), float(y), 0.5 * height), (0.5 * length, 0.5 * width, 0.5 * height), float(road.heading(s_c)))
-    return [(box, green)], float(length)
+    d = side * (roads.SIDEWALK_OUT + 0.5 * width + rng.uniform(0.3, 1.0))
+    extent = _along(road, length, d + side * 0.5 * width)
+    return [(_upright_box(road, s + 0.5 * extent, d, length, width, height), green)], extent
 
 
 def _building(rng, s: float, side: float, road: roads.Road):
+    """A building of 6 to 30 m with windows, its facade 21 to 29 m from the centreline, starting at arc length `s`."""
     length, depth, height = rng.uniform(8.0, 30.0), rng.uniform(8.0, 20.0), rng.uniform(6.0, 30.0)
-    s_c, d = s + 0.5 * length, side * (21.0 + rng.uniform(0.0, 8.0) + 0.5 * depth)
-    x, y = road.to_global(s_c, d)
+    setback = 21.0 + rng.uniform(0.0, 8.0)
+    extent = _along(road, length, side * (setback + depth))
     wall = np.asarray(FACADES[rng.integers(len(FACADES))]) * rng.uniform(0.85, 1.1)
     glass = (0.16, 0.20, 0.26)
     material = Material(LABELS["manmade"], tuple(np.clip(wall, 0, 1)), glass, "windows", float(rng.uniform(2.5, 4.0)),
                         40.0, new_salt(rng))
-    box = Box((float(x), float(y), 0.5 * height), (0.5 * length, 0.5 * depth, 0.5 * height), float(road.heading(s_c)))
-    return [(box, material)], float(length)
+    box = _upright_box(road, s + 0.5 * extent, side * (setback + 0.5 * depth), length, depth, height)
+    return [(box, material)], extent
+
+
+def _upright_box(road: roads.Road, s: float, d: float, length: float, width: float, height: float) -> Box:
+    """A box on the ground centred at road coordinates (s, d), its length along the road."""
+    x, y = road.to_global(s, d)
+    return Box((float(x), float(y), 0.5 * height), (0.5 * length, 0.5 * width, 0.5 * height), float(road.heading(s)))
 
 
 def make_statics(rng: np.random.Generator, road: roads.Road, path_length: float) -> list[tuple[object, Material]]:

@@ -8,9 +8,11 @@ A voxel belongs to a solid when its centre lies inside it; for a thin solid (und
 when any of its 2 x 2 x 2 sub-sample points (the centres of its octants) does. Either way every solid marks the voxel
 holding its own centre: a solid at least 1 m across contains the centre of that voxel (at most 0.43 m away), and a
 thin one contains an octant centre of it (one lies within 0.18 m horizontally and 0.125 m vertically of the solid's
-centre, and the thinnest object, a cone, is 0.37 m across). The ground is one voxel thick: in each column, the voxel where the plane z = 0 crosses the column's
-centre line, labelled by the road's cross-section there. Solids are written in list order, so later ones (actors)
-overwrite earlier ones (statics, ground).
+centre, and the thinnest object, a cone, is 0.37 m across).
+
+The ground is one voxel thick: in each column, the voxel where the plane z = 0 crosses the column's centre line,
+labelled by the road's cross-section there. Solids are written in list order, so later ones (actors) overwrite
+earlier ones (statics, ground).
 """
 
 from __future__ import annotations
@@ -55,8 +57,8 @@ def _ground(grid: np.ndarray, road: roads.Road, lidar2global: np.ndarray) -> Non
     z = -(R[2, 0] * x + R[2, 1] * y + t[2]) / R[2, 2]
     k = np.floor((z - LOWER[2]) / VOXEL).astype(np.int64)
     ok = (k >= 0) & (k < GRID[2])
-    points = np.stack([x, y, z], axis=-1)[ok] @ R.T + t
-    _, d = road.to_road(points[:, :2])
+    points = R @ np.stack([x[ok], y[ok], z[ok]]) + t[:, None]
+    _, d = road.to_road(points[0], points[1])
     grid[i[ok], j[ok], k[ok]] = roads.ground_label(d)
 
 
@@ -70,8 +72,8 @@ def _solid(grid: np.ndarray, shape, label: int, lidar2global: np.ndarray, global
     per_axis = 2 if 2 * min(shape.bounds[1]) < THIN else 1
     offsets = (np.arange(per_axis) + 0.5) / per_axis  # within a voxel, in voxels
     axes = [LOWER[a] + VOXEL * (np.arange(lo[a], hi[a])[:, None] + offsets).ravel() for a in range(3)]
-    sub = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # LiDAR frame, per_axis samples per voxel and axis
-    inside = shape.inside(sub @ lidar2global[:3, :3].T + lidar2global[:3, 3])
+    sub = np.stack(np.meshgrid(*axes, indexing="ij"))  # (3, ...) LiDAR frame, per_axis samples per voxel and axis
+    inside = shape.inside(np.tensordot(lidar2global[:3, :3], sub, axes=1) + lidar2global[:3, 3, None, None, None])
     n = hi - lo
     hit = inside.reshape(n[0], per_axis, n[1], per_axis, n[2], per_axis).any(axis=(1, 3, 5))
     block = grid[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]

@@ -30,14 +30,14 @@ class Hits:
 
 
 def cast(shapes: list, origin: np.ndarray, dirs: np.ndarray, select) -> Hits:
-    """First hit of every ray origin + t * dirs (R, C, 3) against `shapes`.
+    """First hit of every ray origin + t * dirs (3, R, C) against `shapes`.
 
     `select(shape)` returns an index into the (R, C) grid (slices or index arrays) covering every ray that can hit
     the shape, or None when none can; unbounded shapes (bounds None) are tested on the whole grid.
     """
     if len(shapes) >= np.iinfo(np.int16).max:
         raise ValueError(f"{len(shapes)} shapes: at most {np.iinfo(np.int16).max - 1} fit the int16 hit buffer")
-    grid = dirs.shape[:2]
+    grid = dirs.shape[1:]
     t = np.full(grid, np.inf, dtype=dirs.dtype)
     which = np.full(grid, -1, dtype=np.int16)
     covered = np.zeros(len(shapes), dtype=np.int64)
@@ -45,7 +45,7 @@ def cast(shapes: list, origin: np.ndarray, dirs: np.ndarray, select) -> Hits:
         where = (slice(None), slice(None)) if shape.bounds is None else select(shape)
         if where is None:
             continue
-        t_shape = shape.intersect(origin, dirs[where])
+        t_shape = shape.intersect(origin, dirs[(slice(None),) + where])
         covered[i] = np.count_nonzero(t_shape < np.inf)
         if covered[i] == 0:
             continue
@@ -114,8 +114,8 @@ def points_select(world2cam: np.ndarray, K: np.ndarray, uv: np.ndarray):
         box = _footprint(shape, world2cam, K)
         if box is None:
             return None
-        inside = (uv[:, 0] >= box[0] - 1) & (uv[:, 0] <= box[1] + 1) & (uv[:, 1] >= box[2] - 1) & (uv[:, 1] <= box[3] + 1)
-        rows = np.flatnonzero(inside)
+        u, v = uv[:, 0], uv[:, 1]
+        rows = np.flatnonzero((u >= box[0] - 1) & (u <= box[1] + 1) & (v >= box[2] - 1) & (v <= box[3] + 1))
         return (rows, slice(None)) if len(rows) else None
 
     return select

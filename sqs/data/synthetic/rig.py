@@ -114,35 +114,38 @@ def make_rig(rng: np.random.Generator, image_size: tuple[int, int] = NOMINAL_SIZ
 
 
 def camera_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(height, width, 3) float32 ray directions in the camera frame through pixel centres, scaled to z = 1.
+    """(3, height, width) float32 ray directions in the camera frame through pixel centres, scaled to z = 1.
 
     Pixel (i, j) covers [j, j+1) x [i, i+1) in image coordinates (u right, v down), so its ray passes through
     u = j + 0.5, v = i + 0.5; a hit at t along it has camera-space depth z = t.
     """
     u = np.arange(width, dtype=np.float64) + 0.5
     v = np.arange(height, dtype=np.float64) + 0.5
-    rays = np.empty((height, width, 3), dtype=np.float32)
-    y = (v - K[1, 2]) / K[1, 1]
-    rays[..., 0] = (u[None, :] - K[0, 2] - K[0, 1] * y[:, None]) / K[0, 0]
-    rays[..., 1] = y[:, None]
-    rays[..., 2] = 1.0
-    return rays
+    return pixel_rays(K, np.stack(np.broadcast_arrays(u[None, :], v[:, None]))).astype(np.float32)
 
 
 def pixel_rays(K: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(..., 3) float64 camera-frame rays with z = 1 through image points uv (..., 2) (pixels, u right, v down).
+    """(3, ...) float64 camera-frame rays with z = 1 through image points uv (2, ...) (pixels, u right, v down).
 
     K must be a pinhole matrix (upper triangular, K[2] = [0, 0, 1]), as nuScenes' camera_intrinsic is.
     """
     uv = np.asarray(uv, dtype=np.float64)
-    y = (uv[..., 1] - K[1, 2]) / K[1, 1]
-    x = (uv[..., 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    return np.stack([x, y, np.ones_like(x)], axis=-1)
+    y = (uv[1] - K[1, 2]) / K[1, 1]
+    x = (uv[0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    return np.stack([x, y, np.ones_like(x)])
 
 
 def lidar_rays() -> np.ndarray:
-    """(32, LIDAR_AZIMUTH_STEPS, 3) float32 unit ray directions in the LiDAR frame; row = ring, column = azimuth."""
+    """(3, 32, LIDAR_AZIMUTH_STEPS) float32 unit ray directions in the LiDAR frame; rows = rings, columns = azimuths.
+
+    Column j points at azimuth 2 pi j / LIDAR_AZIMUTH_STEPS from the LiDAR's x axis, counter-clockwise.
+    """
     el = np.deg2rad(LIDAR_ELEVATIONS_DEG)[:, None]
     az = (2 * np.pi / LIDAR_AZIMUTH_STEPS) * np.arange(LIDAR_AZIMUTH_STEPS)[None, :]
-    return np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)),
-                    axis=-1).astype(np.float32)
+    rays = np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el))
+    return np.stack(rays).astype(np.float32)
+
+
+def rotate(R: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """R (3, 3) applied to channel-first vectors (3, ...), in their dtype."""
+    return np.tensordot(R.astype(vectors.dtype), vectors, axes=1)

@@ -68,20 +68,21 @@ class Road:
         left = np.stack([-np.sin(h), np.cos(h)], axis=-1)
         return self.centre - (self.radius - np.asarray(d, dtype=np.float64))[..., None] * left
 
-    def to_road(self, xy) -> tuple[np.ndarray, np.ndarray]:
-        """Global xy (..., 2) -> (s, d), each (...), metres, in the dtype of `xy` (float32 or float64).
+    def to_road(self, x, y) -> tuple[np.ndarray, np.ndarray]:
+        """Global x, y (same shapes) -> (s, d), metres, in their dtype (float32 or float64).
 
         Valid within half a circle of the start.
         """
-        xy = np.asarray(xy)
-        xy = xy if xy.dtype in (np.float32, np.float64) else xy.astype(np.float64)
-        v = xy - self.centre.astype(xy.dtype)
-        r = np.hypot(v[..., 0], v[..., 1])
-        sign = np.sign(self.curvature)
+        x, y = np.asarray(x), np.asarray(y)
+        dtype = x.dtype if x.dtype in (np.float32, np.float64) else np.float64
+        cx, cy = (float(v) for v in self.centre)
+        vx, vy = x.astype(dtype, copy=False) - cx, y.astype(dtype, copy=False) - cy
+        r = np.hypot(vx, vy)
+        sign = float(np.sign(self.curvature))
         d = self.radius - sign * r
         # The unit vector from the centre to the point is -left(h) * sign; solve it for the heading h.
-        h = np.arctan2(sign * v[..., 0], -sign * v[..., 1])
-        dh = np.angle(np.exp(1j * (h - self.start_heading)))
+        h = np.arctan2(sign * vx, -sign * vy)
+        dh = np.mod(h - self.start_heading + np.pi, 2 * np.pi) - np.pi
         return dh / self.curvature, d
 
 
@@ -119,7 +120,8 @@ def drivable_mask(road: Road, s_range: tuple[float, float], resolution: float = 
     s = np.linspace(*s_range, max(2, int(np.ceil(s_range[1] - s_range[0])) + 1))
     outline = np.concatenate([road.to_global(s, -ROAD_HALF), road.to_global(s[::-1], ROAD_HALF)])
     if (outline < 0).any():
-        raise ValueError(f"road band reaches negative global coordinates {outline.min(axis=0)}; the map mask needs >= 0")
+        raise ValueError(f"road band reaches negative global coordinates {outline.min(axis=0)}; "
+                         "the map mask needs >= 0")
     cols, rows = (np.ceil(outline.max(axis=0) / resolution) + 2).astype(int)
     pixels = np.stack([outline[:, 0] / resolution, rows - outline[:, 1] / resolution], axis=1)
     mask = np.zeros((rows, cols), dtype=np.uint8)

@@ -12,6 +12,7 @@ Actors move between keyframes.
 
 from __future__ import annotations
 
+import threading
 from datetime import datetime, timezone
 from functools import lru_cache
 
@@ -27,6 +28,7 @@ KEYFRAME_INTERVAL_US = 500_000
 ANNOTATION_RANGE = 60.0  # metres from the ego (xy) within which actors are annotated
 EPOCH_US = 1_532_400_000_000_000  # July 2018, like nuScenes' logs
 MIN_RADIUS = 150.0  # metres: the tightest curve
+RAY_CACHE = 8  # camera ray grids kept per scene (the six cameras and a couple of others)
 
 
 class SyntheticScene:
@@ -54,7 +56,8 @@ class SyntheticScene:
         self.logfile = f"sqs{seed % 1000:03d}-{start:%Y-%m-%d-%H-%M-%S}+0000"
         self.date = f"{start:%Y-%m-%d}"
         self._lidar_rays = rigs.lidar_rays()
-        self._camera_rays = {}  # (K bytes, H, W) -> camera-frame rays, one entry per camera
+        self._camera_rays = {}  # (K bytes, H, W) -> camera-frame rays and their lengths
+        self._camera_rays_lock = threading.Lock()
         self._world_at = lru_cache(maxsize=2)(self._freeze)
 
     # --- construction -------------------------------------------------------------------------------------------
@@ -121,18 +124,21 @@ class SyntheticScene:
     # --- cameras --------------------------------------------------------------------------------------------------
 
     def cast_camera(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int):
-        """Ray-cast keyframe k's world through every pixel: (Hits, (H, W, 3) float32 global ray directions)."""
-        dirs = self._rays(K, height, width)[0] @ cam2global[:3, :3].T.astype(np.float32)
+        """Ray-cast keyframe k's world through every pixel: (Hits, (3, H, W) float32 global ray directions)."""
+        dirs = rigs.rotate(cam2global[:3, :3], self._rays(K, height, width)[0])
         shapes = self.shapes(k)[0]
         return cast(shapes, cam2global[:3, 3], dirs, camera_select(invert(cam2global), K, height, width)), dirs
 
     def _rays(self, K: np.ndarray, height: int, width: int):
-        """Camera-frame pixel rays (H, W, 3) and their lengths (H, W), cached per camera."""
+        """Camera-frame pixel rays (3, H, W) and their lengths (H, W), cached for the last few cameras."""
         key = (K.tobytes(), height, width)
-        if key not in self._camera_rays:
-            rays = rigs.camera_rays(K, height, width)
-            self._camera_rays[key] = rays, np.linalg.norm(rays, axis=-1)
-        return self._camera_rays[key]
+        with self._camera_rays_lock:  # cameras render in threads
+            if key not in self._camera_rays:
+                if len(self._camera_rays) >= RAY_CACHE:
+                    self._camera_rays.pop(next(iter(self._camera_rays)))
+                rays = rigs.camera_rays(K, height, width)
+                self._camera_rays[key] = rays, np.sqrt((rays * rays).sum(axis=0))
+            return self._camera_rays[key]
 
     def depth_image(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
         """(height, width) float32 exact camera-space depth z (metres) of keyframe k's world; 0 where sky.
@@ -146,7 +152,7 @@ class SyntheticScene:
     def depth_at(self, k: int, cam2global: np.ndarray, K: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """(N,) float64 exact camera-space depth (metres) along the rays through image points uv (N, 2); 0 = sky."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-        dirs = (rigs.pixel_rays(K, uv) @ cam2global[:3, :3].T)[:, None, :]
+        dirs = rigs.rotate(cam2global[:3, :3], rigs.pixel_rays(K, uv.T))[:, :, None]  # an (N, 1) grid
         hits = cast(self.shapes(k)[0], cam2global[:3, 3], dirs, points_select(invert(cam2global), K, uv))
         return np.where(np.isfinite(hits.t[:, 0]), hits.t[:, 0], 0.0)
 
@@ -156,7 +162,7 @@ class SyntheticScene:
         height, width = sensor.image_size
         cam2global = self.sensor2global(k, channel)
         hits, dirs = self.cast_camera(k, cam2global, sensor.intrinsics, height, width)
-        dirs = dirs.reshape(-1, 3)
+        dirs = dirs.reshape(3, -1)
         albedo_rgb, normals, _ = self._surfaces(k, cam2global[:3, 3], dirs, hits)
         distance = hits.t.ravel() * self._rays(sensor.intrinsics, height, width)[1].ravel()
         image = camera_pixels(albedo_rgb, normals, distance, dirs, self.sun).reshape(height, width, 3)
@@ -164,24 +170,24 @@ class SyntheticScene:
         return image, depth, hits
 
     def _surfaces(self, k: int, origin: np.ndarray, dirs: np.ndarray, hits: Hits):
-        """What the rays hit: (N, 3) float32 albedo, (N, 3) float32 normals, (N,) float32 LiDAR reflectivity.
+        """What the rays hit: (3, N) float32 albedo, (3, N) float32 normals, (N,) float32 LiDAR reflectivity.
 
-        `dirs` (N, 3) float32 global ray directions from `origin` (3,), `hits` their casting; zeros where no hit.
+        `dirs` (3, N) float32 global ray directions from `origin` (3,), `hits` their casting; zeros where no hit.
         """
         shapes, materials, _ = self.shapes(k)
-        n = len(dirs)
-        albedo_rgb = np.zeros((n, 3), dtype=np.float32)
-        normals = np.zeros((n, 3), dtype=np.float32)
+        n = dirs.shape[1]
+        albedo_rgb = np.zeros((3, n), dtype=np.float32)
+        normals = np.zeros((3, n), dtype=np.float32)
         reflectivity = np.zeros(n, dtype=np.float32)
         t = hits.t.ravel()
         for i, px in groups(hits.shape):
-            local = shapes[i].local(t[px, None] * dirs[px], origin)  # float32, in the shape's frame
+            local = shapes[i].local(t[px] * dirs[:, px], origin)  # float32, in the shape's frame
             if materials[i] is None:
-                albedo_rgb[px], reflectivity[px] = ground_albedo(self.road, local, self.world.ground_salt)
+                albedo_rgb[:, px], reflectivity[px] = ground_albedo(self.road, local, self.world.ground_salt)
             else:
-                albedo_rgb[px] = albedo(materials[i], local)
+                albedo_rgb[:, px] = albedo(materials[i], local)
                 reflectivity[px] = materials[i].reflectivity
-            normals[px] = shapes[i].normal(local)
+            normals[:, px] = shapes[i].normal(local)
         return albedo_rgb, normals, reflectivity
 
     # --- LiDAR ----------------------------------------------------------------------------------------------------
@@ -194,18 +200,17 @@ class SyntheticScene:
         """
         lidar2global = self.sensor2global(k, rigs.LIDAR)
         rays = self._lidar_rays
-        dirs = rays @ lidar2global[:3, :3].T.astype(np.float32)
-        shapes = self.shapes(k)[0]
-        select = lidar_select(invert(lidar2global), rays.shape[1])
-        hits = cast(shapes, lidar2global[:3, 3], dirs, select)
-        d = dirs.reshape(-1, 3)
+        dirs = rigs.rotate(lidar2global[:3, :3], rays)
+        select = lidar_select(invert(lidar2global), rays.shape[2])
+        hits = cast(self.shapes(k)[0], lidar2global[:3, 3], dirs, select)
+        d = dirs.reshape(3, -1)
         _, normals, reflectivity = self._surfaces(k, lidar2global[:3, 3], d, hits)
         intensity = lidar_intensity(reflectivity, normals, d).reshape(hits.t.shape)
-        ring = np.broadcast_to(np.arange(rays.shape[0])[:, None], hits.t.shape)
+        ring = np.broadcast_to(np.arange(rays.shape[1])[:, None], hits.t.shape)
         near, far = rigs.LIDAR_RANGE
-        keep = ((hits.t >= near) & (hits.t <= far)).T  # azimuth-major order
-        xyz = rays.transpose(1, 0, 2)[keep].astype(np.float64) * hits.t.T[keep][:, None]
-        points = np.concatenate([xyz, intensity.T[keep][:, None], ring.T[keep][:, None]], axis=1)
+        keep = ((hits.t >= near) & (hits.t <= far)).T  # (azimuth, ring): azimuth-major order
+        xyz = rays.transpose(0, 2, 1)[:, keep].astype(np.float64) * hits.t.T[keep]
+        points = np.stack([xyz[0], xyz[1], xyz[2], intensity.T[keep], ring.T[keep]], axis=1)
         return points.astype(np.float32), hits.shape.T[keep].astype(np.int64)
 
     # --- annotations ----------------------------------------------------------------------------------------------

@@ -6,10 +6,12 @@ Every shape answers the same questions:
     normal(local)            outward unit normals (global frame) at surface points given in the shape's frame;
     inside(points)           which points lie in the solid (for voxelisation);
     bounds                   an oriented box around the shape (centre, half extents, yaw), for culling.
-`origin` is (3,) float64; `dirs` (..., 3) in any float dtype and of any length: a hit is at origin + t * dir, so
+
+Vectors are stored channel-first, (3, ...): x, y, z are each contiguous, which keeps numpy's loops fast.
+`origin` is (3,) float64; `dirs` (3, ...) in any float dtype and of any length: a hit is at origin + t * dir, so
 directions with camera-space z = 1 give t = depth and unit directions give t = range. The arithmetic runs in the
 dtype of `dirs`, relative to the origin, so float32 rays stay accurate to micrometres far from the global origin.
-`local` likewise takes points (..., 3) relative to a global `origin` (default: global points) and keeps their dtype.
+`local` likewise takes points (3, ...) relative to a global `origin` (default: global points) and keeps their dtype.
 """
 
 from __future__ import annotations
@@ -30,11 +32,10 @@ def box_corners(centre, half, yaw: float) -> np.ndarray:
     return np.asarray(centre, dtype=np.float64) + (_SIGNS * np.asarray(half, dtype=np.float64)) @ R.T
 
 
-def _relative(points, anchor, origin) -> np.ndarray:
-    """points - anchor, for points given relative to `origin` (None: global), in the points' dtype."""
-    points = np.asarray(points)
+def _relative(points, anchor, origin):
+    """(x, y, z) of points - anchor, for points (3, ...) given relative to `origin` (None: global), in their dtype."""
     offset = np.asarray(anchor, dtype=np.float64) - (0.0 if origin is None else np.asarray(origin, dtype=np.float64))
-    return points - offset.astype(points.dtype)
+    return points[0] - float(offset[0]), points[1] - float(offset[1]), points[2] - float(offset[2])
 
 
 def _rotate_in(x, y, yaw: float):
@@ -56,13 +57,13 @@ class Box:
         return self.centre, self.half, self.yaw
 
     def intersect(self, origin, dirs) -> np.ndarray:
-        # Slabs: the ray is inside the box between the largest entry and the smallest exit over the three axes.
+        # Slabs: the ray is inside the box between the latest entry and the earliest exit over the three axes.
         o = np.asarray(origin, dtype=np.float64) - self.centre
         ox, oy = _rotate_in(o[0], o[1], self.yaw)
-        dx, dy = _rotate_in(dirs[..., 0], dirs[..., 1], self.yaw)
+        dx, dy = _rotate_in(dirs[0], dirs[1], self.yaw)
         near = far = None
         with np.errstate(divide="ignore", invalid="ignore"):
-            for o_k, d_k, h_k in ((ox, dx, self.half[0]), (oy, dy, self.half[1]), (o[2], dirs[..., 2], self.half[2])):
+            for o_k, d_k, h_k in ((ox, dx, self.half[0]), (oy, dy, self.half[1]), (o[2], dirs[2], self.half[2])):
                 inv = np.divide(1.0, d_k, dtype=dirs.dtype)
                 t1 = (-h_k - float(o_k)) * inv
                 t2 = np.multiply(inv, h_k - float(o_k), out=inv)
@@ -78,20 +79,23 @@ class Box:
         return near
 
     def local(self, points, origin=None) -> np.ndarray:
-        p = _relative(points, self.centre, origin)
-        x, y = _rotate_in(p[..., 0], p[..., 1], self.yaw)
-        return np.stack([x, y, p[..., 2]], axis=-1)
+        x, y, z = _relative(points, self.centre, origin)
+        x, y = _rotate_in(x, y, self.yaw)
+        return np.stack([x, y, z])
 
     def normal(self, p) -> np.ndarray:
         # The face hit is the axis where the point is furthest out relative to the half extent.
-        axis = np.argmax(np.abs(p) / np.asarray(self.half, dtype=p.dtype), axis=-1)
-        side = np.sign(np.take_along_axis(p, axis[..., None], axis=-1))[..., 0]
-        faces = np.array([[float(np.cos(self.yaw)), float(np.sin(self.yaw)), 0.0],
-                          [-float(np.sin(self.yaw)), float(np.cos(self.yaw)), 0.0], [0.0, 0.0, 1.0]], dtype=p.dtype)
-        return faces[axis] * side[..., None]
+        scaled = np.abs(p) * np.array([1 / h for h in self.half], dtype=p.dtype).reshape((3,) + (1,) * (p.ndim - 1))
+        axis = np.argmax(scaled, axis=0)
+        side = np.sign(np.take_along_axis(p, axis[None], axis=0)[0])
+        c, s = float(np.cos(self.yaw)), float(np.sin(self.yaw))
+        faces = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=p.dtype)  # columns: local axes
+        return faces[:, axis] * side
 
     def inside(self, points) -> np.ndarray:
-        return (np.abs(self.local(points)) <= np.asarray(self.half)).all(axis=-1)
+        x, y, z = self.local(points)
+        hx, hy, hz = self.half
+        return (np.abs(x) <= hx) & (np.abs(y) <= hy) & (np.abs(z) <= hz)
 
 
 @dataclass(frozen=True)
@@ -110,7 +114,7 @@ class Cylinder:
 
     def intersect(self, origin, dirs) -> np.ndarray:
         ox, oy, oz = (float(v) for v in np.asarray(origin, dtype=np.float64) - (self.xy[0], self.xy[1], 0.0))
-        dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+        dx, dy, dz = dirs
         r2 = self.radius ** 2
         with np.errstate(divide="ignore", invalid="ignore"):
             # Side: closest approach of the ray to the axis in xy, then back off along the ray to the wall.
@@ -125,23 +129,23 @@ class Cylinder:
                 cx, cy = ox + t_cap * dx, oy + t_cap * dy
                 on_cap = (t_cap > 0) & (cx * cx + cy * cy <= r2)
                 t = np.where(on_cap & (t_cap < t), t_cap, t)
-        return t
+        return t.astype(dirs.dtype, copy=False)
 
     def local(self, points, origin=None) -> np.ndarray:
-        return _relative(points, (self.xy[0], self.xy[1], 0.0), origin)
+        return np.stack(_relative(points, (self.xy[0], self.xy[1], 0.0), origin))
 
     def normal(self, p) -> np.ndarray:
-        radial = np.hypot(p[..., 0], p[..., 1])
+        radial = np.hypot(p[0], p[1])
         on_side = radial > self.radius * (1 - 1e-5)
-        up = np.where(p[..., 2] > 0.5 * (self.z0 + self.z1), 1.0, -1.0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            n = np.stack([p[..., 0] / radial, p[..., 1] / radial, np.zeros_like(radial)], axis=-1)
-        cap = np.stack([np.zeros_like(up), np.zeros_like(up), up], axis=-1)
-        return np.where(on_side[..., None], n, cap).astype(p.dtype)
+            side = np.stack([p[0] / radial, p[1] / radial, np.zeros_like(radial)])
+        up = np.where(p[2] > 0.5 * (self.z0 + self.z1), 1.0, -1.0).astype(p.dtype)
+        cap = np.stack([np.zeros_like(up), np.zeros_like(up), up])
+        return np.where(on_side, side, cap)
 
     def inside(self, points) -> np.ndarray:
-        p = self.local(points)
-        return (p[..., 0] ** 2 + p[..., 1] ** 2 <= self.radius ** 2) & (p[..., 2] >= self.z0) & (p[..., 2] <= self.z1)
+        x, y, z = self.local(points)
+        return (x * x + y * y <= self.radius ** 2) & (z >= self.z0) & (z <= self.z1)
 
 
 @dataclass(frozen=True)
@@ -158,22 +162,23 @@ class Sphere:
 
     def intersect(self, origin, dirs) -> np.ndarray:
         ox, oy, oz = (float(v) for v in np.asarray(origin, dtype=np.float64) - self.centre)
-        dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
+        dx, dy, dz = dirs
         with np.errstate(divide="ignore", invalid="ignore"):
             a = dx * dx + dy * dy + dz * dz
             tc = -(ox * dx + oy * dy + oz * dz) / a
             px, py, pz = ox + tc * dx, oy + tc * dy, oz + tc * dz
             t = tc - np.sqrt((self.radius ** 2 - (px * px + py * py + pz * pz)) / a)
-        return np.where(t > 0, t, np.inf)
+        return np.where(t > 0, t, np.inf).astype(dirs.dtype, copy=False)
 
     def local(self, points, origin=None) -> np.ndarray:
-        return _relative(points, self.centre, origin)
+        return np.stack(_relative(points, self.centre, origin))
 
     def normal(self, p) -> np.ndarray:
         return p * (1.0 / self.radius)
 
     def inside(self, points) -> np.ndarray:
-        return (self.local(points) ** 2).sum(axis=-1) <= self.radius ** 2
+        x, y, z = self.local(points)
+        return x * x + y * y + z * z <= self.radius ** 2
 
 
 @dataclass(frozen=True)
@@ -184,16 +189,17 @@ class Ground:
 
     def intersect(self, origin, dirs) -> np.ndarray:
         with np.errstate(divide="ignore", invalid="ignore"):
-            t = -float(origin[2]) / dirs[..., 2]
-        return np.where(t > 0, t, np.inf)
+            t = np.divide(-float(origin[2]), dirs[2], dtype=dirs.dtype)
+        t[~(t > 0)] = np.inf
+        return t
 
     def local(self, points, origin=None) -> np.ndarray:
-        return _relative(points, (0.0, 0.0, 0.0), origin)
+        return np.stack(_relative(points, (0.0, 0.0, 0.0), origin))
 
     def normal(self, p) -> np.ndarray:
-        n = np.zeros(np.shape(p), dtype=np.asarray(p).dtype)
-        n[..., 2] = 1.0
+        n = np.zeros_like(p)
+        n[2] = 1.0
         return n
 
     def inside(self, points) -> np.ndarray:
-        return np.zeros(np.shape(points)[:-1], dtype=bool)
+        return np.zeros(np.shape(points)[1:], dtype=bool)

@@ -26,7 +26,7 @@ def _params(root: str) -> dict:
         return json.load(f)
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=2)  # a scene holds its cameras' ray grids, ~140 MB at 1600 x 900
 def _scene(seed: int, index: int, samples: int, image_size: tuple[int, int]) -> SyntheticScene:
     return SyntheticScene(seed, index, samples, image_size)
 
