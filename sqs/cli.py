@@ -5,6 +5,7 @@
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
     sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
     sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+    sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
 
 Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
 message names the failing stage, sample or file).
@@ -85,6 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Show, per stage, whether its output for the current parameters exists.")
     pipeline_options(p, positional=True)
     p.set_defaults(func=cmd_status)
+
+    p = verbs.add_parser("inspect", help="summarise an ingest output and draw one sample",
+                         description="Print what an ingest output folder holds (samples per split, shards, "
+                                     "quarantined inputs, LiDAR coverage) and write a picture of one sample: "
+                                     "each camera beside its projected LiDAR depth.")
+    p.add_argument("dataset", metavar="DATASET_DIR", help="an ingest output folder (with samples.parquet)")
+    p.add_argument("--sample", default="0", help="row index or sample token (0)")
+    p.add_argument("--out", default=None, metavar="FILE.png", help="where to write the picture")
+    p.set_defaults(func=cmd_inspect)
     return parser
 
 
@@ -176,6 +186,39 @@ def cmd_status(args, stages=None) -> int:
     print(f"{graph.name} in {store.uri}")
     run_id, rows = pipeline_status(graph, store)
     print(format_status(rows, run_id))
+    return 0
+
+
+def cmd_inspect(args, stages=None) -> int:
+    from collections import Counter
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    from sqs.data.dataset import ShardDataset
+    from sqs.data.preview import camera_sheet, write_png
+
+    root = Path(args.dataset)
+    ds = ShardDataset(root)
+    splits = Counter(row["split"] for row in ds.rows)
+    shards = sorted({row["shard"] for row in ds.rows})
+    quarantined = pq.read_table(root / "quarantine.parquet") if (root / "quarantine.parquet").exists() else None
+    print(f"{root}: {len(ds)} samples ({', '.join(f'{k} {v}' for k, v in sorted(splits.items()))}) in "
+          f"{len(shards)} shards; {0 if quarantined is None else len(quarantined)} quarantined inputs")
+    index = int(args.sample) if args.sample.isdigit() else next(
+        (i for i, row in enumerate(ds.rows) if row["token"] == args.sample), None)
+    if index is None or not 0 <= index < len(ds):
+        raise ValueError(f"{root}: no sample {args.sample!r} (rows 0..{len(ds) - 1} or a token)")
+    item = ds[index]
+    depth = item["depth"].numpy()
+    boxes = item["boxes"]["labels"]
+    print(f"sample {item['token']} ({ds.rows[index]['scene']}, {ds.rows[index]['split']}): "
+          f"{len(boxes)} boxes, {100 * (depth > 0).mean():.2f} % of pixels with a LiDAR return, "
+          f"depth {depth[depth > 0].min():.1f}-{depth.max():.1f} m" if (depth > 0).any() else "no LiDAR returns")
+    out = Path(args.out or f"{item['token']}.png")
+    cameras = ShardDataset.cameras_of(root, ds.rows[index]["shard"])
+    write_png(out, camera_sheet(item["images"].numpy(), depth, cameras))
+    print(f"wrote {out}")
     return 0
 
 

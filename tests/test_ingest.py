@@ -326,3 +326,18 @@ def test_boxes_are_where_the_scene_put_them(synthetic):
                 assert rows.min() + 0.5 >= v.min() - 1 and rows.max() + 0.5 <= v.max() + 1, (cam.channel, a)
                 checked += 1
     assert checked >= 5
+
+
+def test_inspect_draws_every_camera_beside_its_depth(ray_session, synthetic, tmp_path, capsys):
+    import cv2
+
+    from sqs.cli import main
+
+    out = tmp_path / "out"
+    _ingest(synthetic, out)
+    png = tmp_path / "sample.png"
+    assert main(["inspect", str(out), "--sample", "1", "--out", str(png)]) == 0
+    assert "12 samples (train 6, val 6) in 3 shards; 0 quarantined" in capsys.readouterr().out
+    picture = cv2.imread(str(png))
+    assert picture.shape == (6 * SHARD[0], 2 * SHARD[1], 3)
+    assert main(["inspect", str(out), "--sample", "99"]) == 1

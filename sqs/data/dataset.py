@@ -51,6 +51,11 @@ class ShardDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.rows)
 
+    @staticmethod
+    def cameras_of(root: str | Path, shard: str) -> list[str]:
+        """The camera channels of a shard, in array order."""
+        return list(zarr.open_group(str(Path(root) / "shards" / shard), mode="r").attrs["cameras"])
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = epoch
 
