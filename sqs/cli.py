@@ -1,10 +1,12 @@
 """The `sqs` command line: one verb per job, each with --help.
 
     sqs synth  --out DIR [--scenes N] [--samples-per-scene M] [--seed S] [--image-size HxW]
-    sqs ingest --source DIR --format nuscenes|mmdet3d --out DIR [--image-size HxW] [--shard-size N] ...
+    sqs ingest --source DIR --format nuscenes|mmdet3d|mcap --out DIR [--image-size HxW] [--shard-size N] ...
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
     sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
     sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+    sqs convert-mcap --source DIR --out DIR [--version V]
+    sqs export-mcap RUN_STAGE_DIR --out FILE.mcap
     sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
 
 Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
@@ -44,10 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_synth)
 
     p = verbs.add_parser("ingest", help="dataset -> zarr shards with LiDAR depth",
-                         description="Convert nuScenes tables or mmdet3d infos into zarr shards, samples.parquet, "
-                                     "quarantine.parquet and manifest.json under --out.")
-    p.add_argument("--source", required=True, help="dataset root")
-    p.add_argument("--format", required=True, choices=["nuscenes", "mmdet3d"])
+                         description="Convert nuScenes tables, mmdet3d infos or MCAP recordings into zarr shards, "
+                                     "samples.parquet, quarantine.parquet and manifest.json under --out.")
+    p.add_argument("--source", required=True, help="dataset root (mcap: a folder of .mcap files, or one)")
+    p.add_argument("--format", required=True, choices=["nuscenes", "mmdet3d", "mcap"])
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--image-size", type=image_size, default=(256, 704), metavar="HxW", help="shard images (256x704)")
     p.add_argument("--shard-size", type=positive_int, default=32, help="samples per shard (32)")
@@ -56,6 +58,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occupancy-root", default=None, help="SurroundOcc samples folder")
     p.add_argument("--version", default=None, help="nuScenes table folder, e.g. v1.0-trainval")
     p.set_defaults(func=cmd_ingest)
+
+    p = verbs.add_parser("convert-mcap", help="nuScenes-layout dataset -> one MCAP per scene",
+                         description="Write each scene's keyframes as an MCAP file in the layout of foxglove's "
+                                     "nuScenes converter (protobuf foxglove.* messages), plus splits.json.")
+    p.add_argument("--source", required=True, help="nuScenes-layout dataset root (real or `sqs synth`)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only one)")
+    p.set_defaults(func=cmd_convert_mcap)
+
+    p = verbs.add_parser("export-mcap", help="a stage's results -> one MCAP for Foxglove",
+                         description="Write what a stage folder holds (now: an ingest output's images, LiDAR "
+                                     "depth, boxes, occupancy and frames) as one MCAP file, scene after scene.")
+    p.add_argument("stage_dir", metavar="RUN_STAGE_DIR", help="<run root>/<stage>/<key>/, or an ingest --out folder")
+    p.add_argument("--out", required=True, metavar="FILE.mcap", help="output file")
+    p.set_defaults(func=cmd_export_mcap)
 
     def pipeline_options(p, positional: bool):
         if positional:
@@ -140,6 +157,25 @@ def cmd_ingest(args, stages=None) -> int:
     _init_ray()
     ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
            workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+    return 0
+
+
+def cmd_convert_mcap(args, stages=None) -> int:
+    from sqs.data.mcap_convert import convert_dataset
+
+    summary = convert_dataset(args.source, args.out, version=args.version)
+    print(f"convert-mcap: {summary['keyframes']} keyframes in {summary['recordings']} recordings in "
+          f"{summary['seconds']:.1f} s -> {args.out} ({', '.join(summary['messages'])})")
+    return 0
+
+
+def cmd_export_mcap(args, stages=None) -> int:
+    from sqs.data.mcap_export import export_mcap
+
+    summary = export_mcap(args.stage_dir, args.out)
+    topics = len(summary["messages"])
+    print(f"export-mcap: {summary['samples']} samples of {summary['scenes']} scenes, "
+          f"{sum(summary['messages'].values())} messages on {topics} topics -> {args.out}")
     return 0
 
 

@@ -103,7 +103,7 @@ def test_synth_then_ingest_with_and_without_strict(ray_session, tmp_path, capsys
     syn, out = tmp_path / "syn", tmp_path / "ing"
     assert main(["synth", "--out", str(syn), "--scenes", "1", "--samples-per-scene", "2",
                  "--image-size", "90x160"]) == 0
-    assert '"keyframes": 2' in capsys.readouterr().out
+    assert 'synth: 2 keyframes (1 scenes x 2)' in capsys.readouterr().out
     next(syn.glob("samples/CAM_FRONT/*.jpg")).unlink()  # one sample loses an image: it is quarantined
     ingest = ["ingest", "--source", str(syn), "--format", "nuscenes", "--out", str(out), "--image-size", "64x176",
               "--shard-size", "8", "--occupancy-root", str(syn / "surroundocc" / "samples")]

@@ -5,6 +5,11 @@
     out/samples.parquet               one row per sample: token, scene, timestamp, split, shard, row, boxes
     out/quarantine.parquet            every input that could not be used: sample, file, field, reason, action
     out/manifest.json                 parameters, counts, shards, timings
+
+MCAP recordings are first extracted into `out/mcap_cache/` (their keyframe JPEGs and sweeps as files, see
+`sqs.data.mcap_reader`), so every format reaches the shard tasks as files; the cache is removed once the shards
+are written.
+
 A shard's key hashes its sample tokens and the parameters, so a rerun skips the shards that are complete and
 rewrites only what changed. Bad input never stops the run: it is quarantined with its reason and the rest lands.
 """
@@ -15,6 +20,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -25,7 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from sqs.data import mmdet3d, nuscenes
+from sqs.data import mcap_reader, mmdet3d, nuscenes
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.depth import project_depths
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
@@ -35,6 +41,7 @@ from sqs.data.sample import BadInput, BadInputError, Sample
 from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
 
 SKIPPED = "sample skipped"
+MCAP_CACHE = "mcap_cache"  # under the ingest output: MCAP images and sweeps extracted for the shard tasks
 KEPT_WITHOUT_OCCUPANCY = "sample kept, occupancy set to ignore"
 
 
@@ -80,14 +87,22 @@ class IngestSummary:
 
 
 def read_source(source: str | Path, fmt: str, version: str | None = None, occupancy_root: str | Path | None = None,
-                cameras: list[str] | None = None) -> tuple[list[Sample], list[BadInput]]:
-    """The samples of a dataset and the inputs its reader could not use."""
+                cameras: list[str] | None = None,
+                cache: str | Path | None = None) -> tuple[list[Sample], list[BadInput]]:
+    """The samples of a dataset and the inputs its reader could not use.
+
+    `cache` is where the `mcap` reader extracts a recording's images and sweeps (required for that format only).
+    """
     if fmt == "nuscenes":
         items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras)
     elif fmt == "mmdet3d":
         items = mmdet3d.read_samples(source, occupancy_root, cameras)
+    elif fmt == "mcap":
+        if cache is None:
+            raise ValueError("the mcap reader needs a cache folder to extract images and sweeps into")
+        items = mcap_reader.read_samples(source, cache, occupancy_root, cameras)
     else:
-        raise ValueError(f"unknown ingest format {fmt!r}; expected 'nuscenes' or 'mmdet3d'")
+        raise ValueError(f"unknown ingest format {fmt!r}; expected 'nuscenes', 'mmdet3d' or 'mcap'")
     samples, bad = [], []
     for item in items:
         (samples if isinstance(item, Sample) else bad).append(item)
@@ -105,7 +120,7 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
            workers: int | None = None, strict: bool = False, depth_range=(1.0, 50.0),
            occupancy_root: str | Path | None = None, version: str | None = None,
            cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True) -> IngestSummary:
-    """Turn `source` (nuScenes tables or mmdet3d infos) into shards under `out`; see the module docstring.
+    """Turn `source` (nuScenes tables, mmdet3d infos or MCAP recordings) into shards under `out` (see the module).
 
     Runs one Ray task per shard, at most `workers` at once (default: the cluster's CPUs). Raises `ValueError`
     after writing everything if `strict` and anything was quarantined.
@@ -122,7 +137,7 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     if leftovers:
         say(f"ingest: removed {len(leftovers)} partial shard(s) left by a killed writer")
 
-    samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras))
+    samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras), out / MCAP_CACHE)
     quarantine = [_record(b, SKIPPED) for b in bad]
     groups = [samples[i:i + shard_size] for i in range(0, len(samples), shard_size)]
     names = [f"shard_{i:05d}_{_shard_key(g, params)}.zarr" for i, g in enumerate(groups)]
@@ -146,6 +161,7 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
         seconds=time.perf_counter() - start, out=str(out), quarantine=quarantine,
     )
     _write_manifest(out / "manifest.json", source, params, shard_size, names, summary)
+    shutil.rmtree(out / MCAP_CACHE, ignore_errors=True)  # every shard that needed it is written
     say(str(summary))
     if strict and quarantine:
         raise ValueError(f"ingest --strict: {len(quarantine)} inputs quarantined, first: "
@@ -219,8 +235,6 @@ def _existing(path: Path) -> dict | None:
 
 def _remove_other_shards(shard_dir: Path, keep: set[str]) -> None:
     """Shards of an earlier ingest with other samples or parameters would be orphans beside samples.parquet."""
-    import shutil
-
     for p in shard_dir.glob("shard_*.zarr"):
         if p.name not in keep and TMP_MARK not in p.name:
             shutil.rmtree(p, ignore_errors=True)

@@ -1,0 +1,533 @@
+"""Read MCAP recordings in foxglove's nuScenes layout into keyframe `Sample`s (`sqs ingest --format mcap`).
+
+    read_samples(source, cache, occupancy_root=None, cameras=None) -> iterator of Sample | BadInput
+
+`source` is a folder of `*.mcap` files (searched recursively) or one file. Topics and frame ids are matched
+case-insensitively (the converter lower-cased them in 2026; older files have `/CAM_FRONT/...`, `/LIDAR_TOP`).
+
+Keyframes. A keyframe is a `/lidar_top` message; where the recording has `/markers/annotations`, only the LiDAR
+messages logged at the same log time as an annotation update are keyframes (the converter logs a keyframe's
+messages at its LiDAR time and writes one annotation update per keyframe; sweeps between keyframes have none).
+Each camera's image is the one nearest in its own `timestamp` to the LiDAR's, within `MAX_CAMERA_GAP_NS`, with the
+intrinsics of that camera's nearest `camera_info`.
+
+Poses. `map -> base_link` transforms on `/tf` make the ego track; the pose at a time is the stored one when a
+transform has that exact timestamp, else translation linear and rotation slerp between its neighbours (or
+extrapolated from the two nearest), and an error when the nearest is further than `MAX_POSE_GAP_NS`. The converter
+writes no ego pose at a keyframe camera's time, so this interpolation is what rebuilds the devkit's chain
+camera -> ego(t_cam) -> global -> ego(t_lidar) -> LiDAR; `base_link -> <sensor>` transforms give the calibrations.
+The sample's LiDAR frame is the point cloud's `frame_id`.
+
+Labels. Boxes come from the keyframe's annotation update (cubes in the `map` frame, size x/y/z = length, width,
+height); velocities from the same entity id in the neighbouring keyframes, by the devkit's rule. The entity's
+`category`, `token` and `num_lidar_pts` metadata are used when present; without them the box token is
+`<entity id>@<LiDAR us>` and num_lidar_pts is -1 (unknown). Sample tokens come from the `sqs-keyframes` metadata
+(`sqs convert-mcap` writes it), else `<scene>@<LiDAR us>`; splits from `<source>/splits.json` (the tables'
+format), else the devkit's mini lists, else "unknown".
+
+Feeding ingest. A recording's keyframe JPEGs and sweeps are extracted into `cache/<recording>/<CHANNEL>/<us>.jpg`
+and `.../LIDAR_TOP/<us>.pcd.bin` (written whole, then renamed), and the Samples point at those files, so the rest
+of ingest reads them exactly as it reads a nuScenes tree. The reader makes two passes over a recording: the first
+decodes everything but keeps only times and small messages; the second extracts just the matched images and
+sweeps (a recording with sweeps holds ten times more sensor data than its keyframes use).
+
+Damage. MCAP is read as a stream (a truncated file has no summary to seek with), with chunk CRCs checked. A read
+that fails midway (truncation, a corrupt chunk, a bad CRC) ends the recording there: everything before it is
+used, and one `BadInput` for the file says after which message it failed and how many declared keyframes are lost.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
+
+from sqs.data import foxglove as fg
+from sqs.data.card import NUSCENES_CAMERAS
+from sqs.data.geometry import invert, transform
+from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, MINI_SPLITS
+from sqs.data.sample import BadInput, BadInputError, Boxes, Camera, Sample
+
+MAX_CAMERA_GAP_NS = 100_000_000  # an image further than this from the LiDAR sweep belongs to another keyframe
+MAX_POSE_GAP_NS = 250_000_000  # half the keyframe interval: interpolating further than this is guessing
+LIDAR = "LIDAR_TOP"
+UNKNOWN_LIDAR_PTS = -1
+
+
+def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Path | None = None,
+                 cameras: list[str] | None = None) -> Iterator[Sample | BadInput]:
+    """Every keyframe of every recording under `source`, in file order then time order; see the module docstring.
+
+    Images and sweeps are extracted under `cache`; `occupancy_root` holds SurroundOcc files named
+    `<log>__LIDAR_TOP__<us>.pcd.bin.npy`, found by their LiDAR timestamp.
+    """
+    source = Path(source)
+    files = [source] if source.is_file() else sorted(source.rglob("*.mcap"))
+    if not files:
+        raise FileNotFoundError(f"{source}: no .mcap recordings")
+    base = source.parent if source.is_file() else source
+    splits = _splits(base / "splits.json")
+    occupancy = _occupancy_index(occupancy_root) if occupancy_root else None
+    for path in files:
+        folder = Path(cache) / path.relative_to(base).with_suffix("")
+        yield from read_recording(path, folder, list(cameras or NUSCENES_CAMERAS), splits, occupancy,
+                                  Path(occupancy_root) if occupancy_root else None)
+
+
+def _splits(path: Path) -> dict[str, str]:
+    """scene name -> split, from a `splits.json` ({split: [scene names]}) when there is one, else the mini lists."""
+    named = MINI_SPLITS
+    if path.is_file():
+        with open(path) as f:
+            named = json.load(f)
+    return {scene: split for split, scenes in named.items() for scene in scenes}
+
+
+def _occupancy_index(root: str | Path) -> dict[int, str]:
+    """LiDAR timestamp (us) -> SurroundOcc file, from names `<log>__LIDAR_TOP__<us>.pcd.bin.npy`."""
+    index = {}
+    for p in Path(root).glob("*.npy"):
+        stamp = p.name.split("__")[-1].split(".")[0]
+        if stamp.isdigit():
+            index[int(stamp)] = str(p)
+    return index
+
+
+# --- the first pass: what a recording holds ---------------------------------------------------------------------
+
+@dataclass
+class SensorMessage:
+    """Where one image or sweep is in the stream, and its sensor time; `problem` says why it cannot be used."""
+
+    ordinal: int  # the message's position in the file, counting every message from 0
+    stamp_ns: int  # the message's own `timestamp` (the sensor's time)
+    log_ns: int
+    frame: str  # lower-case frame id
+    problem: str = ""
+
+
+class PoseTrack:
+    """Timed poses of one child frame in one parent frame, looked up at any time (see the module docstring)."""
+
+    def __init__(self):
+        self.poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t_ns -> (translation (3,), rotation w,x,y,z)
+        self._times = None
+
+    def add(self, t_ns: int, translation: np.ndarray, rotation: np.ndarray) -> None:
+        """A pose at `t_ns`; a second one at the same instant (the converter repeats none) is ignored."""
+        self.poses.setdefault(int(t_ns), (translation, rotation))
+        self._times = None
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def times(self) -> np.ndarray:
+        if self._times is None:
+            self._times = np.array(sorted(self.poses), dtype=np.int64)
+        return self._times
+
+    def nearest(self, t_ns: int) -> np.ndarray:
+        """(4, 4) the stored pose nearest in time (for calibrations, which do not move)."""
+        times = self.times()
+        i = int(np.argmin(np.abs(times - t_ns)))
+        return transform(self.poses[int(times[i])][1], self.poses[int(times[i])][0])
+
+    def at(self, t_ns: int, max_gap_ns: int = MAX_POSE_GAP_NS) -> np.ndarray:
+        """(4, 4) child -> parent at `t_ns`: exact at a stored time, else interpolated (or extrapolated) from the two
+        nearest; ValueError when no pose lies within `max_gap_ns`."""
+        times = self.times()
+        if t_ns in self.poses:
+            translation, rotation = self.poses[t_ns]
+            return transform(rotation, translation)
+        gap = int(np.min(np.abs(times - t_ns)))
+        if gap > max_gap_ns:
+            raise ValueError(f"no ego pose within {max_gap_ns / 1e9:.3f} s of t={t_ns / 1e9:.6f} s "
+                             f"(nearest is {gap / 1e9:.3f} s away)")
+        if len(times) == 1:
+            translation, rotation = self.poses[int(times[0])]
+            return transform(rotation, translation)
+        i = int(np.clip(np.searchsorted(times, t_ns), 1, len(times) - 1))  # times[i-1] < t < times[i] inside
+        t0, t1 = int(times[i - 1]), int(times[i])
+        (p0, q0), (p1, q1) = self.poses[t0], self.poses[t1]
+        a = (t_ns - t0) / (t1 - t0)
+        return transform(slerp(q0, q1, a), p0 + a * (p1 - p0))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
+    """Spherical interpolation of unit quaternions (w, x, y, z) at fraction `a` (outside [0, 1] extrapolates)."""
+    q0, q1 = np.asarray(q0, float) / np.linalg.norm(q0), np.asarray(q1, float) / np.linalg.norm(q1)
+    dot = float(q0 @ q1)
+    if dot < 0:  # q and -q are one rotation: take the short way round
+        q1, dot = -q1, -dot
+    if dot > 0.9995:  # nearly parallel: the linear path is exact to rounding and avoids dividing by sin(0)
+        q = q0 + a * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - a) * theta) * q0 + np.sin(a * theta) * q1) / np.sin(theta)
+
+
+@dataclass
+class Recording:
+    """The first pass over one file: times and small messages, not the images or sweeps themselves."""
+
+    path: Path
+    info: dict[str, str] = field(default_factory=dict)  # scene-info metadata
+    declared: dict[int, str] = field(default_factory=dict)  # LiDAR us -> sample token, from sqs-keyframes
+    lidar: list[SensorMessage] = field(default_factory=list)
+    images: dict[str, list[SensorMessage]] = field(default_factory=dict)  # channel -> messages
+    calibrations: dict[str, list[tuple[int, np.ndarray, int, int]]] = field(default_factory=dict)  # (t, K, w, h)
+    ego: PoseTrack = field(default_factory=PoseTrack)
+    sensors: dict[str, PoseTrack] = field(default_factory=dict)  # lower-case frame -> base_link <- frame
+    annotations: dict[int, list] = field(default_factory=dict)  # log time -> SceneEntity list
+    has_annotations: bool = False
+    messages: int = 0
+    failure: str = ""  # why the read stopped early, "" when the file was read to its end
+    ignored: list[str] = field(default_factory=list)  # topics of the layout whose schema was not the expected one
+    last: str = ""  # the last message read: topic and log time
+
+
+def _topic_kinds(cameras: list[str]) -> dict[str, tuple[str, str, str]]:
+    """lower-case topic -> (kind, channel, expected schema)."""
+    kinds = {fg.TF_TOPIC: ("tf", "", ""), fg.LIDAR_TOPIC: ("lidar", LIDAR, "foxglove.PointCloud"),
+             fg.ANNOTATIONS_TOPIC: ("annotations", "", "foxglove.SceneUpdate")}
+    for channel in cameras:
+        kinds[fg.image_topic(channel)] = ("image", channel, "foxglove.CompressedImage")
+        kinds[fg.calibration_topic(channel)] = ("calibration", channel, "foxglove.CameraCalibration")
+    return kinds
+
+
+def _stream(path: Path, kinds: dict, rec: Recording | None = None, wanted: set[int] | None = None):
+    """Yield (ordinal, kind, channel, log time ns, decoded message) for the messages on `kinds`' topics (only the
+    `wanted` ordinals, if given), in file order.
+
+    Metadata records go into `rec`. A read that fails stops the iteration and is recorded in `rec.failure`: the
+    stream reader and the decoder raise whatever the damaged bytes provoke (EndOfFile, struct.error, a zstd error,
+    a CRC mismatch, a protobuf DecodeError), and all of them mean the same thing here.
+    """
+    schemas, channels, decoders = {}, {}, {}
+    factory = DecoderFactory()
+    ordinal = 0
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Metadata) and rec is not None:
+                    _metadata(rec, record)
+                elif isinstance(record, Message):
+                    channel = channels[record.channel_id]
+                    kind = kinds.get(channel.topic.lower())
+                    if kind is not None and channel.id not in decoders:
+                        decoders[channel.id] = _decoder(factory, channel, schemas.get(channel.schema_id), kind, rec)
+                    decode = decoders.get(channel.id)
+                    if decode is not None and (wanted is None or ordinal in wanted):
+                        yield ordinal, kind[0], kind[1], record.log_time, decode(record.data)
+                    if rec is not None:
+                        rec.messages, rec.last = ordinal + 1, f"{channel.topic}, log time {record.log_time / 1e9:.6f} s"
+                    ordinal += 1
+        except Exception as e:  # noqa: BLE001 - see the docstring: any failure means the rest is unreadable
+            if rec is not None:
+                rec.failure = "unexpected end of file" if isinstance(e, EndOfFile) else f"{type(e).__name__}: {e}"
+
+
+def _decoder(factory: DecoderFactory, channel: Channel, schema: Schema | None, kind: tuple, rec: Recording | None):
+    """The protobuf decoder of a channel, or None (noted in `rec.ignored`) when its schema is not the expected one."""
+    name = schema.name if schema is not None else ""
+    expected = (kind[2],) if kind[2] else ("foxglove.FrameTransform", "foxglove.FrameTransforms")
+    decode = factory.decoder_for(channel.message_encoding, schema) if name in expected else None
+    if decode is None and rec is not None:
+        rec.ignored.append(f"topic {channel.topic} has schema {name or 'none'!r} "
+                           f"({channel.message_encoding}), expected {' or '.join(expected)} (protobuf); ignored")
+    return decode
+
+
+def _metadata(rec: Recording, record: Metadata) -> None:
+    if record.name == fg.SCENE_INFO:
+        rec.info = dict(record.metadata)
+    elif record.name == fg.KEYFRAMES:
+        rec.declared = {int(k): v for k, v in record.metadata.items()}
+
+
+def index_recording(path: Path, cameras: list[str]) -> Recording:
+    """The first pass: sensor message times, calibrations, poses and annotations of one file."""
+    rec = Recording(path)
+    for ordinal, kind, channel, log_ns, msg in _stream(path, _topic_kinds(cameras), rec):
+        if kind == "tf":
+            for tf in (msg.transforms if hasattr(msg, "transforms") else [msg]):
+                _add_transform(rec, tf)
+        elif kind == "image":
+            problem = "" if msg.format.lower() in ("jpeg", "jpg") else f"image format {msg.format!r}, expected jpeg"
+            rec.images.setdefault(channel, []).append(SensorMessage(
+                ordinal, msg.timestamp.ToNanoseconds(), log_ns, (msg.frame_id or channel).lower(), problem))
+        elif kind == "calibration":
+            rec.calibrations.setdefault(channel, []).append(
+                (msg.timestamp.ToNanoseconds(), np.asarray(msg.K, dtype=np.float64), msg.width, msg.height))
+        elif kind == "lidar":
+            try:
+                _point_dtype(msg)
+                problem = ""
+            except ValueError as e:
+                problem = str(e)
+            rec.lidar.append(SensorMessage(ordinal, msg.timestamp.ToNanoseconds(), log_ns,
+                                           (msg.frame_id or LIDAR).lower(), problem))
+        elif kind == "annotations":
+            rec.has_annotations = True
+            rec.annotations[log_ns] = list(msg.entities)
+    return rec
+
+
+def _quat(q) -> np.ndarray:
+    """A Foxglove quaternion as w, x, y, z; the all-zero default of an unset field is the identity."""
+    wxyz = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
+    return wxyz if np.any(wxyz) else np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def _add_transform(rec: Recording, tf) -> None:
+    parent, child = tf.parent_frame_id.lower(), tf.child_frame_id.lower()
+    translation = np.array([tf.translation.x, tf.translation.y, tf.translation.z], dtype=np.float64)
+    t_ns = tf.timestamp.ToNanoseconds()
+    if parent == fg.MAP_FRAME and child == fg.EGO_FRAME:
+        rec.ego.add(t_ns, translation, _quat(tf.rotation))
+    elif parent == fg.EGO_FRAME:
+        rec.sensors.setdefault(child, PoseTrack()).add(t_ns, translation, _quat(tf.rotation))
+
+
+_NUMPY_TYPES = {v: k for k, v in fg.NUMERIC_TYPES.items()}
+
+
+def _point_dtype(msg) -> np.dtype:
+    """The numpy dtype of one point of a PointCloud; ValueError if it lacks float x, y, z."""
+    names, formats, offsets = [], [], []
+    for f in msg.fields:
+        if f.type in _NUMPY_TYPES:
+            names.append(f.name.lower())
+            formats.append(_NUMPY_TYPES[f.type])
+            offsets.append(f.offset)
+    if not {"x", "y", "z"} <= set(names):
+        raise ValueError(f"point cloud fields {[f.name for f in msg.fields]} lack x, y, z")
+    if msg.point_stride <= 0 or len(msg.data) % msg.point_stride:
+        raise ValueError(f"point cloud of {len(msg.data)} bytes is not a whole number of "
+                         f"{msg.point_stride}-byte points")
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": msg.point_stride})
+
+
+def sweep_points(msg) -> np.ndarray:
+    """(N, 5) float32 x, y, z, intensity, ring of a PointCloud in its frame (intensity and ring 0 when absent)."""
+    records = np.frombuffer(msg.data, dtype=_point_dtype(msg))
+    points = np.zeros((len(records), 5), dtype=np.float32)
+    for i, name in enumerate(("x", "y", "z", "intensity", "ring")):
+        if name in records.dtype.names:
+            points[:, i] = records[name]
+    if msg.HasField("pose"):  # the cloud's origin in its frame; identity for the converter
+        p = msg.pose
+        T = transform(_quat(p.orientation), [p.position.x, p.position.y, p.position.z])
+        if not np.allclose(T, np.eye(4)):
+            points[:, :3] = points[:, :3] @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
+    return points
+
+
+# --- keyframes -> samples ---------------------------------------------------------------------------------------
+
+def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str, str],
+                   occupancy: dict[int, str] | None = None,
+                   occupancy_root: Path | None = None) -> list[Sample | BadInput]:
+    """One recording's keyframes as Samples (their files extracted under `cache`), and what could not be used."""
+    rec = index_recording(path, cameras)
+    scene = rec.info.get("name") or path.stem
+    annotated = set(rec.annotations)
+    keyframes = [m for m in rec.lidar if not rec.has_annotations or m.log_ns in annotated]
+    velocities = _velocities(rec, keyframes)
+    out: list[Sample | BadInput] = []
+    wanted: dict[int, Path] = {}
+    for lidar in keyframes:
+        stamp_us = lidar.stamp_ns // 1000
+        token = rec.declared.get(stamp_us) or f"{scene}@{stamp_us}"
+        try:
+            sample, files = _sample(rec, lidar, token, scene, cameras, cache, velocities)
+        except BadInputError as e:
+            out.append(e.bad)
+            continue
+        sample.split = splits.get(scene, "unknown")
+        if occupancy is not None:  # a missing file is quarantined by ingest as "file not found", naming this pattern
+            expected = occupancy_root / f"*__{LIDAR}__{stamp_us}.pcd.bin.npy"
+            sample.occupancy_path = occupancy.get(stamp_us) or str(expected)
+        wanted.update(files)
+        out.append(sample)
+    _extract(rec, cameras, wanted)
+    out += [BadInput("", str(path), "mcap", note) for note in rec.ignored]
+    if rec.failure or not rec.messages:
+        out.append(_damage(rec, out))
+    return out
+
+
+class _Unusable(Exception):
+    """A part of a keyframe that cannot be used, as (field, reason); `_sample` makes it a BadInput."""
+
+
+def _sample(rec: Recording, lidar: SensorMessage, token: str, scene: str, cameras: list[str], cache: Path,
+            velocities: dict) -> tuple[Sample, dict[int, Path]]:
+    """The keyframe at `lidar` and the files to extract for it ({message ordinal: cache path}); BadInputError
+    naming the sample, the recording and the field when a part is missing or unusable."""
+    try:
+        if lidar.problem:
+            raise _Unusable(f"{LIDAR}.points", lidar.problem)
+        lidar2ego = _calibration(rec, lidar.frame, lidar.stamp_ns, LIDAR)
+        ego2global = _ego_pose(rec, lidar.stamp_ns, LIDAR)
+        global2lidar = invert(ego2global @ lidar2ego)
+        stamp_us = lidar.stamp_ns // 1000
+        files = {lidar.ordinal: cache / LIDAR / f"{stamp_us}.pcd.bin"}
+        cams = []
+        for channel in cameras:
+            image, camera = _camera(rec, channel, lidar.stamp_ns, global2lidar, cache)
+            files[image.ordinal] = Path(camera.path)
+            cams.append(camera)
+        try:
+            boxes = _boxes(rec.annotations.get(lidar.log_ns, []), global2lidar, velocities, stamp_us)
+        except ValueError as e:
+            raise _Unusable("markers/annotations", str(e)) from None
+    except _Unusable as e:
+        raise BadInputError(BadInput(token, str(rec.path), *e.args)) from None
+    sample = Sample(token=token, scene=scene, timestamp=stamp_us, split="unknown", lidar_path=str(files[lidar.ordinal]),
+                    lidar2ego=lidar2ego, ego2global=ego2global, cameras=cams, boxes=boxes)
+    return sample, files
+
+
+def _calibration(rec: Recording, frame: str, t_ns: int, channel: str) -> np.ndarray:
+    """(4, 4) sensor -> ego of `frame` (its base_link -> frame transform nearest in time)."""
+    if frame not in rec.sensors:
+        raise _Unusable(f"{channel}.calibration", f"no base_link -> {frame} transform on /tf")
+    return rec.sensors[frame].nearest(t_ns)
+
+
+def _ego_pose(rec: Recording, t_ns: int, channel: str) -> np.ndarray:
+    """(4, 4) ego -> global at `t_ns`, interpolated on the ego track."""
+    if not len(rec.ego):
+        raise _Unusable(f"{channel}.ego_pose", "no map -> base_link transform on /tf")
+    try:
+        return rec.ego.at(t_ns)
+    except ValueError as e:
+        raise _Unusable(f"{channel}.ego_pose", str(e)) from None
+
+
+def _camera(rec: Recording, channel: str, lidar_ns: int, global2lidar: np.ndarray,
+            cache: Path) -> tuple[SensorMessage, Camera]:
+    """The image of `channel` nearest the LiDAR sweep, with its intrinsics and cam2lidar through the ego poses."""
+    image = _nearest(rec.images.get(channel, []), lidar_ns)
+    if image is None:
+        raise _Unusable(f"{channel}.image", f"no image within {MAX_CAMERA_GAP_NS / 1e9:.3f} s of the LiDAR sweep "
+                                            f"at t={lidar_ns / 1e9:.6f} s")
+    if image.problem:
+        raise _Unusable(f"{channel}.image", image.problem)
+    calibrations = rec.calibrations.get(channel)
+    if not calibrations:
+        raise _Unusable(f"{channel}.camera_info", f"no {fg.calibration_topic(channel)} message")
+    _, K, width, height = min(calibrations, key=lambda c: abs(c[0] - image.stamp_ns))
+    if K.shape != (9,) or not np.isfinite(K).all():
+        raise _Unusable(f"{channel}.camera_info", f"expected 9 finite K values, got {K.tolist()}")
+    cam2global = _ego_pose(rec, image.stamp_ns, channel) @ _calibration(rec, image.frame, image.stamp_ns, channel)
+    stamp_us = image.stamp_ns // 1000
+    return image, Camera(channel=channel, path=str(cache / channel / f"{stamp_us}.jpg"), timestamp=stamp_us,
+                         intrinsics=K.reshape(3, 3), cam2lidar=global2lidar @ cam2global, width=int(width),
+                         height=int(height))
+
+
+def _nearest(messages: list[SensorMessage], t_ns: int) -> SensorMessage | None:
+    """The message nearest in sensor time to `t_ns`, if within MAX_CAMERA_GAP_NS."""
+    if not messages:
+        return None
+    best = min(messages, key=lambda m: abs(m.stamp_ns - t_ns))
+    return best if abs(best.stamp_ns - t_ns) <= MAX_CAMERA_GAP_NS else None
+
+
+def _box_pose(entity) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(box2global (4, 4), size w/l/h (3,)) of an annotation entity's first cube; ValueError if not in `map`."""
+    if entity.frame_id.lower() != fg.MAP_FRAME:
+        raise ValueError(f"entity {entity.id!r} is in frame {entity.frame_id!r}, expected {fg.MAP_FRAME!r}")
+    cube = entity.cubes[0]
+    p = cube.pose.position
+    return transform(_quat(cube.pose.orientation), [p.x, p.y, p.z]), np.array([cube.size.y, cube.size.x, cube.size.z])
+
+
+def _velocities(rec: Recording, keyframes: list[SensorMessage]) -> dict[tuple[str, int], np.ndarray]:
+    """(entity id, keyframe LiDAR us) -> (3,) m/s global, from the entity's neighbouring keyframes as the devkit's
+    `box_velocity` does from an annotation's prev/next; nan where it has none or they are too far apart."""
+    tracks: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for lidar in keyframes:
+        for entity in rec.annotations.get(lidar.log_ns, []):
+            if entity.cubes and entity.frame_id.lower() == fg.MAP_FRAME:
+                p = entity.cubes[0].pose.position
+                tracks.setdefault(entity.id, []).append((lidar.stamp_ns // 1000, np.array([p.x, p.y, p.z])))
+    velocities = {}
+    for entity_id, track in tracks.items():
+        for i, (stamp, _) in enumerate(track):
+            first, last = track[max(i - 1, 0)], track[min(i + 1, len(track) - 1)]
+            dt = (last[0] - first[0]) * 1e-6
+            both = 0 < i < len(track) - 1
+            ok = dt > 0 and dt <= MAX_VELOCITY_GAP_S * (2 if both else 1)
+            velocities[(entity_id, stamp)] = (last[1] - first[1]) / dt if ok else np.full(3, np.nan)
+    return velocities
+
+
+def _boxes(entities: list, global2lidar: np.ndarray, velocities: dict, stamp_us: int) -> Boxes:
+    entities = [e for e in entities if e.cubes]
+    if not entities:
+        return Boxes()
+    centers, sizes, yaws, vels, categories, tokens, counts = [], [], [], [], [], [], []
+    for entity in entities:
+        box2global, size = _box_pose(entity)
+        box2lidar = global2lidar @ box2global
+        meta = {kv.key: kv.value for kv in entity.metadata}
+        centers.append(box2lidar[:3, 3])
+        sizes.append(size)
+        yaws.append(np.arctan2(box2lidar[1, 0], box2lidar[0, 0]))
+        vels.append(global2lidar[:2, :2] @ velocities.get((entity.id, stamp_us), np.full(3, np.nan))[:2])
+        categories.append(meta.get("category", ""))
+        tokens.append(meta.get("token") or f"{entity.id}@{stamp_us}")
+        counts.append(int(meta["num_lidar_pts"]) if meta.get("num_lidar_pts", "").lstrip("-").isdigit()
+                      else UNKNOWN_LIDAR_PTS)
+    return Boxes(centers=np.array(centers), sizes=np.array(sizes), yaws=np.array(yaws), velocities=np.array(vels),
+                 labels=[CATEGORY_TO_DETECTION.get(c, "") for c in categories], categories=categories,
+                 num_lidar_pts=np.array(counts, dtype=np.int64), tokens=tokens)
+
+
+def _extract(rec: Recording, cameras: list[str], wanted: dict[int, Path]) -> None:
+    """The second pass: write the matched images (JPEG bytes as recorded) and sweeps ((N, 5) float32)."""
+    if not wanted:
+        return
+    left = set(wanted)
+    for ordinal, kind, _, _, msg in _stream(rec.path, _topic_kinds(cameras), wanted=left):
+        _write_atomic(wanted[ordinal], msg.data if kind == "image" else sweep_points(msg).tobytes())
+        left.discard(ordinal)
+        if not left:  # the rest of the file holds nothing these samples use
+            break
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _damage(rec: Recording, results: list) -> BadInput:
+    """The file-level record of a recording that could not be read to its end."""
+    if not rec.messages:
+        return BadInput("", str(rec.path), "mcap", f"no message could be read: {rec.failure or 'the file holds none'}")
+    what = f"truncated or corrupt after message {rec.messages} ({rec.last}): {rec.failure}"
+    if rec.declared:
+        kept = {r.timestamp for r in results if isinstance(r, Sample)}
+        lost = [t for t in rec.declared if t not in kept]
+        what += f"; {len(lost)} of {len(rec.declared)} keyframes lost"
+    else:
+        what += "; the keyframes after it are lost (the recording does not list its keyframes)"
+    return BadInput("", str(rec.path), "mcap", what)
