@@ -7,6 +7,11 @@ import torch
 
 torch.set_num_threads(1)
 os.environ.setdefault("RAY_ENABLE_UV_RUN_RUNTIME_ENV", "0")
+# Ray Train polls its workers every 2 s by default; tiny test runs would spend most of their time waiting.
+os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.2")
+os.environ.setdefault("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "0")
+# Ray replaces builtins.print for its progress bars unless told not to; tests compare printed output.
+os.environ.setdefault("RAY_TQDM_PATCH_PRINT", "0")
 
 
 @pytest.fixture(scope="session")

@@ -306,11 +306,16 @@ def test_smoke_pipeline_runs_end_to_end_then_is_all_cache_hits(ray_session, tmp_
     store = Store.from_uri(g.root)
     t0 = time.time()
     first = run_pipeline(g, store, stream=open(os.devnull, "w"))
-    assert first.states == {"synth": "finished", "ingest": "finished"}
+    assert first.states == {"synth": "finished", "ingest": "finished", "pretrain": "finished"}
     metrics = first.manifests["ingest"]["metrics"]
     assert metrics["samples"] == 2 and metrics["shards"] == 1 and metrics["quarantined"] == 0
     dataset = tmp_path / "runs" / "ingest" / g.nodes["ingest"].key / "dataset"
     assert (dataset / "samples.parquet").exists() and len(list((dataset / "shards").glob("*.zarr"))) == 1
+    pretrained = first.manifests["pretrain"]
+    assert pretrained["metrics"]["step"] == 4 and pretrained["metrics"]["world_size"] == 2
+    outputs = {e["path"] for e in pretrained["outputs"]}
+    assert {"model.pt", "config.json", "metrics.jsonl", "previews"} <= outputs
+    assert not (tmp_path / "runs" / "pretrain" / f"{g.nodes['pretrain'].key}.work").exists()  # checkpoints gone
     assert time.time() - t0 < 120
     second = run_pipeline(g, store, stream=open(os.devnull, "w"))
-    assert second.states == {"synth": "cached", "ingest": "cached"}
+    assert second.states == {"synth": "cached", "ingest": "cached", "pretrain": "cached"}

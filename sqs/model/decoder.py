@@ -14,17 +14,22 @@ uses unchanged, has this layer order:
 - head (GaussianFormer's refinement module): an MLP of (queries + anchor embedding) predicts a new anchor row.
   Only the position is a delta: xyz_logit += (2 sigmoid(out) - 1) * 4 unit_xyz / range, so a step moves at most
   about unit_xyz metres (GaussianFormer's restrict_xyz, unit_xyz = (4, 4, 1) m in gs25600). Scale, rotation,
-  opacity and colour are re-predicted each layer; the rotation is L2-normalised. Activations (sigmoid on position,
-  scale, opacity) are applied when the anchor is decoded (gaussians.decode_anchor).
+  opacity, colour and semantics (whichever the layout has) are re-predicted each layer; the rotation is
+  L2-normalised. Activations (sigmoid on position, scale, opacity, softplus on semantics) are applied when the
+  anchor is decoded (gaussians.decode_anchor).
 - anchor embedding: one encoder shared by all layers embeds each part of the raw anchor (xyz, scale, quat, opacity,
   colour) with its own MLP, sums them and applies an output MLP; it is recomputed after every head but the last.
 
 Nothing is detached between layers (as in GaussianFormer). The paper uses 2 layers, GaussianFormer 4.
+
+A host model may hand each layer an `interaction(queries, gaussians) -> queries` callable (the fine-tuning query
+interaction, sqs/model/interaction.py); it runs after the self-encoding and its norm, before the deformable
+attention, where the SQS fork's op order puts its "interact" op.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -114,14 +119,16 @@ class GaussianHead(nn.Module):
         step = (2 * safe_sigmoid(out[..., lay.xyz]) - 1) * self.max_logit_step.to(out.dtype)
         xyz = anchor[..., lay.xyz] + step
         quat = F.normalize(out[..., lay.quat], dim=-1)
-        return torch.cat([xyz, out[..., lay.scale], quat, out[..., lay.opacity], out[..., lay.color]], dim=-1)
+        return torch.cat([xyz, out[..., lay.scale], quat, out[..., lay.quat.stop:]], dim=-1)  # the rest: replaced
 
 
 class DecoderLayer(nn.Module):
     """One refinement step; see the module docstring for the order of its operations.
 
     forward(queries (B, K, D), anchor (B, K, A), anchor_embed (B, K, D), feature_maps [L x (B, N, D, H_l, W_l)],
-            intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4), image_hw) -> (queries (B, K, D), anchor (B, K, A)).
+            intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4), image_hw, interaction=None)
+        -> (queries (B, K, D), anchor (B, K, A)); `interaction(queries, gaussians) -> queries`, when given, runs
+        before the deformable attention.
     """
 
     def __init__(self, embed_dims: int, layout: AnchorLayout, pc_range: Sequence[float],
@@ -142,10 +149,13 @@ class DecoderLayer(nn.Module):
         self.head = GaussianHead(embed_dims, layout, pc_range, unit_xyz)
 
     def forward(self, queries: Tensor, anchor: Tensor, anchor_embed: Tensor, feature_maps: Sequence[Tensor],
-                intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int]) -> tuple[Tensor, Tensor]:  # fmt: skip
+                intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int],
+                interaction: Callable[[Tensor, Gaussians], Tensor] | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         gaussians = decode_anchor(anchor, self.layout, self.pc_range, self.scale_range)
         if self.self_encoding is not None:
             queries = self.self_encoding_norm(self.self_encoding(queries, gaussians.means))
+        if interaction is not None:
+            queries = interaction(queries, gaussians)
         queries = self.deformable(queries, anchor_embed, gaussians, feature_maps, intrinsics, cam2lidar, image_hw)
         queries = self.ffn_norm(self.ffn(queries))
         return queries, self.head(queries, anchor, anchor_embed)
@@ -154,8 +164,9 @@ class DecoderLayer(nn.Module):
 class GaussianDecoder(nn.Module):
     """A stack of L decoder layers with one shared anchor encoder.
 
-    forward(anchor (B, K, A), queries (B, K, D), feature_maps, intrinsics, cam2lidar, image_hw) ->
-    (anchors: L tensors (B, K, A), one per layer; queries (B, K, D) after the last layer).
+    forward(anchor (B, K, A), queries (B, K, D), feature_maps, intrinsics, cam2lidar, image_hw, interactions=None)
+    -> (anchors: L tensors (B, K, A), one per layer; queries (B, K, D) after the last layer); `interactions`, when
+    given, holds one `interaction` callable or None per layer (see DecoderLayer).
     """
 
     def __init__(self, num_layers: int, embed_dims: int, layout: AnchorLayout, pc_range: Sequence[float],
@@ -182,11 +193,18 @@ class GaussianDecoder(nn.Module):
             layer.deformable.reset_parameters()
 
     def forward(self, anchor: Tensor, queries: Tensor, feature_maps: Sequence[Tensor], intrinsics: Tensor,
-                cam2lidar: Tensor, image_hw: Sequence[int]) -> tuple[list[Tensor], Tensor]:  # fmt: skip
+                cam2lidar: Tensor, image_hw: Sequence[int],
+                interactions: Sequence[Callable[[Tensor, Gaussians], Tensor] | None] | None = None,
+                ) -> tuple[list[Tensor], Tensor]:  # fmt: skip
+        if interactions is not None and len(interactions) != len(self.layers):
+            raise ValueError(f"interactions: expected one entry (or None) per layer, {len(self.layers)}, "
+                             f"got {len(interactions)}")  # fmt: skip
         anchor_embed = self.anchor_encoder(anchor)
         anchors = []
         for i, layer in enumerate(self.layers):
-            queries, anchor = layer(queries, anchor, anchor_embed, feature_maps, intrinsics, cam2lidar, image_hw)
+            interaction = None if interactions is None else interactions[i]
+            queries, anchor = layer(queries, anchor, anchor_embed, feature_maps, intrinsics, cam2lidar, image_hw,
+                                    interaction)  # fmt: skip
             anchors.append(anchor)
             if i < len(self.layers) - 1:
                 anchor_embed = self.anchor_encoder(anchor)

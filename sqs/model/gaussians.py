@@ -3,23 +3,27 @@
 An anchor is one row of raw numbers, laid out as in GaussianFormer's lifter with SQS's colour appended
 (reference/model.md §2.2, §3.1):
 
-    [ xyz 3 | scale 3 | quat 4 (w, x, y, z) | opacity 1 | colour ]
+    [ xyz 3 | scale 3 | quat 4 (w, x, y, z) | opacity 1 | colour | semantics ]
 
-colour is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic coefficients, coefficient-major
-(coefficient 0's RGB, then coefficient 1's, ...: the renderer's (..., K, 3) order; the SQS fork stores them
-channel-major). Decoding (`decode_anchor`):
+colour (present unless `has_color=False`) is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic
+coefficients, coefficient-major (coefficient 0's RGB, then coefficient 1's, ...: the renderer's (..., K, 3) order;
+the SQS fork stores them channel-major). Decoding (`decode_anchor`):
 - means = pc_min + sigmoid(xyz) * (pc_max - pc_min), metres in the LiDAR frame;
 - scales = s_min + sigmoid(scale) * (s_max - s_min), metres;
 - quats = quat / |quat|;
 - opacities = sigmoid(opacity);
 - colours: RGB = sigmoid(colour) in [0, 1]; SH coefficients are multiplied by the SQS fork's `sh_mask`
-  (1 for degree 0, 0.1 * 0.25**l for degree l >= 1) so that view dependence starts small.
+  (1 for degree 0, 0.1 * 0.25**l for degree l >= 1) so that view dependence starts small;
+- semantics (`num_semantics` > 0, the occupancy model's Gaussians): softplus(semantics), non-negative class
+  scores (GaussianFormer-25600's activation).
 The sigmoids clamp their input to +-9.21 (GaussianFormer's `safe_sigmoid`), keeping inverse sigmoids finite.
 
 Initialisation (GaussianFormer's lifter): xyz and scale are logit(U(0, 1)), i.e. uniform in the point-cloud and
-scale ranges; quat = (1, 0, 0, 0); opacity logit 0 (0.5); colour N(0, 1) (the fork's SH init, also used for RGB).
+scale ranges; quat = (1, 0, 0, 0); opacity logit 0 (0.5); colour N(0, 1) (the fork's SH init, also used for RGB);
+semantics N(0, 1) (GaussianFormer's lifter).
 The anchors are learnable; the query features are zeros and not learnable (`feat_grad=False`).
-Departure: no semantic channels (SQS's pre-training loss does not use them).
+Pre-training uses no semantic channels (SQS's reconstruction loss does not use them); the occupancy model's
+Gaussians have semantics and no colour (`AnchorLayout(num_semantics=..., has_color=False)`).
 """
 
 from __future__ import annotations
@@ -41,31 +45,38 @@ class Gaussians:
     means: (B, K, 3) metres. quats: (B, K, 4) unit quaternions w, x, y, z; Σ = R S Sᵀ Rᵀ.
     scales: (B, K, 3) standard deviations along the rotated axes, metres. opacities: (B, K) in (0, 1).
     colors: (B, K, 3) RGB in (0, 1), or (B, K, (deg + 1)², 3) SH coefficients (renderer convention: colour =
-    max(0, 0.5 + Σ c_i Y_i(dir))).
+    max(0, 0.5 + Σ c_i Y_i(dir))); None for Gaussians without colour.
+    semantics: (B, K, S) non-negative class scores, or None for Gaussians without semantics.
     """
 
     means: Tensor
     quats: Tensor
     scales: Tensor
     opacities: Tensor
-    colors: Tensor
+    colors: Tensor | None
+    semantics: Tensor | None = None
 
     @property
     def sh_degree(self) -> int | None:
-        """None for RGB colours, else the SH degree."""
-        return None if self.colors.dim() == 3 else math.isqrt(self.colors.shape[-2]) - 1
+        """None for RGB colours (or none), else the SH degree."""
+        return None if self.colors is None or self.colors.dim() == 3 else math.isqrt(self.colors.shape[-2]) - 1
 
 
 @dataclass(frozen=True)
 class AnchorLayout:
-    """Where each attribute sits in an anchor row; `sh_degree=None` means RGB colour."""
+    """Where each attribute sits in an anchor row; `sh_degree=None` means RGB colour, `has_color=False` none;
+    `num_semantics` class scores follow the colour."""
 
     sh_degree: int | None = None
+    num_semantics: int = 0
+    has_color: bool = True
 
     def __post_init__(self):
         if self.sh_degree is not None and not 0 <= self.sh_degree <= 3:
             raise ValueError(f"sh_degree: expected None (RGB) or 0..3 (the renderer's SH degrees), "
                              f"got {self.sh_degree}")  # fmt: skip
+        if self.num_semantics < 0:
+            raise ValueError(f"num_semantics: expected >= 0, got {self.num_semantics}")
 
     xyz = slice(0, 3)
     scale = slice(3, 6)
@@ -79,16 +90,25 @@ class AnchorLayout:
 
     @property
     def color(self) -> slice:
-        return slice(11, 11 + 3 * self.num_sh)
+        """The colour numbers (an empty slice without colour)."""
+        return slice(11, 11 + 3 * self.num_sh if self.has_color else 11)
+
+    @property
+    def semantics(self) -> slice:
+        return slice(self.color.stop, self.color.stop + self.num_semantics)
 
     @property
     def dims(self) -> int:
-        return 11 + 3 * self.num_sh
+        return self.semantics.stop
 
     def parts(self) -> dict[str, slice]:
         """Name -> slice, in row order (what the anchor encoder embeds one by one)."""
-        return {"xyz": self.xyz, "scale": self.scale, "quat": self.quat, "opacity": self.opacity,
-                "color": self.color}  # fmt: skip
+        parts = {"xyz": self.xyz, "scale": self.scale, "quat": self.quat, "opacity": self.opacity}
+        if self.has_color:
+            parts["color"] = self.color
+        if self.num_semantics:
+            parts["semantics"] = self.semantics
+        return parts
 
 
 def safe_sigmoid(x: Tensor) -> Tensor:
@@ -121,12 +141,16 @@ def decode_anchor(anchor: Tensor, layout: AnchorLayout, pc_range: Sequence[float
     quats = nn.functional.normalize(anchor[..., layout.quat], dim=-1)
     opacities = safe_sigmoid(anchor[..., layout.opacity]).squeeze(-1)
     raw = anchor[..., layout.color]
-    if layout.sh_degree is None:
+    if not layout.has_color:
+        colors = None
+    elif layout.sh_degree is None:
         colors = safe_sigmoid(raw)
     else:
         coeffs = raw.unflatten(-1, (layout.num_sh, 3))
         colors = coeffs * sh_mask(layout.sh_degree, anchor.device, anchor.dtype)[:, None]
-    return Gaussians(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors)
+    semantics = nn.functional.softplus(anchor[..., layout.semantics]) if layout.num_semantics else None
+    return Gaussians(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
+                     semantics=semantics)
 
 
 class GaussianAnchors(nn.Module):
@@ -149,7 +173,8 @@ class GaussianAnchors(nn.Module):
             self.anchor[:, lay.scale] = inverse_sigmoid(torch.rand(k, 3))
             self.anchor[:, lay.quat] = torch.tensor([1.0, 0.0, 0.0, 0.0])
             self.anchor[:, lay.opacity] = 0.0
-            self.anchor[:, lay.color] = torch.randn(k, 3 * lay.num_sh)
+            self.anchor[:, lay.color] = torch.randn(k, lay.color.stop - lay.color.start)
+            self.anchor[:, lay.semantics] = torch.randn(k, lay.num_semantics)
 
     @property
     def num_gaussians(self) -> int:

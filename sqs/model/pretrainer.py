@@ -45,6 +45,8 @@ class ModelConfig:
         embed_dims: D, the query width, also the FPN width (GaussianFormer: 128).
         num_gaussians: K.
         sh_degree: None for RGB colours, else 0..3 SH (the SQS fork configures 4; its rasteriser uses <= 3).
+        has_color, num_semantics: colour channels on or off, and class scores per Gaussian; pre-training uses
+            colour and no semantics, the occupancy model (sqs/model/occupancy.py) the reverse.
         pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres, LiDAR frame: where the means live.
         scale_range: (s_min, s_max) metres for the Gaussians' scales (GaussianFormer: 0.08-0.64).
     Decoder:
@@ -68,6 +70,8 @@ class ModelConfig:
     embed_dims: int = 128
     num_gaussians: int = 25_600
     sh_degree: int | None = 3
+    has_color: bool = True
+    num_semantics: int = 0
     pc_range: tuple[float, ...] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
     scale_range: tuple[float, float] = (0.08, 0.64)
     num_layers: int = 2
@@ -86,7 +90,7 @@ class ModelConfig:
 
     @property
     def layout(self) -> AnchorLayout:
-        return AnchorLayout(self.sh_degree)
+        return AnchorLayout(self.sh_degree, self.num_semantics, self.has_color)
 
 
 PRESETS: dict[str, ModelConfig] = {
@@ -115,9 +119,11 @@ class PretrainOutput:
 
 class SQSPretrainer(nn.Module):
     """forward(images (B, N, H, W, 3) RGB, uint8 0..255 or float in [0, 1]; intrinsics (B, N, 3, 3) pixels of the
-    H x W images; cam2lidar (B, N, 4, 4)) -> PretrainOutput with Gaussians (B, K, ...) in the LiDAR frame.
+    H x W images; cam2lidar (B, N, 4, 4); interactions: None, or one callable or None per decoder layer, see
+    decoder.DecoderLayer) -> PretrainOutput with Gaussians (B, K, ...) in the LiDAR frame.
 
-    Images are normalised with the ImageNet mean and std inside the model.
+    Images are normalised with the ImageNet mean and std inside the model. The occupancy model reuses this
+    network whole (images -> Gaussians) with semantic channels in its layout.
     """
 
     def __init__(self, cfg: ModelConfig):
@@ -152,7 +158,7 @@ class SQSPretrainer(nn.Module):
         levels = self.fpn(self.backbone(self.normalise(images)))
         return [x.unflatten(0, (b, n)) for x in levels]
 
-    def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor) -> PretrainOutput:
+    def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, interactions=None) -> PretrainOutput:
         b, n, h, w = images.shape[:4]
         if intrinsics.shape != (b, n, 3, 3) or cam2lidar.shape != (b, n, 4, 4):
             raise ValueError(f"intrinsics {tuple(intrinsics.shape)} / cam2lidar {tuple(cam2lidar.shape)}: expected "
@@ -161,6 +167,6 @@ class SQSPretrainer(nn.Module):
         anchor, queries = self.anchors(b)
         dtype = feature_maps[0].dtype
         anchors, queries = self.decoder(anchor, queries, feature_maps, intrinsics.to(dtype), cam2lidar.to(dtype),
-                                        (h, w))  # fmt: skip
+                                        (h, w), interactions)  # fmt: skip
         layers = [self.decoder.decode(a) for a in anchors]
         return PretrainOutput(gaussians=layers[-1], layers=layers, anchor=anchors[-1], queries=queries)

@@ -27,7 +27,7 @@ def from_table(cls, table: dict, where: str):
         values[name] = coerce(value, hints[name], f"{where}.{name}")
     try:
         return cls(**values)
-    except TypeError as e:  # a field without a default that the table left out
+    except (TypeError, ValueError) as e:  # a field without a default left out, or the class's own checks
         raise PipelineError(f"{where}: {e}") from None
 
 

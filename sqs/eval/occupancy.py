@@ -1,0 +1,94 @@
+"""Occupancy metrics as SurroundOcc and GaussianFormer report them: geometric IoU and semantic mIoU.
+
+Labels are the shard's SurroundOcc labels (0 empty, 1-16 classes, 255 noise). Counts are accumulated over the
+whole evaluation set (not averaged per sample), on the voxels whose ground truth is not noise:
+- per class c in 1..16: TP_c = #(gt = c and pred = c), and IoU_c = TP_c / (#gt=c + #pred=c - TP_c);
+- mIoU = the mean of IoU_c over the 16 semantic classes; a class with no ground-truth voxel in the whole set
+  counts as IoU 1, as GaussianFormer's `MeanIoU` does (SurroundOcc's evaluation would divide 0 by its
+  predictions: on the real val set every class occurs, so the two agree there);
+- geometric IoU: the same with "occupied" = label != 0 on both sides (GaussianFormer's `total_*[-1]`,
+  SurroundOcc's class-0 row); 1 when neither side has an occupied voxel (GaussianFormer would give NaN).
+Both are reported in percent, as in the papers' tables. Predictions are class indices in the same labels
+(the argmax of the head's channels, channel c = label c).
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sqs.data.occupancy import CLASSES, NOISE
+
+SEMANTIC = tuple(range(1, 17))
+
+
+class OccupancyMetric:
+    """Accumulates TP / ground truth / predicted voxel counts; `update` per batch, `compute` at the end."""
+
+    def __init__(self):
+        self.tp = np.zeros(17, dtype=np.int64)  # index 0: geometry (occupied), 1..16: classes
+        self.gt = np.zeros(17, dtype=np.int64)
+        self.pred = np.zeros(17, dtype=np.int64)
+        self.samples = 0  # update calls (one per sample in sqs.train.finetune_occupancy.evaluate)
+
+    def update(self, pred, target) -> None:
+        """pred, target: integer arrays or tensors of the same shape (any), labels as above."""
+        pred = pred.cpu().numpy() if isinstance(pred, torch.Tensor) else np.asarray(pred)
+        target = target.cpu().numpy() if isinstance(target, torch.Tensor) else np.asarray(target)
+        if pred.shape != target.shape:
+            raise ValueError(f"pred {pred.shape} and target {target.shape}: expected the same shape")
+        self.samples += 1
+        keep = target != NOISE
+        p, t = pred[keep].astype(np.int64), target[keep].astype(np.int64)
+        # Confusion counts in one pass: bincount over (gt, pred) pairs of the 17 labels.
+        p = np.where((p >= 0) & (p < 17), p, 0)
+        hist = np.bincount(t * 17 + p, minlength=17 * 17).reshape(17, 17)
+        diag = np.diag(hist)
+        self.tp[1:] += diag[1:]
+        self.gt[1:] += hist.sum(1)[1:]
+        self.pred[1:] += hist.sum(0)[1:]
+        self.tp[0] += hist[1:, 1:].sum()
+        self.gt[0] += hist[1:].sum()
+        self.pred[0] += hist[:, 1:].sum()
+
+    def merge(self, other: OccupancyMetric) -> None:
+        """Add another accumulator's counts (e.g. from another worker)."""
+        self.tp += other.tp
+        self.gt += other.gt
+        self.pred += other.pred
+        self.samples += other.samples
+
+    def per_class(self) -> list[dict]:
+        """One row per semantic class: class, iou (percent), tp, gt, pred voxel counts."""
+        rows = []
+        for c in SEMANTIC:
+            union = self.gt[c] + self.pred[c] - self.tp[c]
+            iou = 1.0 if self.gt[c] == 0 else self.tp[c] / union
+            rows.append({"class": CLASSES[c], "iou": 100.0 * float(iou), "tp": int(self.tp[c]),
+                         "gt": int(self.gt[c]), "pred": int(self.pred[c])})  # fmt: skip
+        return rows
+
+    def compute(self) -> dict:
+        """{"iou": geometric IoU %, "miou": mIoU % over the 16 classes, "miou_present": the mean over the classes
+        with ground truth only (a diagnostic for small sets, not the papers' metric), "per_class": {name: IoU %}}."""
+        union = self.gt[0] + self.pred[0] - self.tp[0]
+        iou = 1.0 if union == 0 else self.tp[0] / union
+        rows = self.per_class()
+        present = [r["iou"] for r in rows if r["gt"] > 0]
+        return {"iou": 100.0 * float(iou), "miou": float(np.mean([r["iou"] for r in rows])),
+                "miou_present": float(np.mean(present)) if present else float("nan"),
+                "per_class": {r["class"]: r["iou"] for r in rows}}  # fmt: skip
+
+    def write_csv(self, path: str | Path) -> None:
+        """per_class.csv: class, iou, tp, gt, pred; then the rows "geometry" (IoU) and "mean" (mIoU)."""
+        result = self.compute()
+        with open(path, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=["class", "iou", "tp", "gt", "pred"])
+            writer.writeheader()
+            writer.writerows(self.per_class())
+            writer.writerow({"class": "geometry", "iou": result["iou"], "tp": int(self.tp[0]),
+                             "gt": int(self.gt[0]), "pred": int(self.pred[0])})  # fmt: skip
+            writer.writerow({"class": "mean", "iou": result["miou"], "tp": "", "gt": "", "pred": ""})

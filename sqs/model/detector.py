@@ -1,0 +1,294 @@
+"""A SparseBEV-style camera 3D detector: images -> ResNet + FPN -> box queries -> refining decoder -> boxes.
+
+SparseBEV (MCG-NJU/SparseBEV, reference/model.md §4) with this project's image encoder and, for SQS, its query
+interaction (paper §3.5):
+
+    images (B, N, H, W, 3) --ResNet+FPN--> L levels (B, N, D, H_l, W_l)
+    Q box queries: a learnable box per query, initialised on a BEV grid (box_coder.grid_query_code), and one
+        learnable content vector shared by all (SparseBEV's `label_enc.weight[num_classes]` + a 0 "not
+        denoising" flag)
+    num_layers x SparseBEVLayer (sqs/model/sparsebev.py), each predicting class logits and a refined box; the
+        next layer starts from the *detached* refined box (SparseBEV); by default one layer's weights serve
+        every step (SparseBEV: "params are shared across all decoder layers")
+    with SQS: QueryInteraction (sqs/model/interaction.py) inside the layer, after self-attention, on the steps
+        in `interaction_layers` (default: every step): each box query attends to the k exported Gaussian queries
+        nearest its current centre. The paper does not say where; there the pre-trained geometry reaches the query
+        before it chooses where to sample the images, and every step sees the refined centre's neighbourhood.
+        Like the layer, one interaction module serves every step.
+
+Training adds SparseBEV's query denoising: `denoising_groups` copies of the ground-truth boxes, centres jittered
+by up to ±`dn_box_noise` x half their extent and labels flipped to a random class with probability
+`dn_label_noise`, decoded beside the matching queries; their content is `label_enc(label)` with a 1 flag, and an
+attention mask keeps the matching queries from seeing them and the groups from seeing each other. The loss
+(sqs/train/detection_loss.py) asks each to recover its box.
+
+Everything 3D is in the sample's LiDAR frame; boxes are SparseBEV's 10-number code (sqs/model/box_coder.py).
+Configuration is plain data (`DetectorConfig`); `PRESETS` holds the named ones. Departures from SparseBEV:
+single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no GridMask or colour
+augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm where SparseBEV
+trains the BatchNorm affine parameters with fixed statistics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import torch
+from torch import Tensor, nn
+
+from sqs.model.backbone import ResNet
+from sqs.model.box_coder import CODE_SIZE, decode_boxes, grid_query_code, to_metric_code, to_query_code
+from sqs.model.deformable import lidar_to_image
+from sqs.model.fpn import FPN, PAPER_STRIDES
+from sqs.model.interaction import PretrainedQueries, QueryInteraction, check_placement
+from sqs.model.pretrainer import IMAGENET_MEAN, IMAGENET_STD
+from sqs.model.sparsebev import SparseBEVLayer
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
+    (`configs/r50_nuimg_704x256.py`).
+
+    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels).
+    Queries and decoder:
+        embed_dims D (256); num_queries Q (900, a square: a 30 x 30 BEV grid); num_layers (6) and share_layers
+        (one set of weights for every step); num_heads and attn_dropout of SASA (8, 0.1); num_groups G and
+        num_points P of the adaptive sampling (4, 4); mixing_out_points (128); ffn_dims, ffn_dropout (512, 0.1).
+    Boxes: num_classes (10, DETECTION_CLASSES); pc_range, metres, LiDAR frame (the centre range of the queries:
+        ±51.2 m, z -5..3); post_center_range: detections outside it are dropped (±61.2 m, z -10..10);
+        max_detections (300 highest (query, class) scores) and score_threshold (0.05) at inference.
+    Denoising: denoising_groups (10; 0 turns it off), dn_box_noise (0.5), dn_label_noise (0.5).
+    Query interaction (SQS): interaction (off), gaussian_dims (D_g of the exported queries), gaussian_param_dims
+        (width of their g_k rows), gaussian_pc_range (the range the export normalised the means with),
+        interaction_k (16), interaction_heads (8), interaction_layers (the decoder steps that run it; empty = all).
+    Input: image_size (H, W), the ingest size the preset expects; any size works.
+    """
+
+    depth: int = 50
+    backbone_norm: str = "frozen"
+    frozen_stages: int = 1
+    fpn_strides: tuple[int, ...] = PAPER_STRIDES
+    embed_dims: int = 256
+    num_queries: int = 900
+    num_layers: int = 6
+    share_layers: bool = True
+    num_heads: int = 8
+    attn_dropout: float = 0.1
+    num_groups: int = 4
+    num_points: int = 4
+    mixing_out_points: int = 128
+    ffn_dims: int = 512
+    ffn_dropout: float = 0.1
+    num_classes: int = 10
+    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+    max_detections: int = 300
+    score_threshold: float = 0.05
+    denoising_groups: int = 10
+    dn_box_noise: float = 0.5
+    dn_label_noise: float = 0.5
+    interaction: bool = False
+    gaussian_dims: int = 128
+    gaussian_param_dims: int = 14
+    gaussian_pc_range: tuple[float, ...] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+    interaction_k: int = 16
+    interaction_heads: int = 8
+    interaction_layers: tuple[int, ...] = ()
+    image_size: tuple[int, int] = (256, 704)
+
+
+PRESETS: dict[str, DetectorConfig] = {
+    "paper": DetectorConfig(),
+    # SparseBEV R101 1408 x 512 (the paper's second row) with its 5 FPN levels; the fifth comes from this FPN's
+    # stride-2 extra conv where mmdet's FPN (no extra convs) max-pools the stride-32 output.
+    "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), image_size=(512, 1408)),
+    # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps.
+    "demo": DetectorConfig(depth=18, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
+                           ffn_dims=256, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
+                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
+    # Tests and the smoke pipeline: tiny everything.
+    "tiny": DetectorConfig(depth=18, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
+                           ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
+                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
+                           denoising_groups=2, interaction_k=8, interaction_heads=4, image_size=(64, 176)),
+}  # fmt: skip
+
+
+@dataclass
+class Denoising:
+    """The denoising queries' targets, for the loss: labels (B, M) int64 (the true class), boxes (B, M, 10) metric
+    code (the true box), valid (B, M) bool (False for padding, where a sample has fewer boxes than the batch's
+    largest), M = groups x the batch's largest box count."""
+
+    labels: Tensor
+    boxes: Tensor
+    valid: Tensor
+
+
+@dataclass
+class DetectorOutput:
+    """Per decoder step: logits (L, B, Q, C) and boxes (L, B, Q, 10) metric code (centre in metres), for the Q
+    matching queries; dn_logits / dn_boxes (L, B, M, ...) and `denoising` for the denoising queries, or None."""
+
+    logits: Tensor
+    boxes: Tensor
+    dn_logits: Tensor | None = None
+    dn_boxes: Tensor | None = None
+    denoising: Denoising | None = None
+
+
+class SparseBEVDetector(nn.Module):
+    """forward(images (B, N, H, W, 3) RGB uint8 or [0, 1] float, intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
+    targets: B dicts {"labels" (K,), "boxes" (K, 10) metric code} (for denoising, training only) or None,
+    pretrained: PretrainedQueries (required when cfg.interaction)) -> DetectorOutput.
+
+    `predict(output)` turns the last step into boxes per sample; `encode_images` and `decode` split forward in two.
+    """
+
+    def __init__(self, cfg: DetectorConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = ResNet(cfg.depth, cfg.backbone_norm, cfg.frozen_stages)
+        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_strides)
+        self.init_boxes = nn.Parameter(grid_query_code(cfg.num_queries))  # (Q, 10) query code, learnable
+        self.label_enc = nn.Embedding(cfg.num_classes + 1, cfg.embed_dims - 1)  # last row: "no class" content
+        steps = 1 if cfg.share_layers else cfg.num_layers
+        self.layers = nn.ModuleList(
+            SparseBEVLayer(cfg.embed_dims, cfg.fpn_strides, cfg.pc_range, cfg.num_classes, cfg.num_heads,
+                           cfg.attn_dropout, cfg.num_groups, cfg.num_points, cfg.mixing_out_points, cfg.ffn_dims,
+                           cfg.ffn_dropout, CODE_SIZE)  # fmt: skip
+            for _ in range(steps)
+        )
+        self.interaction = None
+        self.interaction_steps: tuple[int, ...] = ()
+        if cfg.interaction:
+            self.interaction = QueryInteraction(cfg.embed_dims, cfg.gaussian_dims, cfg.gaussian_param_dims,
+                                                cfg.interaction_k, cfg.interaction_heads,
+                                                pc_range=cfg.gaussian_pc_range)  # fmt: skip
+            steps = cfg.interaction_layers or tuple(range(cfg.num_layers))
+            self.interaction_steps = check_placement(steps, cfg.num_layers)
+        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def layer(self, step: int) -> SparseBEVLayer:
+        return self.layers[0 if self.cfg.share_layers else step]
+
+    def encode_images(self, images: Tensor) -> list[Tensor]:
+        """(B, N, H, W, 3) RGB -> FPN levels [L x (B, N, D, H_l, W_l)], finest first (ImageNet normalisation)."""
+        if images.dim() != 5 or images.shape[-1] != 3:
+            raise ValueError(f"images: expected (B, N, H, W, 3) RGB, got {tuple(images.shape)}")
+        b, n = images.shape[:2]
+        x = images.flatten(0, 1).permute(0, 3, 1, 2).to(self.pixel_mean.dtype)
+        if images.dtype == torch.uint8:
+            x = x / 255.0
+        levels = self.fpn(self.backbone((x - self.pixel_mean) / self.pixel_std))
+        return [level.unflatten(0, (b, n)) for level in levels]
+
+    def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, targets=None,
+                pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
+        b, n, h, w = images.shape[:4]
+        if intrinsics.shape != (b, n, 3, 3) or cam2lidar.shape != (b, n, 4, 4):
+            raise ValueError(f"intrinsics {tuple(intrinsics.shape)} / cam2lidar {tuple(cam2lidar.shape)}: expected "
+                             f"({b}, {n}, 3, 3) / ({b}, {n}, 4, 4) to match images {tuple(images.shape)}")  # fmt: skip
+        return self.decode(self.encode_images(images), intrinsics, cam2lidar, (h, w), targets, pretrained)
+
+    def decode(self, feature_maps: list[Tensor], intrinsics: Tensor, cam2lidar: Tensor, image_hw, targets=None,
+               pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
+        """The decoder on given FPN levels; see forward."""
+        cfg = self.cfg
+        if cfg.interaction and pretrained is None:
+            raise ValueError("this detector was built with the query interaction: pass the exported queries "
+                             "(`pretrained`), or build it with interaction=False")  # fmt: skip
+        b = feature_maps[0].shape[0]
+        dtype = feature_maps[0].dtype
+        lidar2img = lidar_to_image(intrinsics.to(dtype), cam2lidar.to(dtype))
+        boxes = self.init_boxes.to(dtype)[None].expand(b, -1, -1)
+        content = torch.cat([self.label_enc.weight[cfg.num_classes], self.label_enc.weight.new_zeros(1)])
+        queries = content.to(dtype)[None, None].expand(b, cfg.num_queries, -1)
+        dn = self._denoising_queries(targets, b, dtype) if self.training and targets is not None else None
+        blocked = None
+        if dn is not None:
+            dn_boxes, dn_queries, blocked, denoising = dn
+            boxes, queries = torch.cat([dn_boxes, boxes], 1), torch.cat([dn_queries, queries], 1)
+        interact = None
+        if self.interaction is not None:
+            interact = partial(self.interaction.forward_pretrained, pretrained=pretrained.to(boxes.device, dtype))
+        logits_all, boxes_all = [], []
+        for step in range(cfg.num_layers):
+            here = interact if step in self.interaction_steps else None
+            queries, logits, refined = self.layer(step)(queries, boxes, feature_maps, lidar2img, image_hw, blocked,
+                                                        here)  # fmt: skip
+            logits_all.append(logits)
+            boxes_all.append(to_metric_code(refined, cfg.pc_range))
+            boxes = refined.detach()
+        logits, boxes = torch.stack(logits_all), torch.stack(boxes_all)
+        if dn is None:
+            return DetectorOutput(logits, boxes)
+        m = dn_boxes.shape[1]
+        return DetectorOutput(logits[:, :, m:], boxes[:, :, m:], logits[:, :, :m], boxes[:, :, :m], denoising)
+
+    def _denoising_queries(self, targets, b: int, dtype):
+        """SparseBEV's `prepare_for_dn_input`: (boxes (B, M, 10) query code, queries (B, M, D), blocked
+        (M + Q, M + Q) bool, Denoising), or None when there is nothing to denoise."""
+        cfg = self.cfg
+        groups = cfg.denoising_groups
+        pad = max((len(t["labels"]) for t in targets), default=0)
+        if groups <= 0 or pad == 0:
+            return None
+        device = self.init_boxes.device
+        m, q = groups * pad, cfg.num_queries
+        labels = torch.full((b, m), cfg.num_classes, dtype=torch.long, device=device)
+        true_boxes = torch.zeros(b, m, CODE_SIZE, device=device, dtype=dtype)
+        valid = torch.zeros(b, m, dtype=torch.bool, device=device)
+        for i, t in enumerate(targets):
+            k = len(t["labels"])
+            for g in range(groups):
+                labels[i, g * pad : g * pad + k] = t["labels"].to(device)
+                true_boxes[i, g * pad : g * pad + k] = t["boxes"].to(device, dtype)
+                valid[i, g * pad : g * pad + k] = True
+        # Noise: the centre moves by up to dn_box_noise x half the box's extent along x (length) and y (width)
+        # and z (height), as SparseBEV applies it to its (l, w, h)-ordered dims; the label may change.
+        noisy = torch.nan_to_num(true_boxes.clone(), nan=0.0)  # unknown velocities start at 0
+        _, sizes, _, _ = decode_boxes(noisy)
+        extent = torch.stack([sizes[..., 1], sizes[..., 0], sizes[..., 2]], dim=-1)
+        noisy[..., :3] += (torch.rand_like(extent) * 2 - 1) * extent / 2 * cfg.dn_box_noise
+        noisy = to_query_code(noisy, cfg.pc_range)
+        noisy[..., :3] = noisy[..., :3].clamp(0.0, 1.0)
+        noisy_labels = labels.clone()
+        flip = (torch.rand(b, m, device=device) < cfg.dn_label_noise) & valid
+        noisy_labels[flip] = torch.randint(0, cfg.num_classes, (int(flip.sum()),), device=device)
+        content = torch.cat([self.label_enc(noisy_labels), torch.ones(b, m, 1, device=device)], dim=-1)
+        content = content * valid[..., None]  # padding queries carry nothing (SparseBEV: zero box and feature)
+        noisy = noisy * valid[..., None]
+        blocked = torch.zeros(m + q, m + q, dtype=torch.bool, device=device)
+        blocked[m:, :m] = True  # matching queries must not see the answers
+        for g in range(groups):
+            rows = slice(g * pad, (g + 1) * pad)
+            blocked[rows, :m] = True
+            blocked[rows, rows] = False  # a group sees itself and the matching queries only
+        return noisy.to(dtype), content.to(dtype), blocked, Denoising(labels, true_boxes, valid)
+
+    @torch.no_grad()
+    def predict(self, output: DetectorOutput) -> list[dict]:
+        """SparseBEV's `NMSFreeCoder` on the last step: per sample the `max_detections` best (query, class) pairs by
+        sigmoid score, kept if score > score_threshold and the centre is inside post_center_range.
+
+        Returns B dicts of numpy-ready tensors (LiDAR frame): centers (K, 3) m, sizes (K, 3) w/l/h m, yaws (K,) rad,
+        velocities (K, 2) m/s, scores (K,), labels (K,) int64.
+        """
+        cfg = self.cfg
+        logits, boxes = output.logits[-1].float(), output.boxes[-1].float()
+        lo, hi = boxes.new_tensor(cfg.post_center_range[:3]), boxes.new_tensor(cfg.post_center_range[3:])
+        results = []
+        for scores_qc, code in zip(logits.sigmoid(), boxes):
+            k = min(cfg.max_detections, scores_qc.numel())
+            scores, flat = scores_qc.flatten().topk(k)
+            labels, query = flat % cfg.num_classes, flat // cfg.num_classes
+            centers, sizes, yaws, velocities = decode_boxes(code[query])
+            keep = (scores > cfg.score_threshold) & ((centers >= lo) & (centers <= hi)).all(-1)
+            results.append({"centers": centers[keep], "sizes": sizes[keep], "yaws": yaws[keep],
+                            "velocities": velocities[keep], "scores": scores[keep],
+                            "labels": labels[keep]})  # fmt: skip
+        return results

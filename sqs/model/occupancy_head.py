@@ -1,0 +1,199 @@
+"""Gaussian-to-voxel splatting: semantic Gaussians -> per-voxel class logits over the occupancy grid.
+
+GaussianFormer's head (`gaussian_head.py` + its `local_aggregate` CUDA op, reference/model.md §2.7) in plain,
+differentiable torch. For every voxel centre p of the grid and every class c:
+
+    logit[p, c] = Σ_g  opacity_g · exp(-½ (p - μ_g)ᵀ Σ_g⁻¹ (p - μ_g)) · sem_g[c]
+
+summed over the Gaussians g whose box contains p's voxel: the axis-aligned cube of half-width
+r_g = max(1, ceil(3 max(scale_g) / voxel_size)) voxels around the voxel of μ_g, clipped to the grid (GaussianFormer's
+3σ rule on the largest scale; a cube, not the ellipsoid). r_g uses detached scales, as the CUDA op does; the
+sum is differentiable in the means, scales, rotations, opacities and semantics. The logits are unnormalised
+non-negative sums (softplus semantics), fed to the loss as they are.
+
+Channels follow the shard's SurroundOcc labels (sqs/data/occupancy.py): channel 0 is "empty", channels 1..16 the
+semantic classes. The Gaussians carry 16 class scores (channels 1..16) and add nothing to "empty"; one extra
+"empty" Gaussian, mean (0, 0, -1) m, scales (100, 100, 8) m, identity rotation, opacity 1, adds
+`empty_scalar · exp(-½ ...)` to channel 0 of every voxel, with `empty_scalar` learnable (init 10), as in
+GaussianFormer-25600 (`with_empty=True`). GaussianFormer's unsupervised "noise" channel (its label 0, masked from
+the loss and the metric) is not kept: an argmax could only pick it wrongly.
+
+Covariance: Σ = R S² Rᵀ with R from the (w, x, y, z) quaternion, the renderer's and the decoder's convention
+(gaussians.py); GaussianFormer's head uses Rᵀ S² R. One convention for every Gaussian of the project; a learned
+rotation absorbs the transpose. Σ⁻¹ = R S⁻² Rᵀ in closed form (no matrix inverse).
+
+Memory stays bounded: Gaussians are grouped by radius (one cube of offsets per radius), and each group is
+processed in chunks of at most `pairs_per_chunk` (Gaussian, voxel) pairs, added in place into one (V, C)
+accumulator; nothing per pair is kept for backward, which regenerates each chunk's pairs from the integer voxel
+indices and differentiates them (`_Splat`: each chunk is computed twice, as with activation checkpointing).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.model.deformable import quat_to_rotmat
+from sqs.model.gaussians import Gaussians
+
+EMPTY_MEAN = (0.0, 0.0, -1.0)  # metres, GaussianFormer's empty Gaussian
+EMPTY_SCALE = (100.0, 100.0, 8.0)
+EMPTY_SCALAR_INIT = 10.0
+SIGMA_RANGE = 3.0  # the box half-width in standard deviations
+
+
+def inverse_covariance(scales: Tensor, quats: Tensor) -> Tensor:
+    """Σ⁻¹ = R diag(1 / s²) Rᵀ: scales (..., 3) metres, quats (..., 4) unit w, x, y, z -> (..., 3, 3) m⁻²."""
+    rot = quat_to_rotmat(quats)
+    return (rot / scales.square()[..., None, :]) @ rot.transpose(-1, -2)
+
+
+def voxel_radius(scales: Tensor, voxel_size: float) -> Tensor:
+    """(..., 3) metres -> (...) int64 box half-width in voxels: max(1, ceil(3 max(s) / voxel_size))."""
+    return torch.ceil(SIGMA_RANGE * scales.detach().amax(-1) / voxel_size).long().clamp_min(1)
+
+
+def _cube(radius: int, grid: Sequence[int], device) -> Tensor:
+    """(O, 3) int64 offsets of the cube of half-width `radius`, each axis clipped to what the grid can hold."""
+    axes = [torch.arange(-min(radius, n - 1), min(radius, n - 1) + 1, device=device) for n in grid]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def _chunks(centre: Tensor, radius: Tensor, grid: tuple[int, ...], voxel_size: float, pairs_per_chunk: int):
+    """The (Gaussian, voxel) pairs, chunk by chunk, from integers only (no gradients, cheap to redo).
+
+    centre (G, 3) int64 voxel of each mean; radius (G,) int64. Gaussians of one radius share one cube of O
+    offsets; a chunk is n of them with n x O <= pairs_per_chunk (at least one). Yields (rows (n,) Gaussian ids,
+    offsets (O, 3) metres, flat (n, O) voxel ids, valid (n, O) inside the grid; invalid pairs point at voxel 0).
+    """
+    strides = torch.tensor([grid[1] * grid[2], grid[2], 1], device=centre.device)
+    for r in radius.unique().tolist():
+        members = (radius == r).nonzero().squeeze(1)
+        cube = _cube(r, grid, centre.device)
+        step = max(1, pairs_per_chunk // cube.shape[0])
+        for start in range(0, members.numel(), step):
+            rows = members[start:start + step]
+            c = centre[rows]
+            valid = torch.ones(rows.numel(), cube.shape[0], dtype=torch.bool, device=centre.device)
+            for axis, n in enumerate(grid):  # per axis: (n, O) comparisons instead of an (n, O, 3) tensor
+                v = c[:, axis, None] + cube[None, :, axis]
+                valid &= (v >= 0) & (v < n)
+            flat = ((c @ strides)[:, None] + (cube @ strides)[None]).masked_fill(~valid, 0)
+            yield rows, cube.to(torch.float32) * voxel_size, flat, valid
+
+
+def _contributions(means: Tensor, cov_inv: Tensor, opacities: Tensor, semantics: Tensor, centre: Tensor,
+                   offsets: Tensor, valid: Tensor, pc_min: Tensor, voxel_size: float) -> Tensor:  # fmt: skip
+    """(n x O, C): opacity exp(-½ dᵀ Σ⁻¹ d) sem of every pair of a chunk, 0 outside the grid.
+
+    The voxel centre of a pair is the centre of the mean's voxel plus a cube offset o, so with d0 = that centre
+    minus the mean, dᵀ A d = d0ᵀ A d0 + 2 (A d0)·o + oᵀ A o: two small matrix products over the cube instead
+    of an (n, O, 3) difference tensor.
+    """
+    d0 = pc_min + (centre.to(means.dtype) + 0.5) * voxel_size - means  # (n, 3)
+    a_d0 = (cov_inv @ d0[:, :, None]).squeeze(-1)
+    o = offsets.to(means.dtype)
+    quad = torch.stack([o[:, 0] ** 2, o[:, 1] ** 2, o[:, 2] ** 2, 2 * o[:, 0] * o[:, 1], 2 * o[:, 1] * o[:, 2],
+                        2 * o[:, 0] * o[:, 2]])  # (6, O)  fmt: skip
+    a6 = torch.stack([cov_inv[:, 0, 0], cov_inv[:, 1, 1], cov_inv[:, 2, 2], cov_inv[:, 0, 1], cov_inv[:, 1, 2],
+                      cov_inv[:, 0, 2]], 1)  # (n, 6)  fmt: skip
+    maha = (d0 * a_d0).sum(-1, keepdim=True) + 2 * a_d0 @ o.T + a6 @ quad
+    weight = opacities[:, None] * torch.exp(-0.5 * maha) * valid
+    return (weight[..., None] * semantics[:, None]).flatten(0, 1)
+
+
+class _Splat(torch.autograd.Function):
+    """The pair sum with bounded memory: forward adds each chunk into one (V, C) accumulator in place and keeps
+    nothing per pair; backward regenerates each chunk's pairs and differentiates its contributions (each chunk
+    is computed twice, as with activation checkpointing)."""
+
+    @staticmethod
+    def forward(ctx, means, cov_inv, opacities, semantics, centre, radius, pc_min, voxel_size, grid, pairs_per_chunk):
+        out = means.new_zeros(math.prod(grid), semantics.shape[-1])
+        for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
+            out.index_add_(0, flat.flatten(), _contributions(means[rows], cov_inv[rows], opacities[rows],
+                                                             semantics[rows], centre[rows], offsets, valid, pc_min,
+                                                             voxel_size))  # fmt: skip
+        ctx.save_for_backward(means, cov_inv, opacities, semantics, centre, radius, pc_min)
+        ctx.settings = (voxel_size, grid, pairs_per_chunk)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        means, cov_inv, opacities, semantics, centre, radius, pc_min = ctx.saved_tensors
+        voxel_size, grid, pairs_per_chunk = ctx.settings
+        inputs, wanted = (means, cov_inv, opacities, semantics), ctx.needs_input_grad[:4]
+        grads = [torch.zeros_like(t) if w else None for t, w in zip(inputs, wanted)]
+        if any(wanted):
+            for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
+                with torch.enable_grad():
+                    local = [t[rows].detach().requires_grad_(w) for t, w in zip(inputs, wanted)]
+                    contrib = _contributions(*local, centre[rows], offsets, valid, pc_min, voxel_size)
+                    parts = iter(torch.autograd.grad(contrib, [t for t, w in zip(local, wanted) if w],
+                                                     grad_out[flat.flatten()]))  # fmt: skip
+                for g, w in zip(grads, wanted):
+                    if w:
+                        g.index_add_(0, rows, next(parts))
+        return (*grads, None, None, None, None, None, None)
+
+
+def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, semantics: Tensor,
+                    pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
+                    grid: Sequence[int] = GRID, pairs_per_chunk: int = 1 << 20) -> Tensor:  # fmt: skip
+    """Σ_g opacity_g exp(-½ dᵀ Σ_g⁻¹ d) sem_g at every voxel centre, each Gaussian over its 3σ voxel cube.
+
+    means (G, 3) metres; scales (G, 3) metres; quats (G, 4) unit w, x, y, z; opacities (G,); semantics (G, C).
+    pc_min: the grid's lower corner (metres); voxel_size: metres; grid: (X, Y, Z) voxels.
+    Returns (X * Y * Z, C), voxels in x-major order (index (x * Y + y) * Z + z, as `occupancy.reshape(-1)`).
+    Differentiable in means, scales, quats, opacities and semantics (not twice).
+    """
+    grid = tuple(int(n) for n in grid)
+    lo = means.new_tensor(pc_min)
+    cov_inv = inverse_covariance(scales, quats)
+    radius = voxel_radius(scales, voxel_size)
+    centre = torch.floor((means.detach() - lo) / voxel_size).long()
+    centre = torch.minimum(centre.clamp_min(0), torch.tensor(grid, device=means.device) - 1)
+    return _Splat.apply(means, cov_inv, opacities, semantics, centre, radius, lo, voxel_size, grid, pairs_per_chunk)
+
+
+class OccupancyHead(nn.Module):
+    """Gaussians with semantics -> voxel logits (B, X, Y, Z, 1 + S), channel 0 = empty (see the module docstring).
+
+    Args:
+        pc_min, voxel_size, grid: the occupancy grid (SurroundOcc: (-50, -50, -5) m, 0.5 m, 200 x 200 x 16).
+        empty_scalar_init: the learnable empty Gaussian's initial weight (GaussianFormer: 10).
+        pairs_per_chunk: (Gaussian, voxel) pairs per chunk, the memory bound (about 4 x (C + 16) bytes a pair).
+
+    forward(gaussians: Gaussians with means (B, G, 3), scales, quats, opacities (B, G), semantics (B, G, S))
+        -> logits (B, X, Y, Z, 1 + S).
+    """
+
+    def __init__(self, pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
+                 grid: Sequence[int] = GRID, empty_scalar_init: float = EMPTY_SCALAR_INIT,
+                 pairs_per_chunk: int = 1 << 20):  # fmt: skip
+        super().__init__()
+        self.pc_min, self.voxel_size, self.grid = tuple(pc_min), voxel_size, tuple(int(n) for n in grid)
+        self.pairs_per_chunk = pairs_per_chunk
+        self.empty_scalar = nn.Parameter(torch.tensor(float(empty_scalar_init)))
+        axes = [lo + voxel_size * (torch.arange(n, dtype=torch.float32) + 0.5) for lo, n in zip(pc_min, self.grid)]
+        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+        z = (centres - torch.tensor(EMPTY_MEAN)) / torch.tensor(EMPTY_SCALE)
+        # The empty Gaussian never moves: its exp(-½ ...) at every voxel centre is a constant (V,) buffer.
+        self.register_buffer("empty_weight", torch.exp(-0.5 * z.square().sum(-1)), persistent=False)
+
+    def forward(self, gaussians: Gaussians) -> Tensor:
+        if gaussians.semantics is None:
+            raise ValueError("OccupancyHead: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
+        logits = []
+        for b in range(gaussians.means.shape[0]):
+            sem = splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],
+                                  gaussians.opacities[b], gaussians.semantics[b], self.pc_min, self.voxel_size,
+                                  self.grid, self.pairs_per_chunk)  # fmt: skip
+            empty = self.empty_scalar * self.empty_weight.to(sem.dtype)
+            logits.append(torch.cat([empty[:, None], sem], dim=1))
+        return torch.stack(logits).unflatten(1, self.grid)
+

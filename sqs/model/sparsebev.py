@@ -1,0 +1,239 @@
+"""SparseBEV's decoder layer and its parts (MCG-NJU/SparseBEV `models/sparsebev_transformer.py`,
+`models/sparsebev_sampling.py`; reference/model.md §4), in plain torch.
+
+One layer refines B x Q box queries, each a feature (D) and a box in the query code (sqs/model/box_coder.py:
+centre normalised to [0, 1] over pc_range, log w/l/h, sin/cos yaw, velocity):
+
+    q = q + MLP_pos(centre)                                   [Linear, LN, ReLU] x 2 of the normalised centre
+    q = LN(q + SASA(q))                                       scale-adaptive self-attention
+    q = QueryInteraction(q, centre)      (optional, SQS)      the k nearest pre-trained Gaussian queries
+    s = AdaptiveSampling(q, box, image features)              G groups x P points per query, (B, Q, G, P, D/G)
+    q = LN(AdaptiveMixing(s, q))                              channel then point mixing, + q
+    q = LN(q + FFN(q))
+    logits = cls_branch(q) (C classes); box = refine(box, reg_branch(q))
+
+- SASA: multi-head attention whose logits get an additive -τ_h · d_ij, d_ij the BEV distance (metres) between
+  query boxes i and j and τ = Linear(D -> heads)(q_i), weight 0 and bias U(0, 2) at the start: each head has its
+  own receptive field, a query's own feature decides how local it looks. Dropout 0.1 on the attention weights.
+  Blocked pairs (query denoising groups) get -inf.
+- AdaptiveSampling: offsets = Linear(D -> G·P·3)(q) (weight 0, bias U(-0.5, 0.5): points start spread through
+  the box) in units of the box's size, in the box frame (x along its length, y its width, z up), rotated by its
+  yaw, added to its centre; every point is projected into the cameras and sampled in the first camera that sees
+  it (SparseBEV keeps one view per point), bilinearly on every FPN level, the levels weighted by
+  softmax_L(Linear(D -> G·P·L)(q)); group g samples channels g·D/G .. (g+1)·D/G - 1 of the features.
+- AdaptiveMixing (AdaMixer's): per group, M = (D/G x D/G) and S = (P_out x P) generated from q by one Linear
+  (weight 0 at the start); x <- ReLU(LN(x M)), x <- ReLU(LN(S x)), flattened, Linear(G·P_out·D/G -> D), + q.
+- FFN: Linear(D -> F), ReLU, Dropout, Linear(F -> D), Dropout, + identity.
+- Heads: cls = [Linear, LN, ReLU] x 2 -> Linear(C), last bias -log(99) (prior 0.01); reg = [Linear, ReLU] x 2
+  -> Linear(10). Refinement: centre = sigmoid(Δ + logit(centre)), every other number replaced by the prediction.
+
+Departures, all deliberate:
+- single frame: SparseBEV samples 8 frames (the keyframe and 7 sweeps, each point shifted back by v·Δt) and
+  divides the predicted velocity by the frames' time gap; the shards carry keyframes only, so there is one frame,
+  P points per group, and the velocity is predicted directly in m/s;
+- a point no camera sees contributes zeros (SparseBEV samples it in view 0, where it falls outside the image and
+  bilinear padding gives nearly zeros);
+- feature maps are sampled as this project's deformable aggregation does (align_corners=False, level of stride s
+  sampled at (u / s, v / s)), where SparseBEV stretches normalised image coordinates over each level with
+  align_corners=True;
+- no gradient checkpointing and no CUDA sampling kernel.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sqs.model.box_coder import decode_boxes, to_metric_code
+from sqs.model.deformable import project
+
+PRIOR_PROB = 0.01  # initial foreground probability of the classification branch (mmcv bias_init_with_prob)
+
+
+def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
+    x = x.clamp(0, 1)
+    return torch.log(x.clamp(min=eps) / (1 - x).clamp(min=eps))
+
+
+class ScaleAdaptiveSelfAttention(nn.Module):
+    """forward(queries (B, Q, D), centers_xy (B, Q, 2) metres, blocked (Q, Q) bool or None) -> (B, Q, D) = q + attn."""
+
+    def __init__(self, embed_dims: int, num_heads: int = 8, dropout: float = 0.1):
+        super().__init__()
+        self.num_heads = num_heads
+        self.attention = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
+        self.gen_tau = nn.Linear(embed_dims, num_heads)
+        nn.init.zeros_(self.gen_tau.weight)
+        nn.init.uniform_(self.gen_tau.bias, 0.0, 2.0)
+
+    def forward(self, queries: Tensor, centers_xy: Tensor, blocked: Tensor | None = None) -> Tensor:
+        b, q = queries.shape[:2]
+        with torch.no_grad():
+            dist = torch.cdist(centers_xy.float(), centers_xy.float()).to(queries.dtype)  # (B, Q, Q)
+        tau = self.gen_tau(queries).transpose(1, 2)  # (B, heads, Q): one scale per head and query
+        bias = -dist[:, None] * tau[..., None]  # (B, heads, Q, Q), row i uses query i's τ
+        if blocked is not None:
+            bias = bias.masked_fill(blocked, float("-inf"))
+        out, _ = self.attention(queries, queries, queries, attn_mask=bias.flatten(0, 1), need_weights=False)
+        return queries + out
+
+
+def sample_points(box_code: Tensor, offsets: Tensor) -> Tensor:
+    """3D sampling points of each box: centre + R(yaw) (o ⊙ (l, w, h)).
+
+    box_code (B, Q, 10) metric code; offsets (B, Q, M, 3) in box units, box frame (x along the length).
+    Returns (B, Q, M, 3) metres, LiDAR frame.
+    """
+    centers, sizes, yaws, _ = decode_boxes(box_code)
+    extent = torch.stack([sizes[..., 1], sizes[..., 0], sizes[..., 2]], dim=-1)  # (l, w, h) on the box's x, y, z
+    local = offsets * extent[:, :, None]
+    c, s = yaws.cos()[:, :, None], yaws.sin()[:, :, None]
+    x = c * local[..., 0] - s * local[..., 1]
+    y = s * local[..., 0] + c * local[..., 1]
+    return centers[:, :, None] + torch.stack([x, y, local[..., 2]], dim=-1)
+
+
+def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], points: Tensor, lidar2img: Tensor,
+                    image_hw: Sequence[int], level_weights: Tensor, num_groups: int) -> Tensor:  # fmt: skip
+    """Bilinear features of each point in the first camera that sees it, weighted over the levels.
+
+    feature_maps: L x (B, N, D, H_l, W_l); strides: L pixel strides; points (B, Q, G, P, 3) metres;
+    lidar2img (B, N, 3, 4); image_hw (H, W); level_weights (B, Q, G, P, L) (zero where no camera sees a point is
+    applied here). Group g reads channels [g D/G, (g+1) D/G). Returns (B, Q, G, P, D/G).
+    """
+    b, q, g, p, _ = points.shape
+    n = lidar2img.shape[1]
+    uv, valid = project(points.reshape(b, q, g * p, 3), lidar2img, image_hw)  # (B, N, Q, GP, 2), (B, N, Q, GP)
+    view = valid.to(torch.uint8).argmax(dim=1)  # (B, Q, GP): the first camera that sees the point (0 if none)
+    seen = valid.any(dim=1)
+    uv = uv.gather(1, view[:, None, :, :, None].expand(b, 1, q, g * p, 2))[:, 0]  # (B, Q, GP, 2)
+    # The view becomes the depth axis of a 5-D grid_sample; with align_corners=False camera i sits at
+    # (2i + 1) / N - 1, so trilinear interpolation there reads that camera alone.
+    z = (2 * view.to(uv.dtype) + 1) / n - 1
+    weights = level_weights * seen.reshape(b, q, g, p, 1).to(level_weights.dtype)
+    out = None
+    for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
+        c, h, w = fmap.shape[2:]
+        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1, z], -1)
+        grid = grid.reshape(b, q, g, p, 3).permute(0, 2, 1, 3, 4).reshape(b * g, q, p, 1, 3)
+        volume = fmap.reshape(b, n, g, c // g, h, w).permute(0, 2, 3, 1, 4, 5).reshape(b * g, c // g, n, h, w)
+        sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = sampled.reshape(b, g, c // g, q, p).permute(0, 3, 1, 4, 2)  # (B, Q, G, P, D/G)
+        term = sampled * weights[..., level, None]
+        out = term if out is None else out + term
+    return out
+
+
+class AdaptiveSampling(nn.Module):
+    """forward(queries (B, Q, D), box_code (B, Q, 10) metric, feature_maps, lidar2img (B, N, 3, 4), image_hw)
+    -> (B, Q, G, P, D/G) sampled features."""
+
+    def __init__(self, embed_dims: int, strides: Sequence[int], num_groups: int = 4, num_points: int = 4):
+        super().__init__()
+        if embed_dims % num_groups:
+            raise ValueError(f"embed_dims ({embed_dims}) must divide by num_groups ({num_groups})")
+        self.strides, self.num_groups, self.num_points = tuple(strides), num_groups, num_points
+        self.sampling_offset = nn.Linear(embed_dims, num_groups * num_points * 3)
+        self.scale_weights = nn.Linear(embed_dims, num_groups * num_points * len(self.strides))
+        nn.init.zeros_(self.sampling_offset.weight)
+        nn.init.uniform_(self.sampling_offset.bias, -0.5, 0.5)
+
+    def forward(self, queries: Tensor, box_code: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
+                image_hw: Sequence[int]) -> Tensor:  # fmt: skip
+        b, q = queries.shape[:2]
+        g, p, num_levels = self.num_groups, self.num_points, len(self.strides)
+        offsets = self.sampling_offset(queries).view(b, q, g * p, 3)
+        points = sample_points(box_code, offsets).view(b, q, g, p, 3)
+        weights = self.scale_weights(queries).view(b, q, g, p, num_levels).softmax(dim=-1)
+        return sample_one_view(feature_maps, self.strides, points, lidar2img, image_hw, weights, g)
+
+
+class AdaptiveMixing(nn.Module):
+    """forward(sampled (B, Q, G, P, C) with C = D/G, queries (B, Q, D)) -> (B, Q, D) = q + mixed."""
+
+    def __init__(self, embed_dims: int, in_points: int, num_groups: int = 4, out_points: int = 128):
+        super().__init__()
+        self.num_groups, self.in_points, self.out_points = num_groups, in_points, out_points
+        self.channels = embed_dims // num_groups
+        self.m_size = self.channels * self.channels
+        self.s_size = in_points * out_points
+        self.parameter_generator = nn.Linear(embed_dims, num_groups * (self.m_size + self.s_size))
+        self.out_proj = nn.Linear(self.channels * out_points * num_groups, embed_dims)
+        nn.init.zeros_(self.parameter_generator.weight)
+
+    def forward(self, sampled: Tensor, queries: Tensor) -> Tensor:
+        b, q, g, p, c = sampled.shape
+        if (g, p, c) != (self.num_groups, self.in_points, self.channels):
+            raise ValueError(f"sampled features {tuple(sampled.shape)}: expected (B, Q, {self.num_groups}, "
+                             f"{self.in_points}, {self.channels})")  # fmt: skip
+        params = self.parameter_generator(queries).reshape(b * q, g, -1)
+        m, s = params.split([self.m_size, self.s_size], dim=-1)
+        m = m.reshape(b * q, g, c, c)
+        s = s.reshape(b * q, g, self.out_points, p)
+        x = sampled.reshape(b * q, g, p, c)
+        x = F.relu(F.layer_norm(x @ m, x.shape[-2:]))  # channel mixing, normalised over (points, channels)
+        x = F.relu(F.layer_norm(s @ x, (self.out_points, c)))  # point mixing
+        return queries + self.out_proj(x.reshape(b, q, -1))
+
+
+class FFN(nn.Module):
+    """mmcv's FFN: x + Dropout(Linear(Dropout(ReLU(Linear(x)))))."""
+
+    def __init__(self, embed_dims: int, hidden_dims: int, dropout: float = 0.1):
+        super().__init__()
+        self.layers = nn.Sequential(nn.Linear(embed_dims, hidden_dims), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                    nn.Linear(hidden_dims, embed_dims), nn.Dropout(dropout))  # fmt: skip
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.layers(x)
+
+
+class SparseBEVLayer(nn.Module):
+    """One refinement step; see the module docstring.
+
+    forward(queries (B, Q, D), box (B, Q, 10) query code, feature_maps [L x (B, N, D, H_l, W_l)],
+            lidar2img (B, N, 3, 4), image_hw, blocked (Q, Q) bool or None, interact: callable(queries,
+            centers (B, Q, 3) metres) -> queries, or None)
+      -> (queries (B, Q, D), logits (B, Q, C), box (B, Q, 10) query code, refined).
+    """
+
+    def __init__(self, embed_dims: int, strides: Sequence[int], pc_range: Sequence[float], num_classes: int = 10,
+                 num_heads: int = 8, attn_dropout: float = 0.1, num_groups: int = 4, num_points: int = 4,
+                 mixing_out_points: int = 128, ffn_dims: int = 512, ffn_dropout: float = 0.1,
+                 code_size: int = 10):  # fmt: skip
+        super().__init__()
+        self.pc_range = tuple(pc_range)
+        d = embed_dims
+        self.position_encoder = nn.Sequential(nn.Linear(3, d), nn.LayerNorm(d), nn.ReLU(inplace=True),
+                                              nn.Linear(d, d), nn.LayerNorm(d), nn.ReLU(inplace=True))  # fmt: skip
+        self.self_attn = ScaleAdaptiveSelfAttention(d, num_heads, attn_dropout)
+        self.sampling = AdaptiveSampling(d, strides, num_groups, num_points)
+        self.mixing = AdaptiveMixing(d, num_points, num_groups, mixing_out_points)
+        self.ffn = FFN(d, ffn_dims, ffn_dropout)
+        self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
+        cls = []
+        for _ in range(2):
+            cls += [nn.Linear(d, d), nn.LayerNorm(d), nn.ReLU(inplace=True)]
+        self.cls_branch = nn.Sequential(*cls, nn.Linear(d, num_classes))
+        self.reg_branch = nn.Sequential(nn.Linear(d, d), nn.ReLU(inplace=True), nn.Linear(d, d),
+                                        nn.ReLU(inplace=True), nn.Linear(d, code_size))  # fmt: skip
+        nn.init.constant_(self.cls_branch[-1].bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
+
+    def forward(self, queries: Tensor, box: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
+                image_hw: Sequence[int], blocked: Tensor | None = None, interact=None):  # fmt: skip
+        metric = to_metric_code(box, self.pc_range)
+        queries = queries + self.position_encoder(box[..., :3])
+        queries = self.norm1(self.self_attn(queries, metric[..., :2], blocked))
+        if interact is not None:
+            queries = interact(queries, metric[..., :3])
+        sampled = self.sampling(queries, metric, feature_maps, lidar2img, image_hw)
+        queries = self.norm2(self.mixing(sampled, queries))
+        queries = self.norm3(self.ffn(queries))
+        logits = self.cls_branch(queries)
+        delta = self.reg_branch(queries)
+        refined = torch.cat([torch.sigmoid(delta[..., :3] + inverse_sigmoid(box[..., :3])), delta[..., 3:]], dim=-1)
+        return queries, logits, refined

@@ -1,0 +1,112 @@
+"""The occupancy loss of GaussianFormer: class-weighted cross-entropy plus Lovász-softmax.
+
+    L = 10 · CE_w(logits, labels) + 1 · Lovász-softmax(softmax(logits), labels)
+
+(GaussianFormer's `OccupancyLoss`, reference/model.md §2.8.) `logits` are the head's raw aggregated sums
+(sqs/model/occupancy_head.py), fed to both terms unscaled.
+
+Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/occupancy.py), and the
+head's channel c is label c. GaussianFormer renumbers them (0 noise, 1-16 classes, 17 empty); its rules, in
+this project's labels:
+- noise voxels (its 0, our 255) are removed from both terms (its `occ_mask = label != 0`);
+- CE covers every other voxel, empty included, with per-class weights;
+- Lovász-softmax leaves out empty voxels (its `ignore=17`, our 0) and averages over the classes present among
+  the rest (Berman et al.'s `classes="present"`).
+
+Class weights are GaussianFormer's `manual_class_weight`, listed in its label order, normalised as it does
+(18 · w / Σw over all 18 entries, the unused noise weight included, so loss values match its), then moved to
+our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of class c for c = 1..16.
+`nn.CrossEntropyLoss(weight=...)` divides by the summed weights of the counted voxels, and so does this.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+EMPTY = 0
+NOISE = 255
+# GaussianFormer's manual_class_weight, indexed by ITS labels: 0 noise, 1..16 classes, 17 empty.
+GAUSSIANFORMER_CLASS_WEIGHTS = (1.0155, 1.0690, 1.3001, 1.0725, 0.9464, 1.1009, 1.2696, 1.0626, 1.1890, 1.0622,
+                                1.0060, 0.8571, 1.0392, 0.9087, 0.8936, 0.8549, 0.8528, 0.5)  # fmt: skip
+
+
+def class_weights() -> Tensor:
+    """(17,) CE weights in the shard's label order (0 empty, 1..16 classes), GaussianFormer's normalisation."""
+    w = torch.tensor(GAUSSIANFORMER_CLASS_WEIGHTS, dtype=torch.float64)
+    w = len(w) * w / w.sum()
+    return torch.cat([w[17:], w[1:17]]).float()
+
+
+@dataclass(frozen=True)
+class OccupancyLossConfig:
+    """ce_weight, lovasz_weight: GaussianFormer's 10 and 1; class_weighted: use `class_weights()` in CE."""
+
+    ce_weight: float = 10.0
+    lovasz_weight: float = 1.0
+    class_weighted: bool = True
+
+
+def lovasz_grad(gt_sorted: Tensor) -> Tensor:
+    """Gradient of the Lovász extension of the Jaccard loss at errors sorted descending (Berman et al. 2018,
+    Alg. 1): gt_sorted (P,) float 0/1 in that order -> (P,) weights."""
+    gts = gt_sorted.sum()
+    intersection = gts - gt_sorted.cumsum(0)
+    union = gts + (1 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    return torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+
+
+def _kept(labels: Tensor, ignore: tuple[int, ...]) -> Tensor:
+    keep = torch.ones_like(labels, dtype=torch.bool)
+    for value in ignore:
+        keep &= labels != value
+    return keep
+
+
+def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: tuple[int, ...] = (EMPTY, NOISE)) -> Tensor:
+    """Lovász-softmax over the classes present: probs (P, C) (rows sum to 1), labels (P,) int64.
+
+    Voxels whose label is in `ignore` are left out; for each class c present among the rest, the errors
+    |[label = c] - p_c| are sorted descending and dotted with `lovasz_grad`; the result is the mean over those
+    classes (0 when nothing is left).
+    """
+    keep = _kept(labels, ignore)
+    probs, labels = probs[keep], labels[keep]
+    losses = []
+    for c in labels.unique().tolist():
+        fg = (labels == c).to(probs.dtype)
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, perm = errors.sort(descending=True)
+        losses.append(errors_sorted @ lovasz_grad(fg[perm]))
+    if not losses:
+        return probs.sum() * 0.0  # keeps the graph (and DDP's gradient hooks) connected
+    return torch.stack(losses).mean()
+
+
+def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = OccupancyLossConfig()) -> dict:
+    """logits (B, X, Y, Z, C) raw head sums; labels (B, X, Y, Z) uint8/int in the shard's labels.
+
+    Returns {"loss": weighted total, "ce": CE term, "lovasz": Lovász term} (unweighted terms, for logging).
+    """
+    if logits.shape[:-1] != labels.shape:
+        raise ValueError(f"logits {tuple(logits.shape)} and labels {tuple(labels.shape)}: expected (B, X, Y, Z, C) "
+                         f"and (B, X, Y, Z)")  # fmt: skip
+    flat_logits = logits.reshape(-1, logits.shape[-1])
+    flat_labels = labels.reshape(-1).long()
+    weight = class_weights().to(logits.device, logits.dtype) if cfg.class_weighted else None
+    if weight is not None and weight.numel() != flat_logits.shape[1]:
+        raise ValueError(f"logits have {flat_logits.shape[1]} channels; the class weights cover {weight.numel()} "
+                         f"(0 empty + 16 classes)")  # fmt: skip
+    valid = flat_labels != NOISE
+    if valid.any():
+        ce = F.cross_entropy(flat_logits[valid], flat_labels[valid], weight=weight)
+    else:
+        ce = flat_logits.sum() * 0.0
+    # Softmax only where Lovász looks (non-empty, non-noise voxels, a few percent of the grid): same value.
+    keep = _kept(flat_labels, (EMPTY, NOISE))
+    lovasz = lovasz_softmax(flat_logits[keep].softmax(-1), flat_labels[keep])
+    return {"loss": cfg.ce_weight * ce + cfg.lovasz_weight * lovasz, "ce": ce, "lovasz": lovasz}

@@ -1,0 +1,85 @@
+"""Optimiser, learning-rate schedule and gradient clipping of SQS pre-training.
+
+What GaussianFormer's training loop (which the SQS fork's pretrain.py reuses) does, reference/model.md §2.11:
+AdamW with weight decay 0.01 on every parameter; peak LR 2e-4; the image backbone at 0.1 x the LR; a linear
+warm-up over 500 steps from 1e-6; cosine decay to 0.1 x the peak by the last step, stepped every iteration;
+gradients clipped to a total L2 norm of 35.
+
+The backbone multiplier lives in the param groups: every group carries `lr_mult`, and `set_lr` writes
+`lr * lr_mult` into each group, so the schedule stays one number per step.
+Departure: timm's cosine (GaussianFormer) counts the cosine from step 0 underneath the warm-up; here it starts
+where the warm-up ends (timm's `warmup_prefix=True`), so the peak is actually reached.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """The learning rate at each optimiser step: linear warm-up, then cosine.
+
+    peak_lr: the LR reached when the warm-up ends; warmup_steps: its length (0: start at the peak);
+    total_steps: the run's length; warmup_init_lr: the LR of step 0; min_lr_ratio: the last step's LR as a
+    fraction of the peak.
+    """
+
+    peak_lr: float
+    warmup_steps: int
+    total_steps: int
+    warmup_init_lr: float = 1e-6
+    min_lr_ratio: float = 0.1
+
+    def __call__(self, step: int) -> float:
+        """LR for the update that follows `step` completed updates (step 0 is the first update)."""
+        if step < self.warmup_steps:
+            return self.warmup_init_lr + (self.peak_lr - self.warmup_init_lr) * step / self.warmup_steps
+        decay_steps = max(1, self.total_steps - 1 - self.warmup_steps)  # the last update gets the minimum
+        progress = min(1.0, (step - self.warmup_steps) / decay_steps)
+        min_lr = self.min_lr_ratio * self.peak_lr
+        return min_lr + 0.5 * (self.peak_lr - min_lr) * (1.0 + math.cos(math.pi * progress))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def build_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.01, backbone_lr_mult: float = 1.0,
+                    betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:  # fmt: skip
+    """AdamW over the trainable parameters of `model` in two groups: "backbone" (the parameters under
+    `model.backbone`, LR x backbone_lr_mult) and "rest". Frozen parameters (requires_grad False) are left out.
+
+    Weight decay applies to every parameter, norms and biases included, as in GaussianFormer's config.
+    """
+    backbone = getattr(model, "backbone", None)
+    backbone_ids = {id(p) for p in backbone.parameters()} if backbone is not None else set()
+    groups = {"backbone": [], "rest": []}
+    for p in model.parameters():
+        if p.requires_grad:
+            groups["backbone" if id(p) in backbone_ids else "rest"].append(p)
+    mults = {"backbone": backbone_lr_mult, "rest": 1.0}
+    param_groups = [{"params": ps, "name": name, "lr_mult": mults[name], "lr": lr * mults[name]}
+                    for name, ps in groups.items() if ps]  # fmt: skip
+    return torch.optim.AdamW(param_groups, lr=lr, betas=betas, weight_decay=weight_decay)
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Write `lr` x each group's `lr_mult` into the groups."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr * group.get("lr_mult", 1.0)
+
+
+def clip_gradients(parameters: Iterable[Tensor], max_norm: float) -> Tensor:
+    """Scale the gradients so that their total L2 norm is at most `max_norm` (0 or less: no clipping).
+    Returns the total norm before clipping, for logging."""
+    params = [p for p in parameters if p.grad is not None]
+    if not params:
+        return torch.zeros(())
+    if max_norm <= 0:
+        return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params]))
+    return torch.nn.utils.clip_grad_norm_(params, max_norm)
