@@ -114,6 +114,7 @@ def run_one(cfg: dict) -> dict:
     from sqs.model.splat import render  # noqa: PLC0415
     from sqs.model.splat.project import project  # noqa: PLC0415
     from sqs.model.splat.tiles import bin_gaussians  # noqa: PLC0415
+    from sqs.model.splat.torch_backend import DEPTH_BATCH, TILE_SIZE  # noqa: PLC0415
 
     torch.set_num_threads(cfg["threads"])
     width, height = cfg["width"], cfg["height"]
@@ -154,7 +155,8 @@ def run_one(cfg: dict) -> dict:
         idx = torch.nonzero(vis).squeeze(1)
         bins = bin_gaussians(proj.means2d.reshape(-1, 2)[idx], proj.conics.reshape(-1, 3)[idx],
                              scene["opacities"].repeat(6)[idx], proj.radii.reshape(-1, 2)[idx],
-                             proj.depths.reshape(-1)[idx], idx // cfg["gaussians"], 6, width, height, 8, 32)  # fmt: skip
+                             proj.depths.reshape(-1)[idx], idx // cfg["gaussians"], 6, width, height,
+                             TILE_SIZE, DEPTH_BATCH)  # fmt: skip
     if cfg.get("save"):
         torch.save({k: getattr(out, k).detach() for k in ("rgb", "depth", "alpha")}, cfg["save"])
     return dict(
@@ -162,6 +164,7 @@ def run_one(cfg: dict) -> dict:
         fwd_bwd_cpu_s=statistics.median(fwd_bwd_cpu),
         cold_s=cold, peak_rss_mb=peak,
         visible=int(vis.sum()), intersections=int((bins.slots >= 0).sum()), alpha_mean=out.alpha.mean().item(),
+        tile_size=TILE_SIZE, depth_batch=DEPTH_BATCH,
     )  # fmt: skip
 
 
@@ -199,7 +202,7 @@ def main() -> None:
                     threads=args.threads, repeats=args.repeats)  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             torch_out, dense_out = os.path.join(tmp, "torch.pt"), os.path.join(tmp, "dense.pt")
-            row = {"bench": "render", **base, "backend": "torch", "tile_size": 8}
+            row = {"bench": "render", **base, "backend": "torch"}
             row["loadavg_1m"] = os.getloadavg()[0]  # other processes on these cores make timings noisy
             res = in_subprocess({**base, "backend": "torch", "save": torch_out})
             row.update(res)

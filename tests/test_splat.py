@@ -178,8 +178,8 @@ def test_tiled_equals_dense_for_any_tile_size_and_depth_batch(seed):
     assert (dense.alpha > 0.9995).any() and (dense.alpha < 0.5).any()
     for tile_size, depth_batch in [(4, 3), (8, 32), (16, 7)]:
         inputs = {k: v.clone().requires_grad_(True) for k, v in scene.items() if k not in ("viewmats", "Ks")}
-        proj = project(inputs["means"][None], inputs["quats"][None], inputs["scales"][None],
-                       inputs["opacities"][None], scene["viewmats"][None], scene["Ks"][None], WIDTH, HEIGHT)  # fmt: skip
+        gauss = [inputs[k][None] for k in ("means", "quats", "scales", "opacities")]
+        proj = project(*gauss, scene["viewmats"][None], scene["Ks"][None], WIDTH, HEIGHT)
         cols = view_colors(inputs["colors"][None], inputs["means"][None], scene["viewmats"][None])
         feats, trans = rasterize_torch(proj, inputs["opacities"][None], cols, WIDTH, HEIGHT, tile_size,
                                        depth_batch, chunk=2000)  # fmt: skip
