@@ -284,6 +284,8 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
     assert np.isfinite(summary["loss"])
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2, 3]
+    subset = json.loads((out / "labelled_samples.json").read_text())
+    assert subset["fraction"] == 1.0 and len(subset["tokens"]) == 4 and not (out / "previews").exists()
 
     model, config = load_trained(out)
     assert model.cfg.interaction and model.cfg.gaussian_dims == 32 and config["finetune"]["variant"] == "sqs"

@@ -304,9 +304,12 @@ def exported(ray_session, tmp_path_factory):
     torch.manual_seed(6)
     model = SQSPretrainer(PRE_NET).eval()
     first = ShardDataset(data)[0]
-    with torch.no_grad():  # a threshold at the first sample's median opacity keeps some Gaussians, drops others
-        opacities = model(first["images"][None], first["intrinsics"][None].float(), first["cam2lidar"][None].float())
-    alpha = float(opacities.gaussians.opacities.median())
+    with torch.no_grad():  # a threshold inside the first sample's opacities keeps some Gaussians, drops others
+        out = model(first["images"][None], first["intrinsics"][None].float(), first["cam2lidar"][None].float())
+    opacities = out.gaussians.opacities[0].sort().values
+    middle = opacities[15:45]
+    gap = int((middle[1:] - middle[:-1]).argmax())  # the widest gap: no Gaussian sits near the threshold
+    alpha = float(middle[gap] + middle[gap + 1]) / 2
     (root / "pre").mkdir()
     torch.save(model.state_dict(), root / "pre" / "model.pt")
     (root / "pre" / "config.json").write_text(json.dumps({"pretrain": {"model": asdict(PRE_NET),
@@ -347,9 +350,12 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
             keep = (ref.gaussians.opacities[0] >= config["alpha_thresh"]).nonzero().squeeze(1)
             got = reader.sample(row["shard"], row["row"], flipped, row["token"])
             assert got["index"].tolist() == keep.tolist()
-            np.testing.assert_allclose(got["means"], ref.gaussians.means[0, keep].numpy(), atol=1e-5)
-            np.testing.assert_allclose(got["opacities"], ref.gaussians.opacities[0, keep].numpy(), atol=1e-6)
+            # The export runs both views in one batch, this one at a time: equal up to float32 rounding; features
+            # and colours are stored as float16.
+            np.testing.assert_allclose(got["means"], ref.gaussians.means[0, keep].numpy(), atol=1e-4)
+            np.testing.assert_allclose(got["opacities"], ref.gaussians.opacities[0, keep].numpy(), atol=1e-5)
             np.testing.assert_allclose(got["feats"], ref.queries[0, keep].numpy(), atol=2e-3, rtol=2e-3)
+            np.testing.assert_allclose(got["colors"], ref.gaussians.colors[0, keep].numpy(), atol=1e-3)
             kept.append(len(keep))
     assert 0 < min(kept) and max(kept) < PRE_NET.num_gaussians  # the threshold kept some and dropped some
     batch = reader.batch([reader.sample(r["shard"], r["row"]) for r in dataset.rows[:2]])
@@ -357,6 +363,23 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
     assert batch.feats.shape == (2, max(counts), 32) and batch.mask.sum(1).tolist() == counts
     with pytest.raises(ValueError, match="another dataset"):
         reader.sample(dataset.rows[0]["shard"], dataset.rows[0]["row"], token="not-this-one")
+
+
+def test_each_mode_takes_what_it_should_from_pre_training(exported):
+    from sqs.train.finetune_occupancy import FinetuneConfig, build_model
+
+    _, _, out, _ = exported
+    pretrained = torch.load(out / "backbone.pt", weights_only=True)
+    key = "backbone.layer1.0.conv1.weight"
+    for mode, loads, interacts in (("scratch", False, False), ("backbone", True, False), ("queries", False, True),
+                                   ("sqs", True, True)):  # fmt: skip
+        torch.manual_seed(7)
+        model = build_model(FinetuneConfig(mode=mode, model=TINY_NET), out if mode != "scratch" else None)
+        weight = model.net.backbone.state_dict()[key.split(".", 1)[1]]
+        assert torch.equal(weight, pretrained[key]) == loads, mode
+        assert bool(model.placement) == interacts, mode
+    with pytest.raises(ValueError, match="needs an export input"):
+        build_model(FinetuneConfig(mode="queries", model=TINY_NET), None)
 
 
 def test_label_fractions_are_seeded_and_nested():

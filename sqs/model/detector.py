@@ -98,6 +98,15 @@ class DetectorConfig:
     interaction_layers: tuple[int, ...] = ()
     image_size: tuple[int, int] = (256, 704)
 
+    def __post_init__(self):
+        grid = round(self.num_queries**0.5)
+        if self.num_queries < 1 or grid * grid != self.num_queries:
+            raise ValueError(f"num_queries: the queries start on a square BEV grid, expected a square number "
+                             f"(e.g. 900 = 30 x 30, 196, 225), got {self.num_queries}")  # fmt: skip
+        for name, divisor in (("num_heads", self.num_heads), ("num_groups", self.num_groups)):
+            if self.embed_dims % divisor:
+                raise ValueError(f"embed_dims ({self.embed_dims}) must divide by {name} ({divisor})")
+
 
 PRESETS: dict[str, DetectorConfig] = {
     "paper": DetectorConfig(),

@@ -14,10 +14,11 @@ LayerNorm: q_t <- LN(q_t + Dropout(Attn(...))).
 
 The paper leaves open, and this module makes explicit (defaults and why):
     k = 16           the cited "spatial-aware local attention" (MTR, Shi et al. 2022) attends to 16 neighbours;
-                     at GaussianFormer's density (25,600 Gaussians in 100 x 100 x 8 m) 16 neighbours span about
-                     a 2.5 m radius, a few voxels of context per query.
+                     at GaussianFormer's density (25,600 Gaussians in 100 x 100 x 8 m, before the opacity filter)
+                     16 neighbours lie within about 2.3 m, a few voxels of context per query.
     num_heads = 8    MTR's and SparseBEV's head count; the width per head stays 16 at D = 128.
-    dropout = 0.0    GaussianFormer's decoder uses no attention-output dropout outside the FFN.
+    dropout = 0.0    the decoder's dropouts (FFN, deformable attention entries) stay where GaussianFormer has
+                     them; the new block adds none by default.
     residual + LN    a post-norm residual, like every other block of the Gaussian decoder.
 α_thresh and where the module sits in a decoder belong to the export and to the host model
 (sqs/train/export.py, sqs/model/occupancy.py).

@@ -6,8 +6,9 @@ resolved values are part of the stage's cache key. The function writes its outpu
 JSON-able metrics. Adding a stage is one function here and one entry in STAGES, then a table in a pipeline file.
 
 Heavy imports stay inside the functions, so that reading a pipeline (and `sqs --help`) stays fast. The one
-exception is the training stages' parameter classes (PretrainConfig, ExportConfig, FinetuneConfig): they resolve
-their presets against the model's and the loss's presets, which brings torch in when this module is imported.
+exception is the training stages' parameter classes (PretrainConfig, ExportConfig, FinetuneConfig,
+DetectionFinetuneConfig): they resolve their presets against the model's and the loss's presets, which brings torch
+in when this module is imported.
 """
 
 from dataclasses import dataclass
@@ -15,6 +16,7 @@ from functools import partial
 
 from sqs.pipeline.context import StageContext
 from sqs.train.export import ExportConfig
+from sqs.train.finetune_detection import DetectionFinetuneConfig
 from sqs.train.finetune_occupancy import FinetuneConfig
 from sqs.train.pretrain import PretrainConfig
 
@@ -169,6 +171,118 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams) -> dict:
             "per_class": result["per_class"], "samples": metric.samples, "split": p.split}
 
 
+def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig) -> dict:
+    """SparseBEV-style detection fine-tuning with Ray Train (sqs.train.finetune_detection), into `out/`:
+    model.pt, config.json, metrics.jsonl, labelled_samples.json.
+
+    The variant (scratch | backbone | queries | sqs) is the `variant` parameter, or else the branch's label, so
+    `variants = ["scratch", "sqs"]` gives the paper's Table 2 rows as parallel branches. Inputs: the ingest stage,
+    and the export stage for every variant but scratch (the pre-trained backbone, the Gaussian queries). `split` is
+    a dataset card role ("train") or a split name. Checkpoints live in `ctx.work`, so a rerun resumes.
+    """
+    import dataclasses
+
+    from sqs.pipeline.resources import TrainResources
+    from sqs.train.finetune_detection import fit
+
+    cfg = dataclasses.replace(p, variant=p.variant or ctx.variant or "scratch", split=_split_name(ctx, p.split))
+    train = ctx.train or TrainResources()
+    data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
+    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
+    export_dir = partial(_input_folder, ctx.store, ctx.inputs[exports[0]], "") if exports else None
+    summary = fit(cfg, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
+                  storage_path=ctx.work, storage_filesystem=ctx.store.fs, export=export_dir)
+    ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.variant, summary.get("step"),
+                 summary.get("loss"), summary.get("samples_per_s"))
+    return dict(summary, variant=cfg.variant)
+
+
+@dataclass
+class EvaluateDetectionParams:
+    split: str = "val"  # a dataset card role ("val") or a samples.parquet split name; "" = every sample
+    max_samples: int = 0  # 0 = all of the split; n = its first n (a quick look)
+    batch_size: int = 1
+    device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
+
+
+def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
+    """The nuScenes detection metrics (sqs.eval.detection) of the upstream finetune_detection model on `split`,
+    into `out/`: results_nusc.json (a nuScenes results JSON in the global frame, for the official devkit too),
+    metrics.json (all of it, per class and threshold), per_class.csv. Returns NDS, mAP, the five mTP errors and
+    each class's AP.
+
+    Inputs: the ingest and finetune_detection stages, the export stage when the model uses the query interaction,
+    and (for synthetic data) the synth stage: ground-truth attributes and radar counts come from the nuScenes
+    tables (the synth output, or a nuscenes card's root); without tables AAE cannot be measured.
+    """
+    import json
+
+    import torch
+
+    from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras, to_jsonable, write_csv
+    from sqs.eval.nuscenes_json import write_results
+    from sqs.train.finetune_detection import load_trained, predict
+
+    model, config = load_trained(ctx.local(ctx.input_of_kind("finetune_detection")))
+    data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
+    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
+    export_dir = ctx.local(exports[0]) if exports and model.cfg.interaction else None
+    device = p.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    split = _split_name(ctx, p.split)
+    results = predict(model, data, split or None, export_dir, p.batch_size, device, p.max_samples)
+    write_results(ctx.out / "results_nusc.json", results)
+    tables = _nuscenes_tables(ctx)
+    if tables is None:
+        ctx.log.warning("evaluate_detection: no nuScenes tables behind this dataset: GT attributes unknown, AAE is 1")
+    gt = load_ground_truth(data, tokens=list(results), annotations=read_annotation_extras(*tables) if tables else None)
+    metrics = evaluate(results, gt)
+    (ctx.out / "metrics.json").write_text(json.dumps(to_jsonable(metrics), indent=2))
+    write_csv(ctx.out / "per_class.csv", metrics)
+    summary = {k: metrics[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP_present")}
+    summary.update({f"AP_{name}": c["mAP"] for name, c in metrics["per_class"].items()})
+    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["variant"] or "scratch")
+    ctx.log.info("evaluate_detection: NDS %.4f, mAP %.4f over %d samples", metrics["NDS"], metrics["mAP"],
+                 len(results))
+    return to_jsonable(summary)
+
+
+@dataclass
+class ReportParams:
+    title: str = ""  # the report's heading; "" = "Report of run <run id>"
+    previews: int = 3  # render previews copied per pre-training run (the first, the last, evenly between)
+
+
+def report(ctx: StageContext, p: ReportParams) -> dict:
+    """report.md and a self-contained report.html (sqs.eval.report) from the inputs' manifests and everything
+    upstream of them, into `out/` and, as a copy, into the run root (`<root>/report.md`, `<root>/report.html`,
+    `<root>/_report/`). Gather the branches: `inputs = ["pretrain", "evaluate_occupancy[*]",
+    "evaluate_detection[*]"]`; a section whose stages the pipeline lacks says so."""
+    from sqs.eval.report import publish_copy, write_report
+
+    summary = write_report(ctx.inputs, ctx.store, ctx.run_id, ctx.out, title=p.title, previews=p.previews)
+    copies = publish_copy(ctx.out, ctx.store)
+    ctx.log.info("report: %s (and report.html) in %s", copies[0] if copies else "report.md", ctx.store.uri)
+    return dict(summary, copy=ctx.store.uri.rstrip("/") + "/report.md")
+
+
+def _split_name(ctx: StageContext, split: str) -> str:
+    """A dataset card role ("train", "val") -> the card's split name for it; anything else is a split name."""
+    return (getattr(ctx.card, "splits", None) or {}).get(split, split)
+
+
+def _nuscenes_tables(ctx: StageContext):
+    """(root, version) of the nuScenes tables behind the dataset, or None (mmdet3d infos, MCAP, no card)."""
+    card = ctx.card
+    if card is None:
+        return None
+    if card.format == "synthetic":
+        synth = [name for name, m in ctx.inputs.items() if m["kind"] == "synth"]
+        return (ctx.local(synth[0]) / SYNTH_DIR, card.version or "v1.0-mini") if synth else None
+    if card.format == "nuscenes" and card.root:
+        return card.root, card.version
+    return None
+
+
 def _input_folder(store, manifest: dict, subdir: str) -> str:
     """An upstream output's `subdir` as a folder on the calling machine (what a training worker reads)."""
     return str(store.local_dir(manifest) / subdir)
@@ -181,4 +295,7 @@ STAGES = {
     "export": export,
     "finetune_occupancy": finetune_occupancy,
     "evaluate_occupancy": evaluate_occupancy,
+    "finetune_detection": finetune_detection,
+    "evaluate_detection": evaluate_detection,
+    "report": report,
 }

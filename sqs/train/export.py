@@ -17,13 +17,15 @@ Arrays of one store (S samples, V views, K = the pre-trained model's Gaussian co
     scales     float32 (S, V, K, 3)     metres
     quats      float32 (S, V, K, 4)     unit, w x y z, Σ = R S² Rᵀ
     opacities  float32 (S, V, K)
-    colors     float32 (S, V, K, C)     C = 3 (RGB) or 3 x SH coefficients, coefficient-major
+    colors     float16 (S, V, K, C)     C = 3 (RGB) or 3 x SH coefficients, coefficient-major
     feats      float16 (S, V, K, D)     the last decoder layer's query features
 Padding: a sample keeps a variable number of Gaussians, so each row holds its `count` kept Gaussians first and
 zeros after them (pad + count rather than CSR offsets: a row is one fixed-shape chunk, so a reader fetches one
 sample with one chunk read and batches pad to the batch's largest count without re-indexing; the zero padding
-costs almost nothing after zstd). Chunks: one per sample (all views). float16 features: half the bytes, and
-well inside the precision a frozen feature needs as an attention input.
+costs almost nothing after zstd). Chunks: one per sample (all views). float16 features and colours: half the
+bytes, well inside the precision a frozen input of an MLP / attention needs. Size at paper scale (K = 25,600,
+D = 128, SH degree 3, both views), before compression and filtering: about 20 MB per sample, so the opacity
+filter and `flip_views` are the levers on disk use.
 
 Views: view 0 is the sample as ingested; with `flip_views`, view 1 is the horizontally flipped sample
 (sqs.data.dataset.flip_sample: the mirrored world through mirrored cameras), so that fine-tuning with flip
@@ -31,8 +33,9 @@ augmentation reads what the frozen model sees in the flipped images, as running 
 it, a flipped fine-tuning sample gets view 0 mirrored (y -> -y, quaternion (w, -x, y, -z)) with unchanged
 features, an approximation.
 
-Each store is written whole by one Ray task into a temporary name and renamed into place (sqs.data.shard
-.write_shard); a rerun skips the stores that exist, so an interrupted export resumes shard by shard.
+Each store is written by one Ray task, sample by sample, into a temporary name and renamed into place (the
+shards' rule, sqs.data.shard); a rerun skips the stores that exist, so an interrupted export resumes shard by
+shard.
 """
 
 from __future__ import annotations
@@ -40,7 +43,11 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+import shutil
 import time
+import uuid
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,9 +55,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import torch
 import zarr
+from zarr.codecs import ZstdCodec
 
 from sqs.data.dataset import ShardDataset
-from sqs.data.shard import remove_stale_temporaries, write_shard
+from sqs.data.shard import TMP_MARK, remove_stale_temporaries
 from sqs.model.interaction import PretrainedQueries, gaussian_params
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
 from sqs.train.pretrain import _tuples, network_inputs
@@ -74,7 +82,6 @@ class ExportConfig:
     flip_views: also export the flipped view (see the module docstring).
     input_size: (H, W) the images are resized to before the network; None = the pre-training's input_size
         (what the frozen model was trained on), else the shards' size.
-    batch_size: samples per forward pass inside a task.
     workers: shard tasks in flight (0: one per CPU of the cluster).
     num_gpus: GPUs per shard task (0 = CPU, one core per task).
     """
@@ -82,15 +89,12 @@ class ExportConfig:
     alpha_thresh: float = 0.05
     flip_views: bool = True
     input_size: tuple[int, int] | None = None
-    batch_size: int = 1
     workers: int = 0
     num_gpus: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.alpha_thresh < 1.0:
             raise ValueError(f"alpha_thresh: expected a value in [0, 1), got {self.alpha_thresh}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {self.batch_size}")
 
 
 def read_pretrained(folder: str | Path) -> tuple[dict, ModelConfig, tuple[int, int] | None]:
@@ -130,10 +134,23 @@ def _samples_by_shard(dataset_dir: Path) -> dict[str, list[int]]:
     return out
 
 
+PARAM_FIELDS = ("means", "scales", "quats", "opacities", "colors")  # what a g_k row is built from
+
+
+def _store_arrays(views: int, k: int, num_colors: int, dims: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Per-sample shape and dtype of each array (see the module docstring)."""
+    return {"count": ((views,), "int32"), "index": ((views, k), "int32"), "means": ((views, k, 3), "float32"),
+            "scales": ((views, k, 3), "float32"), "quats": ((views, k, 4), "float32"),
+            "opacities": ((views, k), "float32"), "colors": ((views, k, num_colors), "float16"),
+            "feats": ((views, k, dims), "float16")}  # fmt: skip
+
+
 @torch.no_grad()
 def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: str, positions: list[int],
                  out_path: str, cfg: ExportConfig, input_size) -> dict:  # fmt: skip
-    """Run the frozen model over one shard's samples (every view) and write its query store at `out_path`.
+    """Run the frozen model over one shard's samples (all views of a sample in one batch) and write its query
+    store at `out_path`, sample by sample into a temporary store that is renamed into place at the end (so a
+    task never holds a whole shard's queries in memory, and a reader never sees a partial store).
     Returns {"samples", "kept_mean", "kept_min", "kept_max", "seconds"}."""
     start = time.perf_counter()
     device = torch.device("cuda" if cfg.num_gpus > 0 and torch.cuda.is_available() else "cpu")
@@ -141,46 +158,48 @@ def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: s
     model.load_state_dict(state)
     model.to(device).eval()
     views = [ShardDataset(dataset_dir)] + ([ShardDataset(dataset_dir, flip_prob=1.0)] if cfg.flip_views else [])
-    k, d = model_cfg.num_gaussians, model_cfg.embed_dims
-    num_colors = 3 * model_cfg.layout.num_sh
-    s, v = len(positions), len(views)
-    arrays = {
-        "count": np.zeros((s, v), np.int32), "index": np.zeros((s, v, k), np.int32),
-        "means": np.zeros((s, v, k, 3), np.float32), "scales": np.zeros((s, v, k, 3), np.float32),
-        "quats": np.zeros((s, v, k, 4), np.float32), "opacities": np.zeros((s, v, k), np.float32),
-        "colors": np.zeros((s, v, k, num_colors), np.float32), "feats": np.zeros((s, v, k, d), np.float16),
-    }  # fmt: skip
-    tokens = []
-    for vi, dataset in enumerate(views):
-        for b0 in range(0, s, cfg.batch_size):
-            items = [dataset[p] for p in positions[b0:b0 + cfg.batch_size]]
-            if vi == 0:
-                tokens += [it["token"] for it in items]
-            images = torch.stack([it["images"] for it in items]).to(device)
-            intrinsics = torch.stack([it["intrinsics"] for it in items]).to(device, torch.float32)
-            cam2lidar = torch.stack([it["cam2lidar"] for it in items]).to(device, torch.float32)
-            size = input_size or tuple(images.shape[2:4])
-            images, intrinsics = network_inputs(images, intrinsics, tuple(size))  # as in pre-training
-            out = model(images, intrinsics, cam2lidar)
-            g = out.gaussians
-            for j in range(len(items)):
-                keep = (g.opacities[j] >= cfg.alpha_thresh).nonzero().squeeze(1)
-                n, row = keep.numel(), b0 + j
-                arrays["count"][row, vi] = n
-                arrays["index"][row, vi, :n] = keep.cpu().numpy()
-                arrays["means"][row, vi, :n] = g.means[j, keep].cpu().numpy()
-                arrays["scales"][row, vi, :n] = g.scales[j, keep].cpu().numpy()
-                arrays["quats"][row, vi, :n] = g.quats[j, keep].cpu().numpy()
-                arrays["opacities"][row, vi, :n] = g.opacities[j, keep].cpu().numpy()
-                arrays["colors"][row, vi, :n] = g.colors[j, keep].reshape(n, -1).cpu().numpy()
-                arrays["feats"][row, vi, :n] = out.queries[j, keep].cpu().numpy().astype(np.float16)
-    attrs = {"tokens": tokens, "views": list(VIEWS[:v]), "alpha_thresh": cfg.alpha_thresh, "shard": shard,
-             "format_version": FORMAT_VERSION, "max_gaussians": k, "feature_dims": d,
-             "color_dims": num_colors}  # fmt: skip
-    write_shard(out_path, arrays, attrs)
-    counts = arrays["count"].astype(np.float64)
-    return {"samples": s, "kept_mean": float(counts.mean()), "kept_min": int(counts.min()),
-            "kept_max": int(counts.max()), "seconds": time.perf_counter() - start}  # fmt: skip
+    k = model_cfg.num_gaussians
+    specs = _store_arrays(len(views), k, 3 * model_cfg.layout.num_sh, model_cfg.embed_dims)
+    path = Path(out_path)
+    tmp = path.with_name(f"{path.name}{TMP_MARK}{uuid.uuid4().hex[:8]}")
+    group = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+    arrays = {name: group.create_array(name, shape=(len(positions), *shape), dtype=dtype, chunks=(1, *shape),
+                                       compressors=ZstdCodec(level=3), fill_value=0)
+              for name, (shape, dtype) in specs.items()}  # fmt: skip
+    tokens, counts = [], []
+    for row, position in enumerate(positions):
+        items = [dataset[position] for dataset in views]
+        tokens.append(items[0]["token"])
+        images = torch.stack([it["images"] for it in items]).to(device)
+        intrinsics = torch.stack([it["intrinsics"] for it in items]).to(device, torch.float32)
+        cam2lidar = torch.stack([it["cam2lidar"] for it in items]).to(device, torch.float32)
+        size = tuple(input_size or images.shape[2:4])
+        images, intrinsics = network_inputs(images, intrinsics, size)  # as in pre-training
+        out = model(images, intrinsics, cam2lidar)
+        g = out.gaussians
+        values = {name: np.zeros(shape, dtype) for name, (shape, dtype) in specs.items()}
+        for vi in range(len(views)):
+            keep = (g.opacities[vi] >= cfg.alpha_thresh).nonzero().squeeze(1)
+            n = keep.numel()
+            values["count"][vi] = n
+            for name, tensor in (("index", keep), ("means", g.means[vi, keep]), ("scales", g.scales[vi, keep]),
+                                 ("quats", g.quats[vi, keep]), ("opacities", g.opacities[vi, keep]),
+                                 ("colors", g.colors[vi, keep].reshape(n, -1)), ("feats", out.queries[vi, keep])):
+                values[name][vi, :n] = tensor.cpu().numpy()
+            counts.append(n)
+        for name, array in arrays.items():
+            array[row] = values[name]
+    group.attrs.update({"tokens": tokens, "views": list(VIEWS[:len(views)]), "alpha_thresh": cfg.alpha_thresh,
+                        "shard": shard, "format_version": FORMAT_VERSION, "max_gaussians": k,
+                        "feature_dims": model_cfg.embed_dims})  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "consolidated metadata is not part of the v3 spec": it is still read
+        zarr.consolidate_metadata(str(tmp))
+    if path.exists():  # a retried task replacing a store it completed before dying
+        shutil.rmtree(path)
+    os.rename(tmp, path)
+    return {"samples": len(positions), "kept_mean": float(np.mean(counts)), "kept_min": int(min(counts)),
+            "kept_max": int(max(counts)), "seconds": time.perf_counter() - start}  # fmt: skip
 
 
 def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, cfg: ExportConfig,
@@ -271,8 +290,11 @@ class ExportedQueries:
         self.pc_range = tuple(self.config["pc_range"])
         self.flip_views = "flipped" in self.config["views"]
         self._groups: dict = {}
+        self._pid = os.getpid()
 
     def _group(self, shard: str):
+        if self._pid != os.getpid():  # opened stores must not cross a fork into DataLoader workers
+            self._groups, self._pid = {}, os.getpid()
         if shard not in self._groups:
             path = self.root / QUERIES_DIR / shard
             if not path.exists():
@@ -309,11 +331,10 @@ class ExportedQueries:
             n = len(s["opacities"])
             if n == 0:
                 continue
-            m = torch.from_numpy(np.asarray(s["means"], np.float32))
-            feats[i, :n] = torch.from_numpy(np.asarray(s["feats"], np.float32))
-            params[i, :n] = gaussian_params(m, torch.from_numpy(s["scales"]), torch.from_numpy(s["quats"]),
-                                            torch.from_numpy(s["opacities"]), torch.from_numpy(s["colors"]),
-                                            self.pc_range)  # fmt: skip
+            t = {k: torch.from_numpy(np.asarray(s[k], np.float32)) for k in PARAM_FIELDS + ("feats",)}
+            m = t["means"]
+            feats[i, :n] = t["feats"]
+            params[i, :n] = gaussian_params(m, t["scales"], t["quats"], t["opacities"], t["colors"], self.pc_range)
             means[i, :n], mask[i, :n] = m, True
         return PretrainedQueries(feats=feats, params=params, means=means, mask=mask)
 

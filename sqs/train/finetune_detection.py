@@ -85,7 +85,8 @@ class DetectionFinetuneConfig:
     A field left None takes the value of `preset` ("paper", "demo" or "tiny"); `model` holds DetectorConfig
     fields over the detector preset of the same name and, once resolved, every field of it.
 
-    variant: "scratch", "backbone", "queries" or "sqs" (see the module docstring); set by the pipeline.
+    variant: "scratch", "backbone", "queries" or "sqs" (see the module docstring); "" = the pipeline branch's
+        variant label (scratch without one).
     backbone_weights: torchvision / mmdetection ResNet checkpoint for the backbone before any export weights.
     split: samples.parquet split trained on ("" = all). label_fraction: share of it kept (0 < f <= 1);
     label_seed: which share.
@@ -97,7 +98,7 @@ class DetectionFinetuneConfig:
     """
 
     preset: str = "tiny"
-    variant: str = "scratch"
+    variant: str = ""
     model: dict = field(default_factory=dict)
     backbone_weights: str | None = None
     split: str | None = None
@@ -123,8 +124,9 @@ class DetectionFinetuneConfig:
     def __post_init__(self):
         if self.preset not in PRESETS:
             raise ValueError(f"finetune_detection.preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"finetune_detection.variant: expected one of {sorted(VARIANTS)}, got {self.variant!r}")
+        if self.variant and self.variant not in VARIANTS:
+            raise ValueError(f"finetune_detection.variant: expected one of {sorted(VARIANTS)} (or '' for the "
+                             f"branch's label), got {self.variant!r}")  # fmt: skip
         base = PRESETS[self.preset]
         for f in dataclasses.fields(self):
             if f.name not in ("preset", "variant", "model") and getattr(self, f.name) is None:
@@ -145,11 +147,11 @@ class DetectionFinetuneConfig:
 
     @property
     def loads_backbone(self) -> bool:
-        return VARIANTS[self.variant][0]
+        return VARIANTS[self.variant or "scratch"][0]
 
     @property
     def interacts(self) -> bool:
-        return VARIANTS[self.variant][1]
+        return VARIANTS[self.variant or "scratch"][1]
 
     def model_config(self, export_meta: dict | None = None) -> DetectorConfig:
         """The detector's configuration; with the interaction, its Gaussian widths and range from the export."""
@@ -424,8 +426,7 @@ def fit(cfg: DetectionFinetuneConfig, data: str | Path | Callable[[], str], out:
         (out / PREVIEWS).rmdir()
     torch.save(state["model"], out / "model.pt")
     summary = dict(result.return_value or dict(state["metrics"], steps=state["step"]), checkpoint_step=state["step"])
-    export_root = export() if callable(export) else export
-    meta = read_config(export_root) if cfg.interacts else None
+    meta = read_config(export() if callable(export) else export) if cfg.interacts else None
     (out / "config.json").write_text(json.dumps({
         "finetune": dataclasses.asdict(cfg), "detector": dataclasses.asdict(cfg.model_config(meta)),
         "world_size": scaling_config.num_workers, "use_gpu": scaling_config.use_gpu,
@@ -447,18 +448,19 @@ def load_trained(folder: str | Path, map_location="cpu") -> tuple[SparseBEVDetec
 
 @torch.no_grad()
 def predict(model: SparseBEVDetector, data_root: str | Path, split: str | None = None,
-            export_dir: str | Path | None = None, batch_size: int = 1,
-            device="cpu") -> dict[str, list[dict]]:  # fmt: skip
-    """Detections of every sample of `split` (None: all) as nuScenes result boxes, global frame, keyed by sample
-    token in dataset order (sqs/eval/nuscenes_json.py); with the interaction, the exported queries of
-    `export_dir` (plain view). Unflipped, in eval mode."""
+            export_dir: str | Path | None = None, batch_size: int = 1, device="cpu",
+            max_samples: int = 0) -> dict[str, list[dict]]:  # fmt: skip
+    """Detections of every sample of `split` (None: all; `max_samples` > 0: its first n) as nuScenes result boxes,
+    global frame, keyed by sample token in dataset order (sqs/eval/nuscenes_json.py); with the interaction, the
+    exported queries of `export_dir` (plain view). Unflipped, in eval mode."""
     from sqs.eval.nuscenes_json import sample_results
 
     dataset = ShardDataset(data_root, split=split)
     queries = ExportedQueries(export_dir) if model.cfg.interaction else None
     if model.cfg.interaction and export_dir is None:
         raise ValueError("predict: the detector uses the query interaction; pass the export folder")
-    samples = DetectionSamples(dataset, list(range(len(dataset))), model.cfg.pc_range, queries)
+    count = min(len(dataset), max_samples) if max_samples > 0 else len(dataset)
+    samples = DetectionSamples(dataset, list(range(count)), model.cfg.pc_range, queries)
     loader = DataLoader(samples, batch_size=batch_size, shuffle=False, collate_fn=samples.collate)
     model.to(device).eval()
     results = {}

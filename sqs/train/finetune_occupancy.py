@@ -45,7 +45,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from sqs.data.dataset import ShardDataset
 from sqs.eval.occupancy import OccupancyMetric
-from sqs.model.occupancy import OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig, OccupancyModel
+from sqs.model.occupancy import (NUM_SEMANTIC_CLASSES, OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig,
+                                 OccupancyModel)  # fmt: skip
 from sqs.model.pretrainer import ModelConfig
 from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint, step_seed
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
@@ -60,6 +61,8 @@ MODES = ("scratch", "backbone", "queries", "sqs")
 LOADS_BACKBONE = ("backbone", "sqs")
 USES_QUERIES = ("queries", "sqs")
 SUBSET = "labelled_samples.json"
+# The occupancy Gaussians' layout (OccupancyConfig.gaussian_net), recorded in the resolved `model` fields.
+LAYOUT = {"has_color": False, "num_semantics": NUM_SEMANTIC_CLASSES, "sh_degree": None}
 
 PRESETS: dict[str, dict] = {
     # GaussianFormer-25600's recipe on the paper's image encoder; batch 8 over the GPUs (1 per GPU in its config).
@@ -140,7 +143,11 @@ class FinetuneConfig:
             if f.name not in ("preset", "mode", "model", "interaction", "loss") and getattr(self, f.name) is None:
                 setattr(self, f.name, base[f.name])
         occ = OCCUPANCY_PRESETS[self.preset]
-        self.model = dataclasses.asdict(_replace(occ.net, {**base["model"], **self.model}, "finetune.model"))
+        fixed = {"has_color", "num_semantics", "sh_degree"} & set(self.model)
+        if any(self.model[k] != v for k, v in LAYOUT.items() if k in fixed):
+            raise ValueError(f"finetune.model: {sorted(fixed)} are the occupancy layout's ({LAYOUT}), not settable")
+        net = _replace(occ.net, {**base["model"], **self.model}, "finetune.model")
+        self.model = dataclasses.asdict(dataclasses.replace(net, **LAYOUT))  # what the model really uses
         self.interaction = dataclasses.asdict(_replace(occ.interaction, {**base["interaction"], **self.interaction},
                                                        "finetune.interaction"))  # fmt: skip
         self.loss = dataclasses.asdict(_replace(OccupancyLossConfig(), {**base["loss"], **self.loss}, "finetune.loss"))

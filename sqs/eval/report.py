@@ -1,0 +1,452 @@
+"""The run report: what ran, how pre-training went, and what the fine-tuned branches scored.
+
+    write_report(inputs, store, run_id, out)   # out/report.md, out/report.html, out/_report/*.png
+
+Everything comes from the run root: the report stage's input manifests, the manifests of their ancestors (read
+from the store by the stage and key each manifest names as an input), the run's event log
+(`<root>/_runs/<run>/events.jsonl`), and the upstream outputs (pretrain's metrics.jsonl and previews/). So the
+report describes exactly the outputs its inputs were computed from, and the same code reports a local run and
+one on a cluster with an s3:// root.
+
+The document is built once as a list of blocks (headings, paragraphs, tables, images) and rendered twice:
+Markdown that references its figures by relative path, and a self-contained HTML page with the figures inlined
+as base64 (it opens from anywhere, e-mail or artefact store included). A section whose inputs the pipeline does
+not have (no detection branches, one label fraction, no pre-training) says so instead of failing.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sqs.eval import report_plots
+from sqs.pipeline.events import read_events
+
+# Figures live in `_report/` beside report.md, both in the stage output and in the run root's copy. Stage names
+# must start with a letter (sqs.pipeline.graph.NAME), so no stage's output folder can be called that.
+FIGURES = "_report"
+MODES = ("scratch", "backbone", "queries", "sqs")  # the Table 3 order of the fine-tuning modes
+
+
+@dataclass
+class Row:
+    """One fine-tuned branch's scores, identified by what distinguishes it from the others."""
+
+    mode: str  # scratch | backbone | queries | sqs
+    objective: str  # the pre-training its export came from, "both, 120 steps" ("-" for scratch)
+    fraction: float  # label_fraction of the fine-tuning split
+    seed: int
+    node: str = ""  # the evaluate node id
+    label: str = ""  # the fine-tuning branch's own variant label (a row of the pipeline's study)
+    metrics: dict = field(default_factory=dict)
+
+    @property
+    def setting(self) -> tuple:
+        return (self.mode, self.objective, self.fraction)
+
+
+def write_report(inputs: dict, store, run_id: str, out: Path, title: str = "", previews: int = 3) -> dict:
+    """Write the report into `out` from the report stage's input manifests; return its summary metrics."""
+    out = Path(out)
+    (out / FIGURES).mkdir(parents=True, exist_ok=True)
+    manifests = ancestry(inputs, store)
+    events = _events(store, run_id)
+    occupancy = _rows(manifests, store, "evaluate_occupancy", "finetune_occupancy")
+    detection = _rows(manifests, store, "evaluate_detection", "finetune_detection")
+    pretrains = [m for m in manifests.values() if m["kind"] == "pretrain"]
+
+    blocks = [("h1", title or f"Report of run {run_id}"),
+              ("p", f"Written {time.strftime('%Y-%m-%d %H:%M:%S')} by the report stage of run `{run_id}`.")]
+    blocks += stages_section(manifests, events, run_id)
+    blocks += pretrain_section(pretrains, store, out, previews)
+    blocks += results_section(occupancy, detection)
+    blocks += per_class_section(occupancy)
+    blocks += data_efficiency_section(occupancy, out)
+
+    (out / "report.md").write_text(to_markdown(blocks))
+    (out / "report.html").write_text(to_html(blocks, out, title or f"sqs report {run_id}"))
+    return {"stages": len(manifests), "occupancy_branches": len(occupancy), "detection_branches": len(detection),
+            "pretrain_runs": len(pretrains), "figures": sorted(p.name for p in (out / FIGURES).iterdir())}
+
+
+def publish_copy(out: Path, store) -> list[str]:
+    """Copy report.md, report.html and the figures to the run root (`<root>/report.md`, ...): where a user looks
+    first. A later report stage of any pipeline sharing the root replaces them; the stage output keeps its own."""
+    written = []
+    for path in sorted(p for p in Path(out).rglob("*") if p.is_file()):
+        rel = path.relative_to(out).as_posix()
+        if rel == "report.md" or rel == "report.html" or rel.startswith(FIGURES + "/"):
+            store.upload(path, store.path(rel))
+            written.append(store.path(rel))
+    return written
+
+
+# -- gathering ---------------------------------------------------------------------------------------------------
+
+
+def ancestry(inputs: dict, store) -> dict:
+    """node id -> manifest for the inputs and everything upstream of them, upstream first."""
+    found = {}
+
+    def visit(manifest):
+        if manifest["node"] in found:
+            return
+        for name, key in manifest.get("inputs", {}).items():
+            stage = name.split("[", 1)[0]  # gathered inputs are named by node id: "evaluate[sqs]"
+            upstream = store.manifest(stage, key)
+            if upstream is not None:
+                visit(upstream)
+        found[manifest["node"]] = manifest
+
+    for manifest in inputs.values():
+        visit(manifest)
+    return found
+
+
+def _events(store, run_id: str) -> list:
+    """This run's events so far: the driver writes them into the root when it is local. With a remote root they
+    are uploaded when the run ends, so a report written mid-run falls back on the manifests alone."""
+    local = store.local_run_dir(run_id) / "events.jsonl"
+    if local.is_file():
+        return read_events(local)
+    try:
+        with store.fs.open_input_stream(store.run_path(run_id, "events.jsonl")) as f:
+            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+    except (FileNotFoundError, OSError):
+        return []
+
+
+def _upstream(manifest: dict, manifests: dict, kind: str) -> dict | None:
+    """The nearest ancestor of `manifest` of `kind` (breadth first along the manifests' inputs)."""
+    by_key = {(m["stage"], m["key"]): m for m in manifests.values()}
+    todo = [manifest]
+    while todo:
+        m = todo.pop(0)
+        for name, key in m.get("inputs", {}).items():
+            up = by_key.get((name.split("[", 1)[0], key))
+            if up is None:
+                continue
+            if up["kind"] == kind:
+                return up
+            todo.append(up)
+    return None
+
+
+def _rows(manifests: dict, store, eval_kind: str, finetune_kind: str) -> list[Row]:
+    rows = []
+    for m in manifests.values():
+        if m["kind"] != eval_kind:
+            continue
+        ft = _upstream(m, manifests, finetune_kind) or {"params": {}, "metrics": {}, "variant": {}}
+        params = ft["params"]
+        mode = (ft["metrics"].get("mode") or ft["metrics"].get("variant") or params.get("mode") or params.get("variant")
+                or ft["variant"].get(ft.get("stage", ""), "") or "scratch")
+        pre = _upstream(ft, manifests, "pretrain") if mode != "scratch" else None
+        # The objective and the length tell pre-training runs apart (an untrained export has the same objective).
+        objective = f"{pre['params'].get('loss', {}).get('objective', 'both')}, {pre['params'].get('steps')} steps" \
+            if pre else "-"
+        rows.append(Row(mode=mode, objective=objective, fraction=float(params.get("label_fraction", 1.0) or 1.0),
+                        seed=int(params.get("seed", 0) or 0), node=m["node"], metrics=m["metrics"],
+                        label=ft["variant"].get(ft.get("stage", ""), "") or mode))
+    order = {mode: i for i, mode in enumerate(MODES)}
+    rows.sort(key=lambda r: (-r.fraction, order.get(r.mode, len(MODES)), r.objective, r.seed))
+    return rows
+
+
+# -- sections ----------------------------------------------------------------------------------------------------
+
+
+def stages_section(manifests: dict, events: list, run_id: str) -> list:
+    """Every stage instance upstream of the report (and every other one the run's event log names)."""
+    state = {}
+    for e in events:
+        if e.get("node") and e["event"] in ("cached", "finished", "failed", "skipped", "started"):
+            state[e["node"]] = e
+    nodes = dict(manifests)
+    for node, e in state.items():  # branches of this run that do not feed the report
+        if node not in nodes and e.get("key"):
+            nodes[node] = {"node": node, "key": e["key"], "kind": "", "run": "", "timings": _timings(e)}
+    rows = []
+    for node, m in nodes.items():
+        e = state.get(node)
+        if e is not None and e["event"] == "cached":
+            status = f"cached (from run {e.get('from_run', '?')})"
+        elif e is not None and e["event"] in ("failed", "skipped"):
+            status = e["event"]
+        elif m.get("run") == run_id:
+            status = "computed in this run"
+        elif m.get("run"):
+            status = f"cached (from run {m['run']})"
+        else:
+            status = "?"
+        t = m.get("timings", {})
+        started = time.strftime("%H:%M:%S", time.localtime(t["started"])) if t.get("started") else ""
+        rows.append([f"`{node}`", m.get("kind", ""), f"`{m.get('key', '')}`", status,
+                     _num(t.get("seconds"), 1), started])
+    computed = [m["timings"]["seconds"] for m in manifests.values() if m.get("run") == run_id and m.get("timings")]
+    start = next((e["t"] for e in events if e["event"] == "run_started"), None)
+    blocks = [("h2", "Stages"),
+              ("table", ["node", "kind", "key", "status", "seconds", "started"], rows),
+              ("p", f"{len(rows)} stage instances; {len(computed)} computed in this run "
+                    f"({sum(computed):.0f} s of stage time)"
+                    + (f", {time.time() - start:.0f} s of wall time from the run's start to this report."
+                       if start else "; the run's event log is not readable yet (a remote root uploads it at the "
+                                     "end), so the statuses come from the manifests."))]
+    return blocks
+
+
+def _timings(event: dict) -> dict:
+    """What the event log knows of a stage the report does not read the manifest of."""
+    if event["event"] == "finished":
+        return {k: event.get(k) for k in ("started", "finished", "seconds")}
+    if event["event"] == "cached":
+        return {"seconds": event.get("seconds")}
+    return {}
+
+
+def pretrain_section(pretrains: list, store, out: Path, previews: int) -> list:
+    blocks = [("h2", "Pre-training")]
+    if not pretrains:
+        return blocks + [("p", "Absent: the report's inputs have no pre-training stage upstream.")]
+    runs, shots = {}, []
+    for m in pretrains:
+        folder = store.local_dir(m)
+        label = m["node"]
+        metrics = folder / "metrics.jsonl"
+        runs[label] = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()] \
+            if metrics.is_file() else []
+        pngs = sorted((folder / "previews").glob("*.png"))
+        if previews > 0 and pngs:  # the first, the last, and evenly spaced ones between
+            picks = sorted({round(i * (len(pngs) - 1) / max(1, previews - 1)) for i in range(previews)})
+            for i in picks:
+                dest = out / FIGURES / f"preview_{_slug(label)}_{pngs[i].name}"
+                shutil.copyfile(pngs[i], dest)
+                shots.append((dest, f"{label}, {pngs[i].stem.replace('_', ' ')}"))
+    summary = []
+    for m in pretrains:
+        mm, p = m["metrics"], m["params"]
+        summary.append([f"`{m['node']}`", p.get("loss", {}).get("objective", ""), p.get("model", {}).get(
+            "num_gaussians", ""), "x".join(str(v) for v in p.get("input_size", [])), mm.get("steps", ""),
+            _num(mm.get("loss"), 4), _num(mm.get("psnr"), 2), _num(mm.get("depth_abs_rel"), 3),
+            _num(mm.get("samples_per_s"), 2)])
+    blocks.append(("table", ["node", "objective", "Gaussians", "input", "steps", "final loss", "PSNR (dB)",
+                             "depth AbsRel", "samples/s"], summary))
+    if any(runs.values()):
+        fig = report_plots.pretrain_curves(runs, out / FIGURES / "pretrain_curves.png")
+        blocks.append(("img", fig, "Pre-training: loss terms, PSNR of the rendered RGB, AbsRel of the rendered "
+                                   "depth on LiDAR pixels, per step."))
+    else:
+        blocks.append(("p", "No metrics.jsonl in the pre-training output: no curves."))
+    blocks.append(("h3", "Render previews"))
+    if shots:
+        blocks.append(("p", "Each preview: cameras of one sample, input RGB above the rendered RGB, LiDAR depth "
+                            "above the rendered depth."))
+        blocks += [("img", path, caption) for path, caption in shots]
+    else:
+        blocks.append(("p", "Absent: the pre-training output has no previews/."))
+    return blocks
+
+
+def results_section(occupancy: list[Row], detection: list[Row]) -> list:
+    """One row per setting and seed: occupancy IoU / mIoU and detection NDS / mAP, with the delta over the scratch
+    branch of the same label fraction and seed. Several seeds add a table of means."""
+    blocks = [("h2", "Results")]
+    if not occupancy and not detection:
+        return blocks + [("p", "Absent: the report's inputs have no evaluate_occupancy or evaluate_detection "
+                               "stages.")]
+    keyed, labels = {}, {}
+    for task, rows in (("occ", occupancy), ("det", detection)):
+        for r in rows:
+            keyed.setdefault((r.setting, r.seed), {})[task] = r.metrics
+            labels.setdefault(r.setting, r.label)
+    cols = _columns(bool(occupancy), bool(detection))
+    rows = [[labels[setting]] + _result_row(setting, f"{seed}", values,
+                                            keyed.get((("scratch", "-", setting[2]), seed), {}), cols)
+            for (setting, seed), values in keyed.items()]
+    blocks.append(("table", ["branch", "mode", "pre-training", "labels", "seed"] + _headers(cols), rows))
+    seeds = {seed for _, seed in keyed}
+    if len(seeds) > 1:
+        means = {}
+        for (setting, _), values in keyed.items():
+            for task, metrics in values.items():
+                means.setdefault(setting, {}).setdefault(task, []).append(metrics)
+        averaged = {s: {t: _mean_metrics(ms) for t, ms in v.items()} for s, v in means.items()}
+        rows = [[labels[s]] + _result_row(s, f"mean of {len(means[s][next(iter(v))])}", v,
+                                          averaged.get(("scratch", "-", s[2]), {}), cols)
+                for s, v in averaged.items()]
+        blocks += [("p", "Means over seeds:"), ("table", ["branch", "mode", "pre-training", "labels", "seeds"]
+                                                + _headers(cols), rows)]
+    notes = []
+    if not occupancy:
+        notes.append("no occupancy branches (no evaluate_occupancy stage upstream)")
+    if not detection:
+        notes.append("no detection branches (no evaluate_detection stage upstream)")
+    if not any(r.mode == "scratch" for r in occupancy + detection):
+        notes.append("no scratch branch, so no deltas")
+    text = "IoU / mIoU: SurroundOcc definitions, in %; mIoU-present: the mean over the classes the evaluated " \
+           "samples contain. NDS / mAP: nuScenes definitions, in %. Δ: this row minus " \
+           "the scratch row of the same label fraction and seed."
+    if notes:
+        text += " Absent: " + "; ".join(notes) + "."
+    blocks.append(("p", text))
+    return blocks
+
+
+def _columns(occ: bool, det: bool) -> list:
+    cols = []
+    if occ:
+        # mIoU over the classes with ground truth too: on a few synthetic scenes some classes never occur, and the
+        # metric scores an absent class that is never predicted as 100 %, which lifts mIoU above what was learnt.
+        cols += [("occ", "iou", "IoU", 1.0), ("occ", "miou", "mIoU", 1.0), ("occ", "miou_present", "mIoU-present", 1.0)]
+    if det:  # the detection metrics are fractions (devkit convention): shown in % like the paper's tables
+        cols += [("det", "NDS", "NDS", 100.0), ("det", "mAP", "mAP", 100.0)]
+    return cols
+
+
+def _headers(cols: list) -> list:
+    return [h for _, _, name, _ in cols for h in (name, f"Δ{name}")]
+
+
+def _metric(metrics: dict, name: str):
+    value = metrics.get(name, metrics.get(name.lower()))
+    return value if isinstance(value, (int, float)) and not math.isnan(value) else None
+
+
+def _result_row(setting: tuple, seed: str, values: dict, scratch: dict, cols: list) -> list:
+    mode, objective, fraction = setting
+    row = [mode, objective, f"{100 * fraction:g} %", seed]
+    for task, name, _, scale in cols:
+        value = _metric(values.get(task, {}), name)
+        base = _metric(scratch.get(task, {}), name)
+        row.append(_num(None if value is None else scale * value, 2))
+        delta = None if value is None or base is None or mode == "scratch" else scale * (value - base)
+        row.append("" if delta is None else f"{delta:+.2f}")
+    return row
+
+
+def _mean_metrics(metrics: list) -> dict:
+    names = {k for m in metrics for k, v in m.items() if isinstance(v, (int, float))}
+    out = {}
+    for name in names:
+        values = [m[name] for m in metrics if isinstance(m.get(name), (int, float)) and not math.isnan(m[name])]
+        if values:
+            out[name] = sum(values) / len(values)
+    return out
+
+
+def per_class_section(occupancy: list[Row]) -> list:
+    blocks = [("h2", "Per-class occupancy IoU")]
+    rows_with = [r for r in occupancy if isinstance(r.metrics.get("per_class"), dict)]
+    if not rows_with:
+        return blocks + [("p", "Absent: no evaluate_occupancy stage upstream of the report.")]
+    classes = list(rows_with[0].metrics["per_class"])
+    header = ["class"] + [f"`{r.node}`" for r in rows_with]
+    rows = [[c] + [_num(r.metrics["per_class"].get(c), 2) for r in rows_with] for c in classes]
+    rows.append(["**mIoU**"] + [_num(r.metrics.get("miou"), 2) for r in rows_with])
+    rows.append(["**IoU** (geometry)"] + [_num(r.metrics.get("iou"), 2) for r in rows_with])
+    samples = sorted({str(r.metrics.get("samples", "?")) for r in rows_with})
+    splits = sorted({str(r.metrics.get("split") or "all") for r in rows_with})
+    return blocks + [("table", header, rows),
+                     ("p", f"IoU in % per class, over {', '.join(samples)} samples of split {', '.join(splits)}; "
+                           "each evaluate stage's per_class.csv has the counts.")]
+
+
+def data_efficiency_section(occupancy: list[Row], out: Path) -> list:
+    blocks = [("h2", "Data efficiency")]
+    fractions = sorted({r.fraction for r in occupancy})
+    if len(fractions) < 2:
+        ran = f"only {100 * fractions[0]:g} % of the labels" if fractions else "no occupancy fine-tuning"
+        return blocks + [("p", f"Absent: this pipeline ran {ran}; the study needs branches at several "
+                               "label_fraction values (pipelines/ablation.toml runs 10/25/50/100 %).")]
+    curves = {}
+    for setting in dict.fromkeys((r.mode, r.objective) for r in occupancy):
+        points = {}
+        for r in occupancy:
+            if (r.mode, r.objective) == setting and _metric(r.metrics, "miou") is not None:
+                points.setdefault(r.fraction, []).append(r.metrics)
+        if len(points) >= 2:
+            label = setting[0] if setting[1] == "-" else f"{setting[0]} ({setting[1]})"
+            means = {f: _mean_metrics(ms) for f, ms in sorted(points.items())}
+            curves[label] = {"fraction": list(means), "iou": [m["iou"] for m in means.values()],
+                             "miou": [m["miou"] for m in means.values()]}
+    if not curves:
+        return blocks + [("p", "Absent: no setting has scores at two label fractions.")]
+    fig = report_plots.data_efficiency(curves, out / FIGURES / "data_efficiency.png")
+    return blocks + [("img", fig, "IoU and mIoU against the share of labelled fine-tuning samples (means over "
+                                  "seeds where several ran).")]
+
+
+# -- rendering ---------------------------------------------------------------------------------------------------
+
+
+def to_markdown(blocks: list) -> str:
+    lines = []
+    for block in blocks:
+        kind = block[0]
+        if kind in ("h1", "h2", "h3"):
+            lines += ["#" * int(kind[1]) + " " + block[1], ""]
+        elif kind == "p":
+            lines += [block[1], ""]
+        elif kind == "table":
+            header, rows = block[1], block[2]
+            lines.append("| " + " | ".join(header) + " |")
+            lines.append("|" + "|".join("---" for _ in header) + "|")
+            lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+            lines.append("")
+        elif kind == "img":
+            lines += [f"![{block[2]}]({FIGURES}/{Path(block[1]).name})", "", f"*{block[2]}*", ""]
+    return "\n".join(lines)
+
+
+def to_html(blocks: list, out: Path, title: str) -> str:
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
+             "body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}"
+             "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}"
+             "td,th{border:1px solid #ccc;padding:0.25em 0.6em;text-align:left}th{background:#f2f2f2}"
+             "img{max-width:100%;border:1px solid #ddd}code{background:#f6f6f6;padding:0 0.2em}"
+             "figcaption{font-style:italic;color:#555;margin-bottom:1.5em}</style></head><body>"]
+    for block in blocks:
+        kind = block[0]
+        if kind in ("h1", "h2", "h3"):
+            parts.append(f"<{kind}>{_inline(block[1])}</{kind}>")
+        elif kind == "p":
+            parts.append(f"<p>{_inline(block[1])}</p>")
+        elif kind == "table":
+            head = "".join(f"<th>{_inline(h)}</th>" for h in block[1])
+            body = "".join("<tr>" + "".join(f"<td>{_inline(str(c))}</td>" for c in row) + "</tr>" for row in block[2])
+            parts.append(f"<table><tr>{head}</tr>{body}</table>")
+        elif kind == "img":
+            data = base64.b64encode(Path(block[1]).read_bytes()).decode()
+            parts.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(block[2])}'>"
+                         f"<figcaption>{html.escape(block[2])}</figcaption></figure>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def _inline(text: str) -> str:
+    """The two bits of Markdown the blocks use, `code` and **bold**, as HTML."""
+    out, code = [], False
+    for i, piece in enumerate(html.escape(text).split("`")):
+        if i:
+            code = not code
+        out.append(f"<code>{piece}</code>" if code else piece.replace("**", "\0"))
+    joined = "".join(out)
+    while "\0" in joined:  # pair up the bold markers
+        joined = joined.replace("\0", "<b>", 1).replace("\0", "</b>", 1)
+    return joined
+
+
+def _num(value, digits: int) -> str:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(value):
+        return "" if value is None else str(value)
+    return f"{value:.{digits}f}"
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in text).strip("_")

@@ -1,0 +1,104 @@
+"""The report: pipelines/demo.toml shrunk to seconds runs end to end and its report has every section; the
+data-efficiency figure from rows at several label fractions; a pipeline without some branches still reports."""
+
+import os
+import re
+import time
+from pathlib import Path
+
+from sqs.eval.report import FIGURES, Row, data_efficiency_section, results_section, to_html, to_markdown
+from sqs.pipeline.cache import Store
+from sqs.pipeline.executor import run_pipeline
+from sqs.pipeline.graph import load
+
+REPO = Path(__file__).resolve().parents[1]
+
+# The demo's graph at the smoke pipeline's sizes: two one-keyframe scenes (one train, one val), 64 x 176 shards,
+# a few hundred Gaussians, two steps per training stage, the tiny detector (32 wide like this pre-training).
+REDUCED = [
+    "synth.scenes=2", "synth.samples_per_scene=1", "synth.image_size=[90, 160]",
+    "ingest.image_size=[64, 176]",
+    "pretrain.steps=2", "pretrain.checkpoint_every=2", "pretrain.preview_every=1", "pretrain.warmup_steps=1",
+    "pretrain.input_size=[64, 176]", "pretrain.train.num_workers=1",
+    "pretrain.model={ num_gaussians = 200, embed_dims = 32, ffn_dims = 64, image_size = [64, 176] }",
+    "pretrain.loss={ render_size = [16, 44] }",
+    "finetune_occupancy.steps=2", "finetune_occupancy.warmup_steps=1", "finetune_occupancy.checkpoint_every=2",
+    "finetune_occupancy.input_size=[64, 176]", "finetune_occupancy.train.cpus_per_worker=0.5",
+    "finetune_occupancy.model={ num_gaussians = 100, embed_dims = 32, ffn_dims = 64 }",
+    "finetune_occupancy.interaction={ k = 4, num_heads = 4 }",
+    "evaluate_occupancy.resources.num_cpus=0.5",
+    'finetune_detection.preset="tiny"', "finetune_detection.model={}", "finetune_detection.steps=2",
+    "finetune_detection.warmup_steps=0", "finetune_detection.checkpoint_every=2",
+    "finetune_detection.train.cpus_per_worker=0.5",
+    "evaluate_detection.resources.num_cpus=0.5",
+]  # fmt: skip
+SECTIONS = ["## Stages", "## Pre-training", "### Render previews", "## Results", "## Per-class occupancy IoU",
+            "## Data efficiency"]
+
+
+def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_session, tmp_path):
+    graph = load(REPO / "pipelines" / "demo.toml", REDUCED, root=str(tmp_path / "runs"))
+    store = Store.from_uri(graph.root)
+    t0 = time.time()
+    result = run_pipeline(graph, store, stream=open(os.devnull, "w"))
+    assert time.time() - t0 < 180
+    assert set(result.states.values()) == {"finished"} and "report" in result.states
+
+    root = tmp_path / "runs"
+    out = root / "report" / graph.nodes["report"].key
+    for folder in (out, root):  # the stage output and the copy at the run root
+        md = (folder / "report.md").read_text()
+        assert all(s in md for s in SECTIONS), [s for s in SECTIONS if s not in md]
+        for image in re.findall(r"\]\((" + FIGURES + r"/[^)]+)\)", md):  # every figure it names is beside it
+            assert (folder / image).is_file(), image
+        html = (folder / "report.html").read_text()
+        assert "<h2>Results</h2>" in html and "data:image/png;base64," in html and "src='_report" not in html
+    assert (root / FIGURES / "pretrain_curves.png").is_file()
+    assert any(p.name.startswith("preview_") for p in (root / FIGURES).iterdir())
+
+    # Every stage with its key and whether this run computed it; both tasks and both branches in the results.
+    for node in graph.nodes.values():
+        if node.id != "report":
+            assert f"`{node.id}` | {node.kind} | `{node.key}` | computed in this run" in md
+    results = md.split("## Results")[1].split("## Per-class")[0]
+    assert "| scratch | scratch | - | 100 % | 0 |" in results and "| sqs | sqs | both, 2 steps | 100 % | 0 |" in results
+    assert all(h in results for h in ("IoU", "mIoU", "NDS", "mAP", "ΔmIoU", "ΔNDS"))
+    per_class = md.split("## Per-class occupancy IoU")[1].split("## Data efficiency")[0]
+    assert "| car |" in per_class and "`evaluate_occupancy[sqs]`" in per_class
+    assert "Absent: this pipeline ran only 100 % of the labels" in md
+    manifest = result.manifests["report"]
+    assert manifest["metrics"]["occupancy_branches"] == 2 and manifest["metrics"]["detection_branches"] == 2
+
+    # A second run is all cache hits, the report included.
+    again = run_pipeline(graph, store, stream=open(os.devnull, "w"))
+    assert set(again.states.values()) == {"cached"}
+
+
+def _row(mode, fraction, miou, seed=0):
+    return Row(mode=mode, objective="-" if mode == "scratch" else "both, 120 steps", fraction=fraction, seed=seed,
+               node=f"evaluate_occupancy[{mode}-{fraction}]", label=mode,
+               metrics={"iou": 2 * miou, "miou": miou, "per_class": {"car": miou}})
+
+
+def test_data_efficiency_plot_and_deltas_over_scratch_at_the_same_fraction(tmp_path):
+    rows = [_row(mode, f, m + s) for s in (0, 1) for mode, f, m in
+            [("scratch", 0.1, 5.0), ("sqs", 0.1, 8.0), ("scratch", 1.0, 10.0), ("sqs", 1.0, 11.0)]]
+    for i, r in enumerate(rows):
+        r.seed = i // 4
+    (tmp_path / FIGURES).mkdir()
+    blocks = data_efficiency_section(rows, tmp_path)
+    assert (tmp_path / FIGURES / "data_efficiency.png").stat().st_size > 1000
+    assert any(b[0] == "img" for b in blocks)
+    md = to_markdown(results_section(rows, []))
+    assert "| sqs | sqs | both, 120 steps | 10 % | 0 | 16.00 | +6.00 | 8.00 | +3.00 |" in md  # minus scratch at 10 %
+    assert "Means over seeds" in md
+    assert "| sqs | sqs | both, 120 steps | 10 % | mean of 2 | 17.00 | +6.00 | 8.50 | +3.00 |" in md
+    assert "no detection branches" in md
+    html = to_html(blocks, tmp_path, "t")
+    assert "data:image/png;base64," in html
+
+
+def test_sections_say_what_is_absent():
+    md = to_markdown(results_section([], []) + data_efficiency_section([], Path(".")))
+    assert "Absent: the report's inputs have no evaluate_occupancy or evaluate_detection stages." in md
+    assert "Absent: this pipeline ran no occupancy fine-tuning" in md
