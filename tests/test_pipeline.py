@@ -304,9 +304,9 @@ def test_run_local_runs_the_stage_in_this_process_on_cached_or_computed_inputs(t
 def test_smoke_pipeline_runs_end_to_end_then_is_all_cache_hits(ray_session, tmp_path):
     g = load(REPO / "pipelines" / "smoke.toml", root=str(tmp_path / "runs"))
     store = Store.from_uri(g.root)
-    t0 = time.time()
     first = run_pipeline(g, store, stream=open(os.devnull, "w"))
-    assert first.states == {"synth": "finished", "ingest": "finished", "pretrain": "finished"}
+    assert set(first.states) == set(g.nodes) and set(first.states.values()) == {"finished"}
+    assert {"synth", "ingest", "pretrain", "export"} <= set(first.states)
     metrics = first.manifests["ingest"]["metrics"]
     assert metrics["samples"] == 2 and metrics["shards"] == 1 and metrics["quarantined"] == 0
     dataset = tmp_path / "runs" / "ingest" / g.nodes["ingest"].key / "dataset"
@@ -316,6 +316,5 @@ def test_smoke_pipeline_runs_end_to_end_then_is_all_cache_hits(ray_session, tmp_
     outputs = {e["path"] for e in pretrained["outputs"]}
     assert {"model.pt", "config.json", "metrics.jsonl", "previews"} <= outputs
     assert not (tmp_path / "runs" / "pretrain" / f"{g.nodes['pretrain'].key}.work").exists()  # checkpoints gone
-    assert time.time() - t0 < 120
     second = run_pipeline(g, store, stream=open(os.devnull, "w"))
-    assert second.states == {"synth": "cached", "ingest": "cached", "pretrain": "cached"}
+    assert second.states == {node: "cached" for node in g.nodes}

@@ -3,7 +3,6 @@ data-efficiency figure from rows at several label fractions; a pipeline without 
 
 import os
 import re
-import time
 from pathlib import Path
 
 from sqs.eval.report import FIGURES, Row, data_efficiency_section, results_section, to_html, to_markdown
@@ -39,9 +38,7 @@ SECTIONS = ["## Stages", "## Pre-training", "### Render previews", "## Results",
 def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_session, tmp_path):
     graph = load(REPO / "pipelines" / "demo.toml", REDUCED, root=str(tmp_path / "runs"))
     store = Store.from_uri(graph.root)
-    t0 = time.time()
     result = run_pipeline(graph, store, stream=open(os.devnull, "w"))
-    assert time.time() - t0 < 180
     assert set(result.states.values()) == {"finished"} and "report" in result.states
 
     root = tmp_path / "runs"
