@@ -143,9 +143,11 @@ class FinetuneConfig:
             if f.name not in ("preset", "mode", "model", "interaction", "loss") and getattr(self, f.name) is None:
                 setattr(self, f.name, base[f.name])
         occ = OCCUPANCY_PRESETS[self.preset]
-        fixed = {"has_color", "num_semantics", "sh_degree"} & set(self.model)
-        if any(self.model[k] != v for k, v in LAYOUT.items() if k in fixed):
-            raise ValueError(f"finetune.model: {sorted(fixed)} are the occupancy layout's ({LAYOUT}), not settable")
+        # The layout fields are the occupancy model's own: a value other than that or the preset's default (what
+        # configs resolved before the layout was recorded hold) is a setting that would silently not apply.
+        wrong = [k for k, v in LAYOUT.items() if self.model.get(k, v) not in (v, getattr(occ.net, k))]
+        if wrong:
+            raise ValueError(f"finetune.model: {wrong} are fixed by the occupancy layout ({LAYOUT})")
         net = _replace(occ.net, {**base["model"], **self.model}, "finetune.model")
         self.model = dataclasses.asdict(dataclasses.replace(net, **LAYOUT))  # what the model really uses
         self.interaction = dataclasses.asdict(_replace(occ.interaction, {**base["interaction"], **self.interaction},
