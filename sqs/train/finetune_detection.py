@@ -48,13 +48,13 @@ from torch.utils.data import DataLoader, Dataset
 from sqs.data.dataset import ShardDataset
 from sqs.model import detector as detectors
 from sqs.model.detector import DetectorConfig, SparseBEVDetector
-from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint, step_seed
+from sqs.train.checkpoint import read_checkpoint, save_checkpoint, step_seed
 from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
-from sqs.train.finetune_occupancy import SUBSET, label_subset
+from sqs.train.finetune_occupancy import label_subset, write_label_subset
 from sqs.train.optim import Schedule, clip_gradients, set_lr
-from sqs.train.pretrain import (PREVIEWS, EpochIndexed, RunLog, StepBatches, WorkerEnv, copy_logs, load_backbone,
-                                mean_over_ranks)  # fmt: skip
+from sqs.train.pretrain import (PREVIEWS, EpochIndexed, RunLog, StepBatches, WorkerEnv, _tuples, copy_logs,
+                                load_backbone, mean_over_ranks, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.finetune_detection")
 
@@ -166,14 +166,6 @@ class DetectionFinetuneConfig:
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
-
-
-def _tuples(value):
-    if isinstance(value, dict):
-        return {k: _tuples(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return tuple(_tuples(v) for v in value)
-    return value
 
 
 # -- data ------------------------------------------------------------------------------------------------------
@@ -308,15 +300,8 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
     criterion = DetectionLoss(model.cfg.num_classes).to(device)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
     if run_log:
-        tokens = [dataset.rows[i]["token"] for i in indices]
-        (Path(log_dir) / SUBSET).write_text(json.dumps({"fraction": cfg.label_fraction, "seed": cfg.label_seed,
-                                                        "of": len(dataset), "tokens": tokens}))  # fmt: skip
-    step, last = 0, {}
-    if env.checkpoint:
-        state = load_checkpoint(env.checkpoint, model, optimizer)
-        step, last = state["step"], state["metrics"]
-        if run_log:
-            run_log.restore(env.checkpoint)
+        write_label_subset(log_dir, dataset, indices, cfg)
+    step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     model = env.wrap(model)
     model.train()

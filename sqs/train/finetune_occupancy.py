@@ -48,12 +48,12 @@ from sqs.eval.occupancy import OccupancyMetric
 from sqs.model.occupancy import (NUM_SEMANTIC_CLASSES, OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig,
                                  OccupancyModel)  # fmt: skip
 from sqs.model.pretrainer import ModelConfig
-from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint, step_seed
+from sqs.train.checkpoint import read_checkpoint, save_checkpoint, step_seed
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
 from sqs.train.occupancy_loss import OccupancyLossConfig, occupancy_loss
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.pretrain import (RunLog, StepBatches, WorkerEnv, _replace, _tuples, copy_logs, load_backbone,
-                                mean_over_ranks, network_inputs)  # fmt: skip
+                                mean_over_ranks, network_inputs, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.finetune_occupancy")
 
@@ -230,6 +230,13 @@ class OccupancySamples(Dataset):
         return batch
 
 
+def write_label_subset(log_dir: str | Path, dataset, positions: list[int], cfg) -> None:
+    """Record which training samples carried labels (`labelled_samples.json`): fraction, seed, tokens."""
+    tokens = [dataset.rows[p]["token"] for p in positions]
+    (Path(log_dir) / SUBSET).write_text(json.dumps({"fraction": cfg.label_fraction, "seed": cfg.label_seed,
+                                                    "of": len(dataset), "tokens": tokens}))  # fmt: skip
+
+
 def _to(batch: dict, device) -> dict:
     out = {}
     for k, v in batch.items():
@@ -277,15 +284,8 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
     schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
     if run_log:
-        tokens = [dataset.rows[p]["token"] for p in positions]
-        (Path(log_dir) / SUBSET).write_text(json.dumps({"fraction": cfg.label_fraction, "seed": cfg.label_seed,
-                                                        "of": len(dataset), "tokens": tokens}))  # fmt: skip
-    step, last = 0, {}
-    if env.checkpoint:
-        state = load_checkpoint(env.checkpoint, model, optimizer)
-        step, last = state["step"], state["metrics"]
-        if run_log:
-            run_log.restore(env.checkpoint)
+        write_label_subset(log_dir, dataset, positions, cfg)
+    step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     model = env.wrap(model)
     model.train()

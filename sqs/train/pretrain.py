@@ -292,12 +292,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
     optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult)
     schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
-    step, last = 0, {}
-    if env.checkpoint:
-        state = load_checkpoint(env.checkpoint, model, optimizer)
-        step, last = state["step"], state["metrics"]
-        if run_log:
-            run_log.restore(env.checkpoint)
+    step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     model = env.wrap(model)
     model.train()
@@ -426,6 +421,17 @@ class RunLog:
     def restore(self, checkpoint: str | Path) -> None:
         """Put a checkpoint's metrics.jsonl (replacing lines written after it) and previews back."""
         copy_logs(checkpoint, self.folder)
+
+
+def resume(env, model: nn.Module, optimizer, run_log: "RunLog | None") -> tuple[int, dict]:
+    """(step, last metrics) of the checkpoint Ray Train handed this attempt, restored into the model, the
+    optimiser and rank 0's run log; (0, {}) on a fresh start."""
+    if not env.checkpoint:
+        return 0, {}
+    state = load_checkpoint(env.checkpoint, model, optimizer)
+    if run_log:
+        run_log.restore(env.checkpoint)
+    return state["step"], state["metrics"]
 
 
 def copy_logs(source: str | Path, dest: str | Path) -> None:
