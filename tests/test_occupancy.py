@@ -383,7 +383,7 @@ def test_each_mode_takes_what_it_should_from_pre_training(exported):
 
 
 def test_label_fractions_are_seeded_and_nested():
-    from sqs.train.finetune_occupancy import label_subset
+    from sqs.train.labels import label_subset
 
     subsets = [set(label_subset(1000, f, seed=3)) for f in (0.1, 0.25, 0.5, 1.0)]
     assert [len(s) for s in subsets] == [100, 250, 500, 1000]
@@ -397,7 +397,7 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
 
     from sqs.train.checkpoint import read_checkpoint
     from sqs.train.finetune_occupancy import FinetuneConfig, evaluate, read_finetuned, train, write_output
-    from sqs.train.pretrain import WorkerEnv
+    from sqs.train.run import WorkerEnv
 
     data, _, out, _ = exported
     # Frozen backbone (the FPN, decoder and head train) and no dropout: the loss of the one labelled sample must

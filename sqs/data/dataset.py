@@ -120,11 +120,19 @@ def flip_sample(item: dict) -> dict:
 
 
 def flip_boxes(boxes: dict) -> dict:
-    """Mirror boxes across the LiDAR frame's xz plane: y, yaw and vy change sign."""
+    """Mirror boxes (NumPy arrays or torch tensors) across the LiDAR frame's xz plane: y, yaw and vy change
+    sign."""
     out = dict(boxes)
-    out["centers"] = boxes["centers"] * np.array([1.0, -1.0, 1.0])
+    out["centers"] = _negate_y(boxes["centers"])
     out["yaws"] = -boxes["yaws"]
-    out["velocities"] = boxes["velocities"] * np.array([1.0, -1.0])
+    out["velocities"] = _negate_y(boxes["velocities"])
+    return out
+
+
+def _negate_y(values):
+    """A copy of (..., D) values with column 1 negated."""
+    out = values.clone() if torch.is_tensor(values) else np.array(values, copy=True)
+    out[..., 1] = -out[..., 1]
     return out
 
 

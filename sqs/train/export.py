@@ -61,7 +61,8 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.shard import TMP_MARK, remove_stale_temporaries
 from sqs.model.interaction import PretrainedQueries, gaussian_params
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
-from sqs.train.pretrain import _tuples, network_inputs
+from sqs.train.pretrain import network_inputs
+from sqs.train.run import as_tuples
 
 log = logging.getLogger("sqs.train.export")
 
@@ -113,7 +114,7 @@ def read_pretrained(folder: str | Path) -> tuple[dict, ModelConfig, tuple[int, i
     unknown = sorted(set(fields) - names)
     if unknown:
         raise ValueError(f"{folder / CONFIG}: unknown ModelConfig field {unknown[0]!r}")
-    cfg = ModelConfig(**_tuples(fields))
+    cfg = ModelConfig(**as_tuples(fields))
     size = pre.get("input_size")
     state = torch.load(folder / "model.pt", map_location="cpu", weights_only=True)
     return state, cfg, (tuple(size) if size else None)

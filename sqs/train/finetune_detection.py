@@ -9,10 +9,10 @@ Variants (the paper's Table 2 rows, and the ablation's):
     queries   + the query interaction with the exported Gaussian queries, backbone as in scratch;
     sqs       both (the paper's "SparseBEV + SQS").
 Label fractions: `label_fraction` keeps that share of the training samples, chosen by `label_seed` exactly as the
-occupancy fine-tuning chooses them (sqs.train.finetune_occupancy.label_subset: the first ceil(f N) of one seeded
-permutation, so 10 % lies inside 25 %, inside 50 %); the chosen tokens are written to labelled_samples.json.
+occupancy fine-tuning chooses them (sqs.train.labels: nested across fractions); the chosen tokens are written to
+labelled_samples.json.
 
-The loop is pre-training's (sqs/train/pretrain.py, whose batching, logging and checkpoint machinery it reuses):
+The loop is pre-training's (sqs/train/pretrain.py, with the batching, logging and checkpoints of sqs/train/run.py):
 every rank builds the same model, DDP wraps it, each rank reads a strided slice of a (seed, epoch) permutation;
 a step is forward (with query denoising), Hungarian-matched focal + L1 loss on every decoder step
 (sqs/train/detection_loss.py), backward, clip at 35, AdamW. SparseBEV's schedule and multipliers: peak 2e-4,
@@ -28,13 +28,10 @@ geometry and keeps its features).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
-import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -48,13 +45,14 @@ from torch.utils.data import DataLoader, Dataset
 from sqs.data.dataset import ShardDataset
 from sqs.model import detector as detectors
 from sqs.model.detector import DetectorConfig, SparseBEVDetector
-from sqs.train.checkpoint import read_checkpoint, save_checkpoint, step_seed
+from sqs.train.checkpoint import step_seed
 from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
-from sqs.train.finetune_occupancy import label_subset, write_label_subset
+from sqs.train.labels import label_subset, write_label_subset
 from sqs.train.optim import Schedule, clip_gradients, set_lr
-from sqs.train.pretrain import (PREVIEWS, EpochIndexed, RunLog, StepBatches, WorkerEnv, _tuples, copy_logs,
-                                load_backbone, mean_over_ranks, resume)  # fmt: skip
+from sqs.train.run import (EpochIndexed, RunLog, StepBatches, Throughput, WorkerEnv, as_tuples, checkpoint,
+                           fill_from_preset, launch, load_backbone, local, mean_over_ranks, ray_worker_env,
+                           replace_fields, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.finetune_detection")
 
@@ -128,15 +126,9 @@ class DetectionFinetuneConfig:
             raise ValueError(f"finetune_detection.variant: expected one of {sorted(VARIANTS)} (or '' for the "
                              f"branch's label), got {self.variant!r}")  # fmt: skip
         base = PRESETS[self.preset]
-        for f in dataclasses.fields(self):
-            if f.name not in ("preset", "variant", "model") and getattr(self, f.name) is None:
-                setattr(self, f.name, base[f.name])
-        model = detectors.PRESETS[self.preset]
-        changes = _tuples({**base["model"], **self.model})
-        unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(DetectorConfig)})
-        if unknown:
-            raise ValueError(f"finetune_detection.model.{unknown[0]}: unknown DetectorConfig field")
-        self.model = dataclasses.asdict(dataclasses.replace(model, **changes))
+        fill_from_preset(self, base, keep=("preset", "variant", "model"))
+        self.model = dataclasses.asdict(replace_fields(detectors.PRESETS[self.preset], {**base["model"], **self.model},
+                                                       "finetune_detection.model"))  # fmt: skip
         if not 0 < self.label_fraction <= 1:
             raise ValueError(f"finetune_detection.label_fraction: expected 0 < f <= 1, got {self.label_fraction}")
         if self.steps <= 0 and self.epochs <= 0:
@@ -155,7 +147,7 @@ class DetectionFinetuneConfig:
 
     def model_config(self, export_meta: dict | None = None) -> DetectorConfig:
         """The detector's configuration; with the interaction, its Gaussian widths and range from the export."""
-        cfg = DetectorConfig(**_tuples(self.model))
+        cfg = DetectorConfig(**as_tuples(self.model))
         if not self.interacts:
             return dataclasses.replace(cfg, interaction=False)
         if export_meta is None:
@@ -233,7 +225,7 @@ def build_model(cfg: DetectionFinetuneConfig, export_dir: str | Path | None = No
     model = SparseBEVDetector(cfg.model_config(meta))
     loaded = {"backbone_weights": cfg.backbone_weights or None, "export_backbone": False, "export_fpn": False}
     if cfg.backbone_weights:
-        load_backbone(model.backbone, cfg.backbone_weights)
+        load_backbone(model.backbone, cfg.backbone_weights, "finetune_detection.backbone_weights")
     if cfg.loads_backbone:
         loaded.update(load_export_encoder(export_dir, model))
     return model, loaded
@@ -300,7 +292,7 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
     criterion = DetectionLoss(model.cfg.num_classes).to(device)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
     if run_log:
-        write_label_subset(log_dir, dataset, indices, cfg)
+        write_label_subset(log_dir, dataset, indices, cfg.label_fraction, cfg.label_seed)
     step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     model = env.wrap(model)
@@ -308,7 +300,7 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    speeds = []
+    throughput = Throughput(cfg.batch_size, resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = to_device(next(batches), device)
@@ -329,28 +321,19 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
             values = {k: float(v) for k, v in losses.items()}
             values["grad_norm"] = float(grad_norm)
             seconds = time.perf_counter() - t0
-            values = mean_over_ranks(values, world, device)  # every rank joins this all_reduce
-            if step > resumed_from + 1:
-                speeds.append(cfg.batch_size / seconds)
+            values = mean_over_ranks(values, world, device)
             last = {"step": step, "epoch": round(step * cfg.batch_size / len(samples), 4), "lr": lr, **values,
-                    "samples_per_s": round(cfg.batch_size / seconds, 4), "resumed_from": resumed_from}  # fmt: skip
+                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
+                    "resumed_from": resumed_from}  # fmt: skip
             if run_log:
                 run_log.write(last)
                 log.info("finetune_detection[%s] step %d/%d loss %s", cfg.variant, step, total, last["loss"])
         if checkpointing:
-            with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
-                if rank == 0:
-                    save_checkpoint(folder, model, optimizer, schedule, step, cfg.seed, last)
-                    if run_log:
-                        run_log.store(folder)
-                env.report(last, folder if rank == 0 else None)
+            checkpoint(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
     if rank != 0:
         return None
-    summary = dict(last, steps=total, resumed_from=resumed_from, world_size=world, train_samples=len(samples),
-                   **{f"loaded_{k}": v for k, v in loaded.items()})  # fmt: skip
-    if speeds:
-        summary["samples_per_s"] = round(statistics.median(speeds), 4)
-    return summary
+    return dict(last, steps=total, resumed_from=resumed_from, world_size=world, train_samples=len(samples),
+                **{f"loaded_{k}": v for k, v in loaded.items()}, **throughput.median())
 
 
 # -- Ray Train -------------------------------------------------------------------------------------------------
@@ -360,26 +343,9 @@ def train_worker(config: dict) -> dict | None:
     """Ray Train's function on every worker. config: {"finetune": DetectionFinetuneConfig fields, "data" and
     "export": folders or zero-argument callables returning them on the worker's machine ("export" may be None),
     "log_dir", "threads"}."""
-    import ray.train
-    import ray.train.torch
-
-    if config.get("threads"):
-        torch.set_num_threads(config["threads"])
-    context = ray.train.get_context()
     cfg = DetectionFinetuneConfig(**config["finetune"])
-    root = config["data"]() if callable(config["data"]) else config["data"]
-    export = config.get("export")
-    export = export() if callable(export) else export
-
-    def report(metrics: dict, folder: str | None) -> None:
-        ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(folder) if folder else None)
-
-    checkpoint = ray.train.get_checkpoint()
-    with checkpoint.as_directory() if checkpoint else contextlib.nullcontext() as resume:
-        env = WorkerEnv(rank=context.get_world_rank(), world_size=context.get_world_size(),
-                        device=ray.train.torch.get_device(), wrap=ray.train.torch.prepare_model, report=report,
-                        checkpoint=resume)  # fmt: skip
-        return train(cfg, root, config.get("log_dir"), env, export)
+    with ray_worker_env(config) as env:
+        return train(cfg, local(config["data"]), config.get("log_dir"), env, local(config.get("export")))
 
 
 def fit(cfg: DetectionFinetuneConfig, data: str | Path | Callable[[], str], out: str | Path, *, scaling_config,
@@ -388,30 +354,13 @@ def fit(cfg: DetectionFinetuneConfig, data: str | Path | Callable[[], str], out:
     """Run `train_worker` under a TorchTrainer and write into the local folder `out`: model.pt (state dict),
     config.json (the resolved configuration and the detector's), metrics.jsonl, labelled_samples.json. Calling
     it again with the same storage_path and name resumes from the last checkpoint. Returns rank 0's summary."""
-    from ray.train import CheckpointConfig, RunConfig
-    from ray.train.torch import TorchTrainer
-
+    state, summary = launch(train_worker, {"finetune": dataclasses.asdict(cfg), "data": data, "export": export},
+                            out, scaling_config=scaling_config, storage_path=storage_path,
+                            storage_filesystem=storage_filesystem, failure_config=failure_config, name=name,
+                            threads=threads)  # fmt: skip
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if threads is None and not scaling_config.use_gpu:
-        threads = max(1, int((scaling_config.resources_per_worker or {}).get("CPU", 1)))
-    run_config = RunConfig(name=name, storage_path=storage_path, storage_filesystem=storage_filesystem,
-                           failure_config=failure_config,
-                           checkpoint_config=CheckpointConfig(num_to_keep=2))  # fmt: skip
-    trainer = TorchTrainer(train_worker, scaling_config=scaling_config, run_config=run_config,
-                           train_loop_config={"finetune": dataclasses.asdict(cfg), "data": data, "export": export,
-                                              "log_dir": str(out.resolve()), "threads": threads})  # fmt: skip
-    result = trainer.fit()
-    if result.checkpoint is None:
-        raise RuntimeError(f"finetune_detection: Ray Train run {name} in {storage_path} finished without a checkpoint")
-    with result.checkpoint.as_directory() as folder:
-        state = read_checkpoint(folder)
-        copy_logs(folder, out)
-    with contextlib.suppress(OSError):  # pre-training's log keeps render previews there; detection has none
-        (out / PREVIEWS).rmdir()
     torch.save(state["model"], out / "model.pt")
-    summary = dict(result.return_value or dict(state["metrics"], steps=state["step"]), checkpoint_step=state["step"])
-    meta = read_config(export() if callable(export) else export) if cfg.interacts else None
+    meta = read_config(local(export)) if cfg.interacts else None
     (out / "config.json").write_text(json.dumps({
         "finetune": dataclasses.asdict(cfg), "detector": dataclasses.asdict(cfg.model_config(meta)),
         "world_size": scaling_config.num_workers, "use_gpu": scaling_config.use_gpu,
@@ -423,7 +372,7 @@ def load_trained(folder: str | Path, map_location="cpu") -> tuple[SparseBEVDetec
     """A fitted detector from `fit`'s output folder (model.pt + config.json), in eval mode; and its config.json."""
     folder = Path(folder)
     config = json.loads((folder / "config.json").read_text())
-    model = SparseBEVDetector(DetectorConfig(**_tuples(config["detector"])))
+    model = SparseBEVDetector(DetectorConfig(**as_tuples(config["detector"])))
     model.load_state_dict(torch.load(folder / "model.pt", map_location=map_location, weights_only=True))
     return model.eval(), config
 

@@ -12,33 +12,27 @@ Modes (the pipeline's variants, one parallel branch each; the rows of the paper'
 "Starts as in scratch" is `backbone_weights` (a torchvision / mmdetection ResNet checkpoint, e.g. the FCOS3D R101
 GaussianFormer starts from) or random init when it is empty, for every mode that does not load the pre-trained one.
 
-Label fractions (Fig. 4): `label_fraction` of the training split's samples, chosen by `label_seed` as the first
-ceil(f x N) entries of one seeded permutation, so the 10 % subset lies inside the 25 % one, which lies inside the
-50 % one: a data-efficiency curve compares nested sets, not four unrelated draws. The subset is written into
-the output (labelled_samples.json).
+Label fractions (Fig. 4): `label_fraction` of the training split's samples, nested across fractions
+(sqs.train.labels); the subset is written into the output (labelled_samples.json).
 
-The loop is the pre-training loop's (sqs.train.pretrain: the same step batches over (seed, epoch) permutations,
-per-step reseeding, warm-up + cosine schedule, AdamW with a backbone multiplier, gradient clipping, Ray Train
-checkpoints in its checkpoint format, metrics.jsonl) with the occupancy model and loss in place of the
+The loop is the pre-training loop's (sqs.train.pretrain and sqs.train.run: the same step batches over
+(seed, epoch) permutations, per-step reseeding, warm-up + cosine schedule, AdamW with a backbone multiplier,
+gradient clipping, Ray Train checkpoints, metrics.jsonl) with the occupancy model and loss in place of the
 reconstruction ones. Defaults follow GaussianFormer's training recipe (reference/model.md §2.11): AdamW 2e-4,
 weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to 0.1 x, clip 35, 20 epochs, random flip.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
-import statistics
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
@@ -48,19 +42,20 @@ from sqs.eval.occupancy import OccupancyMetric
 from sqs.model.occupancy import (NUM_SEMANTIC_CLASSES, OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig,
                                  OccupancyModel)  # fmt: skip
 from sqs.model.pretrainer import ModelConfig
-from sqs.train.checkpoint import read_checkpoint, save_checkpoint, step_seed
+from sqs.train.checkpoint import step_seed
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
+from sqs.train.labels import label_subset, write_label_subset
 from sqs.train.occupancy_loss import OccupancyLossConfig, occupancy_loss
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
-from sqs.train.pretrain import (RunLog, StepBatches, WorkerEnv, _replace, _tuples, copy_logs, load_backbone,
-                                mean_over_ranks, network_inputs, resume)  # fmt: skip
+from sqs.train.pretrain import network_inputs
+from sqs.train.run import (RunLog, StepBatches, Throughput, WorkerEnv, as_tuples, checkpoint, fill_from_preset, launch,
+                           load_backbone, local, mean_over_ranks, ray_worker_env, replace_fields, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.finetune_occupancy")
 
 MODES = ("scratch", "backbone", "queries", "sqs")
 LOADS_BACKBONE = ("backbone", "sqs")
 USES_QUERIES = ("queries", "sqs")
-SUBSET = "labelled_samples.json"
 # The occupancy Gaussians' layout (OccupancyConfig.gaussian_net), recorded in the resolved `model` fields.
 LAYOUT = {"has_color": False, "num_semantics": NUM_SEMANTIC_CLASSES, "sh_degree": None}
 
@@ -139,20 +134,18 @@ class FinetuneConfig:
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"finetune.mode: expected one of {MODES}, got {self.mode!r}")
         base = PRESETS[self.preset]
-        for f in dataclasses.fields(self):
-            if f.name not in ("preset", "mode", "model", "interaction", "loss") and getattr(self, f.name) is None:
-                setattr(self, f.name, base[f.name])
+        fill_from_preset(self, base, keep=("preset", "mode", "model", "interaction", "loss"))
         occ = OCCUPANCY_PRESETS[self.preset]
         # The layout fields are the occupancy model's own: a value other than that or the preset's default (what
         # configs resolved before the layout was recorded hold) is a setting that would silently not apply.
         wrong = [k for k, v in LAYOUT.items() if self.model.get(k, v) not in (v, getattr(occ.net, k))]
         if wrong:
             raise ValueError(f"finetune.model: {wrong} are fixed by the occupancy layout ({LAYOUT})")
-        net = _replace(occ.net, {**base["model"], **self.model}, "finetune.model")
+        net = replace_fields(occ.net, {**base["model"], **self.model}, "finetune.model")
         self.model = dataclasses.asdict(dataclasses.replace(net, **LAYOUT))  # what the model really uses
-        self.interaction = dataclasses.asdict(_replace(occ.interaction, {**base["interaction"], **self.interaction},
+        self.interaction = dataclasses.asdict(replace_fields(occ.interaction, {**base["interaction"], **self.interaction},
                                                        "finetune.interaction"))  # fmt: skip
-        self.loss = dataclasses.asdict(_replace(OccupancyLossConfig(), {**base["loss"], **self.loss}, "finetune.loss"))
+        self.loss = dataclasses.asdict(replace_fields(OccupancyLossConfig(), {**base["loss"], **self.loss}, "finetune.loss"))
         self.input_size = tuple(self.input_size)
         if not 0.0 < self.label_fraction <= 1.0:
             raise ValueError(f"finetune.label_fraction: expected a share in (0, 1], got {self.label_fraction}")
@@ -174,21 +167,14 @@ class FinetuneConfig:
                 raise ValueError(f"finetune mode {self.mode!r} reads exported queries: it needs an export input")
             qi.update(gaussian_dims=export_config["feature_dims"], param_dims=export_config["param_dims"])
         base = OCCUPANCY_PRESETS[self.preset]
-        return dataclasses.replace(base, net=ModelConfig(**_tuples(self.model)),
-                                   interaction=InteractionConfig(**_tuples(qi)))  # fmt: skip
+        return dataclasses.replace(base, net=ModelConfig(**as_tuples(self.model)),
+                                   interaction=InteractionConfig(**as_tuples(qi)))  # fmt: skip
 
     def loss_config(self) -> OccupancyLossConfig:
         return OccupancyLossConfig(**self.loss)
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
-
-
-def label_subset(num_samples: int, fraction: float, seed: int) -> list[int]:
-    """The labelled samples of a fraction: the first ceil(fraction x N) of the seeded permutation, sorted.
-    Nested across fractions for one seed; at least one sample."""
-    order = np.random.default_rng([seed, 0x5150]).permutation(num_samples)
-    return sorted(order[: max(1, math.ceil(fraction * num_samples - 1e-9))].tolist())
 
 
 # -- data ------------------------------------------------------------------------------------------------------
@@ -230,13 +216,6 @@ class OccupancySamples(Dataset):
         return batch
 
 
-def write_label_subset(log_dir: str | Path, dataset, positions: list[int], cfg) -> None:
-    """Record which training samples carried labels (`labelled_samples.json`): fraction, seed, tokens."""
-    tokens = [dataset.rows[p]["token"] for p in positions]
-    (Path(log_dir) / SUBSET).write_text(json.dumps({"fraction": cfg.label_fraction, "seed": cfg.label_seed,
-                                                    "of": len(dataset), "tokens": tokens}))  # fmt: skip
-
-
 def _to(batch: dict, device) -> dict:
     out = {}
     for k, v in batch.items():
@@ -259,7 +238,7 @@ def build_model(cfg: FinetuneConfig, export_root: str | Path | None) -> Occupanc
         path = Path(export_root) / BACKBONE
         model.load_backbone(torch.load(path, map_location="cpu", weights_only=True), str(path))
     elif cfg.backbone_weights:
-        load_backbone(model.net.backbone, cfg.backbone_weights)
+        load_backbone(model.net.backbone, cfg.backbone_weights, "finetune_occupancy.backbone_weights")
     return model
 
 
@@ -284,7 +263,7 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
     schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
     if run_log:
-        write_label_subset(log_dir, dataset, positions, cfg)
+        write_label_subset(log_dir, dataset, positions, cfg.label_fraction, cfg.label_seed)
     step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     model = env.wrap(model)
@@ -292,7 +271,7 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(samples, batch_sampler=sampler, collate_fn=samples.collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    speeds = []
+    throughput = Throughput(cfg.batch_size, resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = _to(next(batches), device)
@@ -317,29 +296,20 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
                       "grad_norm": float(grad_norm), "batch_iou": scores["iou"],
                       "batch_miou_present": scores["miou_present"]}  # fmt: skip
             seconds = time.perf_counter() - t0
-            values = mean_over_ranks(values, world, device)  # every rank joins this all_reduce
-            if step > resumed_from + 1:  # the attempt's first step pays for warm-up
-                speeds.append(cfg.batch_size / seconds)
+            values = mean_over_ranks(values, world, device)
             last = {"step": step, "epoch": round(step * cfg.batch_size / len(samples), 4), "lr": lr, **values,
-                    "samples_per_s": round(cfg.batch_size / seconds, 4), "step_s": round(seconds, 4),
+                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
                     "resumed_from": resumed_from}  # fmt: skip
             if run_log:
                 run_log.write(last)
                 log.info("finetune[%s] step %d/%d loss %s batch IoU %s mIoU (present classes) %s", cfg.mode, step,
                          total, last["loss"], last["batch_iou"], last["batch_miou_present"])  # fmt: skip
         if checkpointing:
-            with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
-                if rank == 0:
-                    save_checkpoint(folder, model, optimizer, schedule, step, cfg.seed, last)
-                    if run_log:
-                        run_log.store(folder)
-                env.report(last, folder if rank == 0 else None)
+            checkpoint(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
     if rank != 0:
         return None
-    summary = dict(last, steps=total, resumed_from=resumed_from, world_size=world, labelled=len(positions))
-    if speeds:
-        summary["samples_per_s"] = round(statistics.median(speeds), 4)
-    return summary
+    return dict(last, steps=total, resumed_from=resumed_from, world_size=world, labelled=len(positions),
+                **throughput.median())
 
 
 # -- Ray Train -------------------------------------------------------------------------------------------------
@@ -349,29 +319,9 @@ def train_worker(config: dict) -> dict | None:
     """Ray Train's function on every worker. config: {"finetune": FinetuneConfig fields, "data" / "export": the
     dataset / export folder, or zero-argument callables returning them on the worker's machine (export may be
     None), "log_dir": rank 0's live folder or None, "threads": torch threads per worker or None}."""
-    import ray.train
-    import ray.train.torch
-
-    with contextlib.suppress(Exception):  # "Reporting training result" ignores LoggingConfig (ray.md §2.6)
-        import ray.train.v2._internal.execution.context as train_context
-
-        logging.getLogger(train_context.__file__).setLevel(logging.WARNING)
-    if config.get("threads"):
-        torch.set_num_threads(config["threads"])
-    context = ray.train.get_context()
     cfg = FinetuneConfig(**config["finetune"])
-    data, export = (v() if callable(v) else v for v in (config["data"], config["export"]))
-
-    def report(metrics: dict, folder: str | None) -> None:
-        checkpoint = ray.train.Checkpoint.from_directory(folder) if folder else None
-        ray.train.report(metrics, checkpoint=checkpoint)
-
-    checkpoint = ray.train.get_checkpoint()
-    with checkpoint.as_directory() if checkpoint else contextlib.nullcontext() as resume:
-        env = WorkerEnv(rank=context.get_world_rank(), world_size=context.get_world_size(),
-                        device=ray.train.torch.get_device(), wrap=ray.train.torch.prepare_model, report=report,
-                        checkpoint=resume)  # fmt: skip
-        return train(cfg, data, export, config.get("log_dir"), env)
+    with ray_worker_env(config) as env:
+        return train(cfg, local(config["data"]), local(config["export"]), config.get("log_dir"), env)
 
 
 def fit(cfg: FinetuneConfig, data: str | Path | Callable[[], str], export: str | Path | Callable[[], str] | None,
@@ -380,31 +330,13 @@ def fit(cfg: FinetuneConfig, data: str | Path | Callable[[], str], export: str |
     """Run `train_worker` under a TorchTrainer and write into the local folder `out`: model.pt (the final
     OccupancyModel's state dict), config.json ({"finetune": the config, "occupancy": the OccupancyConfig}),
     metrics.jsonl, labelled_samples.json. Same resume rule as sqs.train.pretrain.fit. Returns rank 0's summary."""
-    from ray.train import CheckpointConfig, RunConfig
-    from ray.train.torch import TorchTrainer
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if threads is None and not scaling_config.use_gpu:
-        threads = max(1, int((scaling_config.resources_per_worker or {}).get("CPU", 1)))
-    run_config = RunConfig(name=name, storage_path=storage_path, storage_filesystem=storage_filesystem,
-                           failure_config=failure_config, checkpoint_config=CheckpointConfig(num_to_keep=2))
-    trainer = TorchTrainer(train_worker, scaling_config=scaling_config, run_config=run_config,
-                           train_loop_config={"finetune": dataclasses.asdict(cfg), "data": data, "export": export,
-                                              "log_dir": str(out.resolve()), "threads": threads})  # fmt: skip
-    result = trainer.fit()
-    if result.checkpoint is None:
-        raise RuntimeError(f"finetune: Ray Train run {name} in {storage_path} finished without a checkpoint")
-    with result.checkpoint.as_directory() as folder:
-        state = read_checkpoint(folder)
-        copy_logs(folder, out)
-    previews = out / "previews"  # the pre-training RunLog's folder; fine-tuning writes no previews
-    if previews.is_dir() and not any(previews.iterdir()):
-        previews.rmdir()
-    write_output(out, state["model"], cfg, export() if callable(export) else export,
+    state, summary = launch(train_worker, {"finetune": dataclasses.asdict(cfg), "data": data, "export": export},
+                            out, scaling_config=scaling_config, storage_path=storage_path,
+                            storage_filesystem=storage_filesystem, failure_config=failure_config, name=name,
+                            threads=threads)  # fmt: skip
+    write_output(out, state["model"], cfg, local(export),
                  world_size=scaling_config.num_workers, use_gpu=scaling_config.use_gpu)  # fmt: skip
-    summary = result.return_value or dict(state["metrics"], steps=state["step"])
-    return dict(summary, checkpoint_step=state["step"])
+    return summary
 
 
 def write_output(out: str | Path, model_state: dict, cfg: FinetuneConfig, export_root: str | Path | None,
@@ -430,8 +362,8 @@ def read_finetuned(folder: str | Path) -> tuple[OccupancyModel, FinetuneConfig]:
     raw = json.loads((folder / "config.json").read_text())
     cfg = FinetuneConfig(**raw["finetune"])
     occ = raw["occupancy"]
-    occupancy = OccupancyConfig(net=ModelConfig(**_tuples(occ["net"])),
-                                interaction=InteractionConfig(**_tuples(occ["interaction"])),
+    occupancy = OccupancyConfig(net=ModelConfig(**as_tuples(occ["net"])),
+                                interaction=InteractionConfig(**as_tuples(occ["interaction"])),
                                 empty_scalar_init=occ["empty_scalar_init"],
                                 pairs_per_chunk=occ["pairs_per_chunk"])  # fmt: skip
     model = OccupancyModel(occupancy)

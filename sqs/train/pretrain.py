@@ -22,38 +22,34 @@ state dict) and `config.json`.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
 import math
-import shutil
-import statistics
-import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.distributed as dist
-from torch import Tensor, nn
-from torch.utils.data import DataLoader, Dataset, DistributedSampler
+from torch import Tensor
+from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
-from sqs.data.preview import colorize_depth, write_png
+from sqs.data.preview import colorize_depth
 from sqs.model import pretrainer
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
 from sqs.train import loss as losses
-from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint, step_seed
+from sqs.train.checkpoint import step_seed
 from sqs.train.loss import LossConfig, LossOutput, depth_abs_rel, psnr, reconstruction_loss
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
+from sqs.train.run import (EpochIndexed, RunLog, StepBatches, Throughput, WorkerEnv, as_tuples,
+                           checkpoint, fill_from_preset, launch, load_backbone, local, mean_over_ranks,
+                           ray_worker_env, replace_fields, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.pretrain")
 
-METRICS = "metrics.jsonl"
-PREVIEWS = "previews"
 PREVIEW_MIN_WIDTH = 176  # pixels per preview tile, at least
 
 # Field values of the two named configurations; `model` and `loss` are overrides of the model's and the loss's
@@ -141,13 +137,11 @@ class PretrainConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"pretrain.preset: expected one of {sorted(PRESETS)}, got {self.preset!r}")
         base = PRESETS[self.preset]
-        for f in dataclasses.fields(self):
-            if f.name not in ("preset", "model", "loss") and getattr(self, f.name) is None:
-                setattr(self, f.name, base[f.name])
-        self.model = dataclasses.asdict(_replace(pretrainer.PRESETS[self.preset], {**base["model"], **self.model},
-                                                 "pretrain.model"))  # fmt: skip
-        self.loss = dataclasses.asdict(_replace(losses.PRESETS[self.preset], {**base["loss"], **self.loss},
-                                                "pretrain.loss"))  # fmt: skip
+        fill_from_preset(self, base, keep=("preset", "model", "loss"))
+        self.model = dataclasses.asdict(replace_fields(pretrainer.PRESETS[self.preset],
+                                                       {**base["model"], **self.model}, "pretrain.model"))
+        self.loss = dataclasses.asdict(replace_fields(losses.PRESETS[self.preset], {**base["loss"], **self.loss},
+                                                      "pretrain.loss"))  # fmt: skip
         self.input_size = tuple(self.input_size)
         if self.steps <= 0 and self.epochs <= 0:
             raise ValueError("pretrain: set steps or epochs (both are 0)")
@@ -159,75 +153,16 @@ class PretrainConfig:
                              f"(checkpoint_every = {self.checkpoint_every}), or the restart fails again")
 
     def model_config(self) -> ModelConfig:
-        return ModelConfig(**_tuples(self.model))
+        return ModelConfig(**as_tuples(self.model))
 
     def loss_config(self) -> LossConfig:
-        return LossConfig(**_tuples(self.loss))
+        return LossConfig(**as_tuples(self.loss))
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
 
 
-def _tuples(value):
-    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
-    if isinstance(value, dict):
-        return {k: _tuples(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return tuple(_tuples(v) for v in value)
-    return value
-
-
-def _replace(base, changes: dict, where: str):
-    names = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(changes) - names)
-    if unknown:
-        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
-                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
-    return dataclasses.replace(base, **_tuples(changes))
-
-
 # -- data ------------------------------------------------------------------------------------------------------
-
-
-class StepBatches:
-    """One rank's batches, step after step, as lists of (epoch, sample index); usable as a DataLoader's
-    batch_sampler. Epoch e is DistributedSampler's (seed, e) permutation, padded to a multiple of the world
-    size, and this rank's slice of it; batches run on across epoch ends. Starts at step `start_step`."""
-
-    def __init__(self, num_samples: int, rank: int, world_size: int, per_rank: int, seed: int, start_step: int = 0):
-        self.sampler = DistributedSampler(range(num_samples), num_replicas=world_size, rank=rank, shuffle=True,
-                                          seed=seed, drop_last=False)  # fmt: skip
-        self.per_rank, self.start = per_rank, start_step * per_rank
-
-    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
-        per_epoch = len(self.sampler)
-        position, epoch, order = self.start, -1, []
-        while True:
-            batch = []
-            for _ in range(self.per_rank):
-                e, offset = divmod(position, per_epoch)
-                if e != epoch:
-                    self.sampler.set_epoch(e)
-                    epoch, order = e, list(self.sampler)
-                batch.append((e, order[offset]))
-                position += 1
-            yield batch
-
-
-class EpochIndexed(Dataset):
-    """A ShardDataset addressed by (epoch, index), so that a sample's flip follows its epoch even inside
-    DataLoader worker processes."""
-
-    def __init__(self, dataset: ShardDataset):
-        self.dataset = dataset
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, key: tuple[int, int]) -> dict:
-        epoch, index = key
-        self.dataset.set_epoch(epoch)
-        return self.dataset[index]
 
 
 def collate(items: list[dict]) -> dict:
@@ -254,24 +189,6 @@ class InjectedFailure(RuntimeError):
     """Raised by the `fail_at_step` test hook."""
 
 
-@dataclass
-class WorkerEnv:
-    """What the loop needs from its surroundings; the defaults are one process without Ray.
-
-    rank, world_size: this worker among all; device: where it computes; wrap: model -> the model to train
-    (DDP in Ray Train); report(metrics, checkpoint_folder or None): called by every rank at every checkpoint
-    step (rank 0 passes the folder it wrote; the folder is deleted after the call); checkpoint: a checkpoint
-    folder to resume from, or None.
-    """
-
-    rank: int = 0
-    world_size: int = 1
-    device: torch.device = torch.device("cpu")
-    wrap: Callable[[nn.Module], nn.Module] = lambda model: model
-    report: Callable[[dict, str | None], None] = lambda metrics, folder: None
-    checkpoint: str | None = None
-
-
 def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None = None,
           env: WorkerEnv | None = None) -> dict | None:  # fmt: skip
     """Run (or resume) pre-training on one rank. Returns rank 0's summary (final metrics, steps, resumed_from,
@@ -287,7 +204,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank (DDP also broadcasts rank 0's)
     model = SQSPretrainer(cfg.model_config())
     if cfg.backbone_weights:
-        load_backbone(model.backbone, cfg.backbone_weights)
+        load_backbone(model.backbone, cfg.backbone_weights, "pretrain.backbone_weights")
     model.to(device)
     optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult)
     schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
@@ -299,7 +216,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
     sampler = StepBatches(len(dataset), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(EpochIndexed(dataset), batch_sampler=sampler, collate_fn=collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    speeds = []
+    throughput = Throughput(cfg.batch_size, resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in next(batches).items()}
@@ -324,31 +241,21 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
         if step % cfg.log_every == 0 or checkpointing:
             values = loss_metrics(loss, grad_norm)
             seconds = time.perf_counter() - t0
-            values = mean_over_ranks(values, world, device)  # every rank joins this all_reduce
-            if step > resumed_from + 1:  # the attempt's first step pays for warm-up
-                speeds.append(cfg.batch_size / seconds)
+            values = mean_over_ranks(values, world, device)
             last = {"step": step, "epoch": round(step * cfg.batch_size / len(dataset), 4), "lr": lr, **values,
-                    "samples_per_s": round(cfg.batch_size / seconds, 4), "step_s": round(seconds, 4),
+                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
                     "resumed_from": resumed_from}  # fmt: skip
             if run_log:
                 run_log.write(last)
                 log.info("pretrain step %d/%d loss %s psnr %s dB abs_rel %s %s samples/s", step, total, last["loss"],
                          last["psnr"], last["depth_abs_rel"], last["samples_per_s"])  # fmt: skip
         if run_log and (step % cfg.preview_every == 0 or step == total):
-            run_log.preview(step, loss, cfg.preview_cameras)
+            run_log.preview(step, preview_image(loss, cfg.preview_cameras))
         if checkpointing:
-            with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
-                if rank == 0:
-                    save_checkpoint(folder, model, optimizer, schedule, step, cfg.seed, last)
-                    if run_log:
-                        run_log.store(folder)
-                env.report(last, folder if rank == 0 else None)
+            checkpoint(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
     if rank != 0:
         return None
-    summary = dict(last, steps=total, resumed_from=resumed_from, world_size=world)
-    if speeds:
-        summary["samples_per_s"] = round(statistics.median(speeds), 4)
-    return summary
+    return dict(last, steps=total, resumed_from=resumed_from, world_size=world, **throughput.median())
 
 
 def loss_metrics(loss: LossOutput, grad_norm: Tensor) -> dict[str, float]:
@@ -364,84 +271,7 @@ def loss_metrics(loss: LossOutput, grad_norm: Tensor) -> dict[str, float]:
     }
 
 
-def mean_over_ranks(values: dict[str, float], world_size: int, device: torch.device) -> dict[str, float | None]:
-    """Each value's mean over the ranks that have it (NaN = missing); None where no rank has it. `device` is
-    where the process group's collectives run (the GPU for NCCL)."""
-    x = torch.tensor([v for v in values.values()], dtype=torch.float64)
-    have = torch.isfinite(x)
-    if world_size > 1:
-        both = torch.stack([torch.where(have, x, 0.0), have.double()]).to(device)
-        dist.all_reduce(both)
-        x, have = (both[0] / both[1].clamp_min(1)).cpu(), both[1].cpu() > 0
-    return {k: (round(float(v), 6) if ok else None) for (k, v), ok in zip(zip(values, x.tolist()), have.tolist())}
-
-
-def load_backbone(backbone: nn.Module, path: str) -> None:
-    """Load a torchvision ResNet state dict, or an mmdetection checkpoint (keys under `backbone.` or
-    `img_backbone.`), into the backbone, strictly. Files must load with weights_only=True."""
-    from sqs.model.backbone import from_mmdet, from_torchvision
-
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"pretrain.backbone_weights {path}: cannot load with weights_only=True ({e}); "
-                         "save its state dict alone with torch.save") from e  # fmt: skip
-    state = obj.get("state_dict", obj)
-    prefix = next((p for p in ("backbone.", "img_backbone.") if any(k.startswith(p) for k in state)), None)
-    weights, _ = from_mmdet(obj, prefix) if prefix else from_torchvision(state)
-    try:
-        backbone.load_state_dict(weights, strict=True)
-    except RuntimeError as e:
-        raise ValueError(f"pretrain.backbone_weights {path}: does not fit the ResNet: {e}") from e
-
-
-# -- metrics file and previews ---------------------------------------------------------------------------------
-
-
-class RunLog:
-    """Rank 0's `metrics.jsonl` and `previews/` in a local folder, and their copies in checkpoint folders."""
-
-    def __init__(self, folder: str | Path):
-        self.folder = Path(folder)
-        (self.folder / PREVIEWS).mkdir(parents=True, exist_ok=True)
-
-    def write(self, line: dict) -> None:
-        with open(self.folder / METRICS, "a") as f:
-            f.write(json.dumps(line) + "\n")
-
-    def preview(self, step: int, loss: LossOutput, cameras: int) -> None:
-        write_png(self.folder / PREVIEWS / f"step_{step:06d}.png", preview_image(loss, cameras))
-
-    def store(self, checkpoint: str | Path) -> None:
-        """Copy metrics.jsonl and previews/ into a checkpoint folder."""
-        if (self.folder / METRICS).exists():
-            shutil.copy2(self.folder / METRICS, Path(checkpoint) / METRICS)
-        shutil.copytree(self.folder / PREVIEWS, Path(checkpoint) / PREVIEWS, dirs_exist_ok=True)
-
-    def restore(self, checkpoint: str | Path) -> None:
-        """Put a checkpoint's metrics.jsonl (replacing lines written after it) and previews back."""
-        copy_logs(checkpoint, self.folder)
-
-
-def resume(env, model: nn.Module, optimizer, run_log: "RunLog | None") -> tuple[int, dict]:
-    """(step, last metrics) of the checkpoint Ray Train handed this attempt, restored into the model, the
-    optimiser and rank 0's run log; (0, {}) on a fresh start."""
-    if not env.checkpoint:
-        return 0, {}
-    state = load_checkpoint(env.checkpoint, model, optimizer)
-    if run_log:
-        run_log.restore(env.checkpoint)
-    return state["step"], state["metrics"]
-
-
-def copy_logs(source: str | Path, dest: str | Path) -> None:
-    """metrics.jsonl and previews/ from folder `source` (a checkpoint) into `dest`, replacing metrics.jsonl."""
-    source, dest = Path(source), Path(dest)
-    (dest / METRICS).unlink(missing_ok=True)
-    if (source / METRICS).exists():
-        shutil.copy2(source / METRICS, dest / METRICS)
-    if (source / PREVIEWS).is_dir():
-        shutil.copytree(source / PREVIEWS, dest / PREVIEWS, dirs_exist_ok=True)
+# -- previews --------------------------------------------------------------------------------------------------
 
 
 def preview_image(loss: LossOutput, cameras: int = 3) -> np.ndarray:
@@ -472,33 +302,10 @@ def train_worker(config: dict) -> dict | None:
     """Ray Train's function on every worker. config: {"pretrain": PretrainConfig fields, "data": the dataset
     folder, or a zero-argument callable returning it on the worker's machine, "log_dir": rank 0's live folder
     or None, "threads": torch threads per worker or None}."""
-    import ray.train
-    import ray.train.torch
-
-    with contextlib.suppress(Exception):  # "Reporting training result" ignores LoggingConfig (ray.md §2.6)
-        import ray.train.v2._internal.execution.context as train_context
-
-        logging.getLogger(train_context.__file__).setLevel(logging.WARNING)
-    if config.get("threads"):
-        torch.set_num_threads(config["threads"])
-    context = ray.train.get_context()
     cfg = PretrainConfig(**config["pretrain"])
-    data = config["data"]
-    root = data() if callable(data) else data
-
-    def report(metrics: dict, folder: str | None) -> None:
-        checkpoint = ray.train.Checkpoint.from_directory(folder) if folder else None
-        ray.train.report(metrics, checkpoint=checkpoint)
-
-    def wrap(model: nn.Module) -> nn.Module:  # DDP; the depth-only objective leaves the colour head unused
-        unused = cfg.loss_config().objective == "depth"
-        return ray.train.torch.prepare_model(model, parallel_strategy_kwargs={"find_unused_parameters": unused})
-
-    checkpoint = ray.train.get_checkpoint()
-    with checkpoint.as_directory() if checkpoint else contextlib.nullcontext() as resume:
-        env = WorkerEnv(rank=context.get_world_rank(), world_size=context.get_world_size(),
-                        device=ray.train.torch.get_device(), wrap=wrap, report=report, checkpoint=resume)  # fmt: skip
-        return train(cfg, root, config.get("log_dir"), env)
+    # DDP must not wait for the colour head's gradients when the depth-only objective leaves it unused.
+    with ray_worker_env(config, find_unused_parameters=cfg.loss_config().objective == "depth") as env:
+        return train(cfg, local(config["data"]), config.get("log_dir"), env)
 
 
 def fit(cfg: PretrainConfig, data: str | Path | Callable[[], str], out: str | Path, *, scaling_config,
@@ -511,28 +318,12 @@ def fit(cfg: PretrainConfig, data: str | Path | Callable[[], str], out: str | Pa
     storage_path and name resumes from the last one. threads: torch threads per worker (default: the worker's
     CPUs on CPU, at least 1). Returns rank 0's summary (see `train`).
     """
-    from ray.train import CheckpointConfig, RunConfig
-    from ray.train.torch import TorchTrainer
-
+    state, summary = launch(train_worker, {"pretrain": dataclasses.asdict(cfg), "data": data}, out,
+                            scaling_config=scaling_config, storage_path=storage_path,
+                            storage_filesystem=storage_filesystem, failure_config=failure_config, name=name,
+                            threads=threads)  # fmt: skip
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    if threads is None and not scaling_config.use_gpu:
-        threads = max(1, int((scaling_config.resources_per_worker or {}).get("CPU", 1)))
-    run_config = RunConfig(name=name, storage_path=storage_path, storage_filesystem=storage_filesystem,
-                           failure_config=failure_config,
-                           checkpoint_config=CheckpointConfig(num_to_keep=2))  # fmt: skip
-    trainer = TorchTrainer(train_worker, scaling_config=scaling_config, run_config=run_config,
-                           train_loop_config={"pretrain": dataclasses.asdict(cfg), "data": data,
-                                              "log_dir": str(out.resolve()), "threads": threads})  # fmt: skip
-    result = trainer.fit()
-    if result.checkpoint is None:
-        raise RuntimeError(f"pretrain: Ray Train run {name} in {storage_path} finished without a checkpoint")
-    with result.checkpoint.as_directory() as folder:
-        state = read_checkpoint(folder)
-        copy_logs(folder, out)
     torch.save(state["model"], out / "model.pt")
-    summary = result.return_value or dict(state["metrics"], steps=state["step"])
-    summary = dict(summary, checkpoint_step=state["step"])
     (out / "config.json").write_text(json.dumps({
         "pretrain": dataclasses.asdict(cfg), "world_size": scaling_config.num_workers,
         "use_gpu": scaling_config.use_gpu, "state_dict_numel": sum(v.numel() for v in state["model"].values()),

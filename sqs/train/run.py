@@ -1,0 +1,314 @@
+"""What the three training loops (pre-training, occupancy and detection fine-tuning) share: the step sampler,
+the worker's surroundings, rank 0's metrics file, checkpoints with resume, and the Ray Train launcher.
+
+    with ray_worker_env(config) as env:          # inside Ray Train's per-worker function
+        return train(cfg, ..., env)              # a loop that also runs without Ray: WorkerEnv()
+    state, summary = launch(worker, loop_config, out, scaling_config=..., storage_path=...)
+
+A loop logs one JSON object per logged step into `metrics.jsonl` (RunLog), copies that file and its previews
+into every checkpoint it saves, and puts the checkpoint's copies back when Ray Train restarts it from one, so
+the file holds each step once, from the attempt that counts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import shutil
+import statistics
+import tempfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.utils.data import Dataset, DistributedSampler
+
+from sqs.data.dataset import ShardDataset
+from sqs.data.preview import write_png
+from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+
+METRICS = "metrics.jsonl"
+PREVIEWS = "previews"
+
+
+# -- configuration ---------------------------------------------------------------------------------------------
+
+
+def as_tuples(value):
+    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
+    if isinstance(value, dict):
+        return {k: as_tuples(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return tuple(as_tuples(v) for v in value)
+    return value
+
+
+def replace_fields(base, changes: dict, where: str):
+    """`dataclasses.replace(base, **changes)`, refusing a field `base` does not have with an error naming
+    `where` (the config table) and the field."""
+    names = {f.name for f in dataclasses.fields(base)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
+                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
+    return dataclasses.replace(base, **as_tuples(changes))
+
+
+def fill_from_preset(cfg, preset: dict, keep: tuple[str, ...]) -> None:
+    """Set every field of the dataclass `cfg` that is None, except those in `keep`, to the preset's value."""
+    for f in dataclasses.fields(cfg):
+        if f.name not in keep and getattr(cfg, f.name) is None:
+            setattr(cfg, f.name, preset[f.name])
+
+
+# -- data ------------------------------------------------------------------------------------------------------
+
+
+class StepBatches:
+    """One rank's batches, step after step, as lists of (epoch, sample index); usable as a DataLoader's
+    batch_sampler. Epoch e is DistributedSampler's (seed, e) permutation, padded to a multiple of the world
+    size, and this rank's slice of it; batches run on across epoch ends. Starts at step `start_step`."""
+
+    def __init__(self, num_samples: int, rank: int, world_size: int, per_rank: int, seed: int, start_step: int = 0):
+        self.sampler = DistributedSampler(range(num_samples), num_replicas=world_size, rank=rank, shuffle=True,
+                                          seed=seed, drop_last=False)  # fmt: skip
+        self.per_rank, self.start = per_rank, start_step * per_rank
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        per_epoch = len(self.sampler)
+        position, epoch, order = self.start, -1, []
+        while True:
+            batch = []
+            for _ in range(self.per_rank):
+                e, offset = divmod(position, per_epoch)
+                if e != epoch:
+                    self.sampler.set_epoch(e)
+                    epoch, order = e, list(self.sampler)
+                batch.append((e, order[offset]))
+                position += 1
+            yield batch
+
+
+class EpochIndexed(Dataset):
+    """A ShardDataset addressed by (epoch, index), so that a sample's flip follows its epoch even inside
+    DataLoader worker processes."""
+
+    def __init__(self, dataset: ShardDataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> dict:
+        epoch, index = key
+        self.dataset.set_epoch(epoch)
+        return self.dataset[index]
+
+
+def load_backbone(backbone: nn.Module, path: str, where: str = "backbone_weights") -> None:
+    """Load a torchvision ResNet state dict, or an mmdetection checkpoint (keys under `backbone.` or
+    `img_backbone.`), into the backbone, strictly. Files must load with weights_only=True; errors name
+    `where` (the config field) and the file."""
+    from sqs.model.backbone import from_mmdet, from_torchvision
+
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{where} {path}: cannot load with weights_only=True ({e}); "
+                         "save its state dict alone with torch.save") from e  # fmt: skip
+    state = obj.get("state_dict", obj)
+    prefix = next((p for p in ("backbone.", "img_backbone.") if any(k.startswith(p) for k in state)), None)
+    weights, _ = from_mmdet(obj, prefix) if prefix else from_torchvision(state)
+    try:
+        backbone.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise ValueError(f"{where} {path}: does not fit the ResNet: {e}") from e
+
+
+# -- the worker's surroundings ---------------------------------------------------------------------------------
+
+
+@dataclass
+class WorkerEnv:
+    """What a loop needs from its surroundings; the defaults are one process without Ray.
+
+    rank, world_size: this worker among all; device: where it computes; wrap: model -> the model to train
+    (DDP in Ray Train); report(metrics, checkpoint_folder or None): called by every rank at every checkpoint
+    step (rank 0 passes the folder it wrote; the folder is deleted after the call); checkpoint: a checkpoint
+    folder to resume from, or None.
+    """
+
+    rank: int = 0
+    world_size: int = 1
+    device: torch.device = torch.device("cpu")
+    wrap: Callable[[nn.Module], nn.Module] = lambda model: model
+    report: Callable[[dict, str | None], None] = lambda metrics, folder: None
+    checkpoint: str | None = None
+
+
+def local(value):
+    """A folder given as a path, or as a zero-argument callable that fetches it onto this machine."""
+    return value() if callable(value) else value
+
+
+def mean_over_ranks(values: dict[str, float], world_size: int, device: torch.device) -> dict[str, float | None]:
+    """Each value's mean over the ranks that have it (NaN = missing); None where no rank has it. `device` is
+    where the process group's collectives run (the GPU for NCCL). Every rank must call it."""
+    x = torch.tensor([v for v in values.values()], dtype=torch.float64)
+    have = torch.isfinite(x)
+    if world_size > 1:
+        both = torch.stack([torch.where(have, x, 0.0), have.double()]).to(device)
+        dist.all_reduce(both)
+        x, have = (both[0] / both[1].clamp_min(1)).cpu(), both[1].cpu() > 0
+    return {k: (round(float(v), 6) if ok else None) for (k, v), ok in zip(zip(values, x.tolist()), have.tolist())}
+
+
+class Throughput:
+    """Samples per second of an attempt's logged steps; the attempt's first step, which pays for warm-up, is
+    left out of the median."""
+
+    def __init__(self, batch_size: int, resumed_from: int):
+        self.batch_size, self.resumed_from, self.speeds = batch_size, resumed_from, []
+
+    def add(self, step: int, seconds: float) -> float:
+        """Record `step` (1-based) having taken `seconds`; its samples/s."""
+        speed = self.batch_size / seconds
+        if step > self.resumed_from + 1:
+            self.speeds.append(speed)
+        return round(speed, 4)
+
+    def median(self) -> dict:
+        """{"samples_per_s": the median} once a step counts, else {}."""
+        return {"samples_per_s": round(statistics.median(self.speeds), 4)} if self.speeds else {}
+
+
+# -- metrics file, checkpoints ---------------------------------------------------------------------------------
+
+
+class RunLog:
+    """Rank 0's `metrics.jsonl` and `previews/` in a local folder, and their copies in checkpoint folders."""
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        (self.folder / PREVIEWS).mkdir(parents=True, exist_ok=True)
+
+    def write(self, line: dict) -> None:
+        with open(self.folder / METRICS, "a") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def preview(self, step: int, image: np.ndarray) -> None:
+        """previews/step_NNNNNN.png from an (H, W, 3) uint8 RGB image."""
+        write_png(self.folder / PREVIEWS / f"step_{step:06d}.png", image)
+
+    def store(self, checkpoint: str | Path) -> None:
+        """Copy metrics.jsonl and previews/ into a checkpoint folder."""
+        if (self.folder / METRICS).exists():
+            shutil.copy2(self.folder / METRICS, Path(checkpoint) / METRICS)
+        shutil.copytree(self.folder / PREVIEWS, Path(checkpoint) / PREVIEWS, dirs_exist_ok=True)
+
+    def restore(self, checkpoint: str | Path) -> None:
+        """Put a checkpoint's metrics.jsonl (replacing lines written after it) and previews back."""
+        copy_logs(checkpoint, self.folder)
+
+
+def copy_logs(source: str | Path, dest: str | Path) -> None:
+    """metrics.jsonl and previews/ from folder `source` (a checkpoint) into `dest`, replacing metrics.jsonl."""
+    source, dest = Path(source), Path(dest)
+    (dest / METRICS).unlink(missing_ok=True)
+    if (source / METRICS).exists():
+        shutil.copy2(source / METRICS, dest / METRICS)
+    if (source / PREVIEWS).is_dir():
+        shutil.copytree(source / PREVIEWS, dest / PREVIEWS, dirs_exist_ok=True)
+
+
+def resume(env: WorkerEnv, model: nn.Module, optimizer, run_log: RunLog | None) -> tuple[int, dict]:
+    """(step, last metrics) of the checkpoint Ray Train handed this attempt, restored into the model, the
+    optimiser and rank 0's run log; (0, {}) on a fresh start."""
+    if not env.checkpoint:
+        return 0, {}
+    state = load_checkpoint(env.checkpoint, model, optimizer)
+    if run_log:
+        run_log.restore(env.checkpoint)
+    return state["step"], state["metrics"]
+
+
+def checkpoint(env: WorkerEnv, run_log: RunLog | None, model: nn.Module, optimizer, schedule, step: int,
+               seed: int, metrics: dict) -> None:  # fmt: skip
+    """Rank 0 saves a checkpoint (with the run log's copies) into a temporary folder; every rank reports
+    `metrics` to Ray Train, rank 0 with the folder."""
+    with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
+        if env.rank == 0:
+            save_checkpoint(folder, model, optimizer, schedule, step, seed, metrics)
+            if run_log:
+                run_log.store(folder)
+        env.report(metrics, folder if env.rank == 0 else None)
+
+
+# -- Ray Train -------------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def ray_worker_env(config: dict, find_unused_parameters: bool = False) -> Iterator[WorkerEnv]:
+    """The WorkerEnv of a Ray Train worker: its rank, device, DDP wrapping, reporting, and the checkpoint to
+    resume from (a local folder while the context is open). config["threads"] sets torch's threads."""
+    import ray.train
+    import ray.train.torch
+
+    with contextlib.suppress(Exception):  # "Reporting training result" ignores LoggingConfig (ray.md §2.6)
+        import ray.train.v2._internal.execution.context as train_context
+
+        logging.getLogger(train_context.__file__).setLevel(logging.WARNING)
+    if config.get("threads"):
+        torch.set_num_threads(config["threads"])
+    context = ray.train.get_context()
+
+    def report(metrics: dict, folder: str | None) -> None:
+        ray.train.report(metrics, checkpoint=ray.train.Checkpoint.from_directory(folder) if folder else None)
+
+    def wrap(model: nn.Module) -> nn.Module:
+        kwargs = {"find_unused_parameters": True} if find_unused_parameters else None
+        return ray.train.torch.prepare_model(model, parallel_strategy_kwargs=kwargs)
+
+    saved = ray.train.get_checkpoint()
+    with saved.as_directory() if saved else contextlib.nullcontext() as folder:
+        yield WorkerEnv(rank=context.get_world_rank(), world_size=context.get_world_size(),
+                        device=ray.train.torch.get_device(), wrap=wrap, report=report, checkpoint=folder)  # fmt: skip
+
+
+def launch(worker: Callable[[dict], dict | None], loop_config: dict, out: str | Path, *, scaling_config,
+           storage_path: str, storage_filesystem=None, failure_config=None, name: str,
+           threads: int | None = None) -> tuple[dict, dict]:  # fmt: skip
+    """Run `worker` under a TorchTrainer with `loop_config` plus "log_dir" (rank 0's live folder, `out`) and
+    "threads" (torch threads per worker; default: the worker's CPUs on CPU, at least 1). Copies the final
+    checkpoint's metrics.jsonl and previews/ into the local folder `out` (dropping an empty previews/).
+
+    storage_path (in storage_filesystem) keeps Ray Train's checkpoints: the same storage_path and name resume
+    from the last one. Returns (the final checkpoint's state: model, step, metrics; rank 0's summary with
+    checkpoint_step)."""
+    from ray.train import CheckpointConfig, RunConfig
+    from ray.train.torch import TorchTrainer
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if threads is None and not scaling_config.use_gpu:
+        threads = max(1, int((scaling_config.resources_per_worker or {}).get("CPU", 1)))
+    run_config = RunConfig(name=name, storage_path=storage_path, storage_filesystem=storage_filesystem,
+                           failure_config=failure_config, checkpoint_config=CheckpointConfig(num_to_keep=2))
+    trainer = TorchTrainer(worker, scaling_config=scaling_config, run_config=run_config,
+                           train_loop_config={**loop_config, "log_dir": str(out.resolve()), "threads": threads})
+    result = trainer.fit()
+    if result.checkpoint is None:
+        raise RuntimeError(f"{name}: Ray Train run in {storage_path} finished without a checkpoint")
+    with result.checkpoint.as_directory() as folder:
+        state = read_checkpoint(folder)
+        copy_logs(folder, out)
+    with contextlib.suppress(OSError):  # fine-tuning writes no previews: leave no empty folder
+        (out / PREVIEWS).rmdir()
+    summary = result.return_value or dict(state["metrics"], steps=state["step"])
+    return state, dict(summary, checkpoint_step=state["step"])
