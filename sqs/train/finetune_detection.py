@@ -50,7 +50,7 @@ from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.export import BACKBONE, ExportedQueries, read_config
 from sqs.train.labels import label_subset, write_label_subset
 from sqs.train.optim import Schedule, clip_gradients, set_lr
-from sqs.train.run import (EpochIndexed, RunLog, StepBatches, Throughput, WorkerEnv, as_tuples, checkpoint,
+from sqs.train.run import (EpochIndexed, RunLog, StepBatches, StepLog, WorkerEnv, as_tuples, checkpoint,
                            fill_from_preset, launch, load_backbone, local, mean_over_ranks, ray_worker_env,
                            replace_fields, resume)  # fmt: skip
 
@@ -300,7 +300,7 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    throughput = Throughput(cfg.batch_size, resumed_from)
+    step_log = StepLog(cfg.batch_size, len(samples), resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = to_device(next(batches), device)
@@ -322,9 +322,7 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
             values["grad_norm"] = float(grad_norm)
             seconds = time.perf_counter() - t0
             values = mean_over_ranks(values, world, device)
-            last = {"step": step, "epoch": round(step * cfg.batch_size / len(samples), 4), "lr": lr, **values,
-                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
-                    "resumed_from": resumed_from}  # fmt: skip
+            last = step_log.record(step, lr, values, seconds)
             if run_log:
                 run_log.write(last)
                 log.info("finetune_detection[%s] step %d/%d loss %s", cfg.variant, step, total, last["loss"])
@@ -333,7 +331,7 @@ def train(cfg: DetectionFinetuneConfig, data_root: str | Path, log_dir: str | Pa
     if rank != 0:
         return None
     return dict(last, steps=total, resumed_from=resumed_from, world_size=world, train_samples=len(samples),
-                **{f"loaded_{k}": v for k, v in loaded.items()}, **throughput.median())
+                **{f"loaded_{k}": v for k, v in loaded.items()}, **step_log.median())
 
 
 # -- Ray Train -------------------------------------------------------------------------------------------------

@@ -48,8 +48,9 @@ from sqs.train.labels import label_subset, write_label_subset
 from sqs.train.occupancy_loss import OccupancyLossConfig, occupancy_loss
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.pretrain import network_inputs
-from sqs.train.run import (RunLog, StepBatches, Throughput, WorkerEnv, as_tuples, checkpoint, fill_from_preset, launch,
-                           load_backbone, local, mean_over_ranks, ray_worker_env, replace_fields, resume)  # fmt: skip
+from sqs.train.run import (RunLog, StepBatches, StepLog, WorkerEnv, as_tuples, checkpoint, fill_from_preset,
+                           launch, load_backbone, local, mean_over_ranks, ray_worker_env, replace_fields,
+                           resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.finetune_occupancy")
 
@@ -143,9 +144,11 @@ class FinetuneConfig:
             raise ValueError(f"finetune.model: {wrong} are fixed by the occupancy layout ({LAYOUT})")
         net = replace_fields(occ.net, {**base["model"], **self.model}, "finetune.model")
         self.model = dataclasses.asdict(dataclasses.replace(net, **LAYOUT))  # what the model really uses
-        self.interaction = dataclasses.asdict(replace_fields(occ.interaction, {**base["interaction"], **self.interaction},
-                                                       "finetune.interaction"))  # fmt: skip
-        self.loss = dataclasses.asdict(replace_fields(OccupancyLossConfig(), {**base["loss"], **self.loss}, "finetune.loss"))
+        interaction = replace_fields(occ.interaction, {**base["interaction"], **self.interaction},
+                                     "finetune.interaction")  # fmt: skip
+        self.interaction = dataclasses.asdict(interaction)
+        self.loss = dataclasses.asdict(replace_fields(OccupancyLossConfig(), {**base["loss"], **self.loss},
+                                                      "finetune.loss"))  # fmt: skip
         self.input_size = tuple(self.input_size)
         if not 0.0 < self.label_fraction <= 1.0:
             raise ValueError(f"finetune.label_fraction: expected a share in (0, 1], got {self.label_fraction}")
@@ -271,7 +274,7 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(samples, batch_sampler=sampler, collate_fn=samples.collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    throughput = Throughput(cfg.batch_size, resumed_from)
+    step_log = StepLog(cfg.batch_size, len(samples), resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = _to(next(batches), device)
@@ -297,9 +300,7 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
                       "batch_miou_present": scores["miou_present"]}  # fmt: skip
             seconds = time.perf_counter() - t0
             values = mean_over_ranks(values, world, device)
-            last = {"step": step, "epoch": round(step * cfg.batch_size / len(samples), 4), "lr": lr, **values,
-                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
-                    "resumed_from": resumed_from}  # fmt: skip
+            last = step_log.record(step, lr, values, seconds)
             if run_log:
                 run_log.write(last)
                 log.info("finetune[%s] step %d/%d loss %s batch IoU %s mIoU (present classes) %s", cfg.mode, step,
@@ -309,7 +310,7 @@ def train(cfg: FinetuneConfig, data_root: str | Path, export_root: str | Path | 
     if rank != 0:
         return None
     return dict(last, steps=total, resumed_from=resumed_from, world_size=world, labelled=len(positions),
-                **throughput.median())
+                **step_log.median())
 
 
 # -- Ray Train -------------------------------------------------------------------------------------------------

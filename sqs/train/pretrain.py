@@ -44,9 +44,9 @@ from sqs.train import loss as losses
 from sqs.train.checkpoint import step_seed
 from sqs.train.loss import LossConfig, LossOutput, depth_abs_rel, psnr, reconstruction_loss
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
-from sqs.train.run import (EpochIndexed, RunLog, StepBatches, Throughput, WorkerEnv, as_tuples,
-                           checkpoint, fill_from_preset, launch, load_backbone, local, mean_over_ranks,
-                           ray_worker_env, replace_fields, resume)  # fmt: skip
+from sqs.train.run import (EpochIndexed, RunLog, StepBatches, StepLog, WorkerEnv, as_tuples, checkpoint,
+                           fill_from_preset, launch, load_backbone, local, mean_over_ranks, ray_worker_env,
+                           replace_fields, resume)  # fmt: skip
 
 log = logging.getLogger("sqs.train.pretrain")
 
@@ -216,7 +216,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
     sampler = StepBatches(len(dataset), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(EpochIndexed(dataset), batch_sampler=sampler, collate_fn=collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
-    throughput = Throughput(cfg.batch_size, resumed_from)
+    step_log = StepLog(cfg.batch_size, len(dataset), resumed_from)
     while step < total:
         t0 = time.perf_counter()
         batch = {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in next(batches).items()}
@@ -242,9 +242,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
             values = loss_metrics(loss, grad_norm)
             seconds = time.perf_counter() - t0
             values = mean_over_ranks(values, world, device)
-            last = {"step": step, "epoch": round(step * cfg.batch_size / len(dataset), 4), "lr": lr, **values,
-                    "samples_per_s": throughput.add(step, seconds), "step_s": round(seconds, 4),
-                    "resumed_from": resumed_from}  # fmt: skip
+            last = step_log.record(step, lr, values, seconds)
             if run_log:
                 run_log.write(last)
                 log.info("pretrain step %d/%d loss %s psnr %s dB abs_rel %s %s samples/s", step, total, last["loss"],
@@ -255,7 +253,7 @@ def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None
             checkpoint(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
     if rank != 0:
         return None
-    return dict(last, steps=total, resumed_from=resumed_from, world_size=world, **throughput.median())
+    return dict(last, steps=total, resumed_from=resumed_from, world_size=world, **step_log.median())
 
 
 def loss_metrics(loss: LossOutput, grad_norm: Tensor) -> dict[str, float]:

@@ -169,19 +169,20 @@ def mean_over_ranks(values: dict[str, float], world_size: int, device: torch.dev
     return {k: (round(float(v), 6) if ok else None) for (k, v), ok in zip(zip(values, x.tolist()), have.tolist())}
 
 
-class Throughput:
-    """Samples per second of an attempt's logged steps; the attempt's first step, which pays for warm-up, is
-    left out of the median."""
+class StepLog:
+    """The logged steps of one attempt (a fresh start or a resume from step `resumed_from`): each step's record,
+    and the attempt's median samples/s without its first step, which pays for warm-up."""
 
-    def __init__(self, batch_size: int, resumed_from: int):
-        self.batch_size, self.resumed_from, self.speeds = batch_size, resumed_from, []
+    def __init__(self, batch_size: int, num_samples: int, resumed_from: int):
+        self.batch_size, self.num_samples, self.resumed_from, self.speeds = batch_size, num_samples, resumed_from, []
 
-    def add(self, step: int, seconds: float) -> float:
-        """Record `step` (1-based) having taken `seconds`; its samples/s."""
+    def record(self, step: int, lr: float, values: dict, seconds: float) -> dict:
+        """The metrics line of `step` (1-based), which took `seconds`: step, epoch, lr, the values, speed."""
         speed = self.batch_size / seconds
         if step > self.resumed_from + 1:
             self.speeds.append(speed)
-        return round(speed, 4)
+        return {"step": step, "epoch": round(step * self.batch_size / self.num_samples, 4), "lr": lr, **values,
+                "samples_per_s": round(speed, 4), "step_s": round(seconds, 4), "resumed_from": self.resumed_from}
 
     def median(self) -> dict:
         """{"samples_per_s": the median} once a step counts, else {}."""
