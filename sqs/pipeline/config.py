@@ -1,77 +1,156 @@
-"""TOML tables into plain dataclasses, with errors that name the table and the field.
+"""TOML tables into plain dataclasses, checked field by field before anything runs.
 
 TOML has no null and no tuple: a field typed `X | None` is left out to mean None, and a field typed
-`tuple[...]` accepts a TOML array. Only the types the pipeline files use are checked (numbers, booleans,
-strings, arrays of those, tables); anything else is passed through unchanged.
+`tuple[...]` accepts a TOML array. A field typed as a dataclass takes a table, checked field by field in turn
+and applied on top of the field's current value (so `model = { num_gaussians = 1000 }` changes one field of the
+preset's model and keeps the rest). Numbers, booleans, strings, arrays and tables are checked against the
+annotation; a field may also carry a range with `typing.Annotated`:
+
+    shard_size: Annotated[int, POSITIVE] = 32
+    depth_range: Annotated[tuple[float, float], INCREASING] = (1.0, 50.0)
+    label_fraction: Annotated[float, FRACTION] = 1.0
+
+Every error names the place (`pipelines/demo.toml: stages.pretrain.model.embed_dims`), the value and what was
+expected, so a bad `--set` fails at load time with exit 2 instead of inside a Ray worker an hour later.
 """
 
 import dataclasses
+import math
 import types
 import typing
+from dataclasses import dataclass
 
 
 class PipelineError(ValueError):
     """A pipeline file, an override or a reference in it is wrong; the message names the file and the field."""
 
 
-def from_table(cls, table: dict, where: str):
-    """`cls(**table)` after checking every key is a field of `cls` and every value has the field's type."""
+@dataclass(frozen=True)
+class Range:
+    """Bounds on a number (or on every number of an array): `gt`/`ge` below, `lt`/`le` above."""
+
+    gt: float | None = None
+    ge: float | None = None
+    lt: float | None = None
+    le: float | None = None
+
+    def check(self, value, where: str) -> None:
+        for item in value if isinstance(value, (tuple, list)) else (value,):
+            if isinstance(item, (int, float)) and not self._holds(item):
+                raise PipelineError(f"{where}: {value!r} is out of range (expected {self})")
+
+    def _holds(self, x) -> bool:
+        return (math.isfinite(x) and (self.gt is None or x > self.gt) and (self.ge is None or x >= self.ge)
+                and (self.lt is None or x < self.lt) and (self.le is None or x <= self.le))
+
+    def __str__(self) -> str:
+        parts = [f"{op} {bound:g}" for op, bound in ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le))
+                 if bound is not None]
+        return "a finite number " + " and ".join(parts) if parts else "a finite number"
+
+
+@dataclass(frozen=True)
+class Increasing:
+    """An array whose numbers strictly increase, like a (near, far) range."""
+
+    def check(self, value, where: str) -> None:
+        if any(b <= a for a, b in zip(value, value[1:])):
+            raise PipelineError(f"{where}: {value!r} must be strictly increasing")
+
+
+POSITIVE = Range(gt=0)
+NON_NEGATIVE = Range(ge=0)
+FRACTION = Range(gt=0, le=1)  # a share of something: (0, 1]
+PROBABILITY = Range(ge=0, le=1)
+INCREASING = Increasing()
+
+
+def from_table(cls, table: dict, where: str, base=None):
+    """An instance of dataclass `cls`: `base` (default: `cls()`'s defaults) with `table`'s keys applied, after
+    checking that every key is a field and every value has the field's type and range."""
     if not isinstance(table, dict):
         raise PipelineError(f"{where}: expected a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = [f.name for f in dataclasses.fields(cls)]
     values = {}
     for name, value in table.items():
         if name not in hints or name not in names:
             raise PipelineError(f"{where}.{name}: unknown field (known: {', '.join(names) or 'none'})")
-        values[name] = coerce(value, hints[name], f"{where}.{name}")
+        current = getattr(base, name) if base is not None else None
+        values[name] = coerce(value, hints[name], f"{where}.{name}", current)
     try:
-        return cls(**values)
+        return cls(**values) if base is None else dataclasses.replace(base, **values)
     except (TypeError, ValueError) as e:  # a field without a default left out, or the class's own checks
         raise PipelineError(f"{where}: {e}") from None
 
 
-def coerce(value, annotation, where: str):
-    """`value` checked against `annotation` (arrays become tuples where the field is a tuple)."""
+def coerce(value, annotation, where: str, current=None):
+    """`value` checked against `annotation` (arrays become tuples where the field is a tuple; a table becomes the
+    field's dataclass, applied on top of `current` when there is one)."""
     origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        value = coerce(value, args[0], where, current)
+        for check in args[1:]:
+            if isinstance(check, (Range, Increasing)):
+                check.check(value, where)
+        return value
     if annotation is typing.Any:
         return value
     if origin in (typing.Union, types.UnionType):
-        errors = []
-        for option in args:
-            if option is type(None):
-                continue
-            try:
-                return coerce(value, option, where)
-            except PipelineError as e:
-                errors.append(str(e))
-        raise PipelineError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {annotation}")
+        return _coerce_union(value, annotation, args, where, current)
+    if dataclasses.is_dataclass(annotation):
+        if isinstance(value, annotation):
+            return value
+        base = current if isinstance(current, annotation) else None
+        return from_table(annotation, value, where, base)
     if annotation is bool:
         if not isinstance(value, bool):
             raise PipelineError(f"{where}: expected true or false, got {value!r}")
         return value
     if annotation in (int, float):
-        ok = isinstance(value, int) if annotation is int else isinstance(value, (int, float))
-        if isinstance(value, bool) or not ok:
-            raise PipelineError(f"{where}: expected {'an integer' if annotation is int else 'a number'}, got {value!r}")
-        return float(value) if annotation is float else value
+        return _number(value, annotation, where)
     if annotation is str:
         if not isinstance(value, str):
             raise PipelineError(f"{where}: expected a string, got {value!r}")
         return value
     if annotation in (tuple, list) or origin in (tuple, list):
-        if not isinstance(value, (list, tuple)):
-            raise PipelineError(f"{where}: expected an array, got {value!r}")
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            if len(args) != len(value):
-                raise PipelineError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
-            item_types = args
-        else:
-            item_types = (args[0] if args else typing.Any,) * len(value)
-        items = [coerce(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, item_types))]
-        return tuple(items) if tuple in (annotation, origin) else items
+        return _array(value, annotation, origin, args, where)
     if annotation is dict or origin is dict:
         if not isinstance(value, dict):
             raise PipelineError(f"{where}: expected a table, got {value!r}")
         return value
     return value
+
+
+def _coerce_union(value, annotation, args, where: str, current):
+    errors = []
+    for option in args:
+        if option is type(None):
+            continue
+        try:
+            return coerce(value, option, where, current)
+        except PipelineError as e:
+            errors.append(str(e))
+    raise PipelineError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {annotation}")
+
+
+def _number(value, annotation, where: str):
+    ok = isinstance(value, int) if annotation is int else isinstance(value, (int, float))
+    if isinstance(value, bool) or not ok:
+        raise PipelineError(f"{where}: expected {'an integer' if annotation is int else 'a number'}, got {value!r}")
+    if annotation is float and not math.isfinite(value):
+        raise PipelineError(f"{where}: expected a finite number, got {value!r}")
+    return float(value) if annotation is float else value
+
+
+def _array(value, annotation, origin, args, where: str):
+    if not isinstance(value, (list, tuple)):
+        raise PipelineError(f"{where}: expected an array, got {value!r}")
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        if len(args) != len(value):
+            raise PipelineError(f"{where}: expected {len(args)} values, got {len(value)} ({value!r})")
+        item_types = args
+    else:
+        item_types = (args[0] if args else typing.Any,) * len(value)
+    items = [coerce(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, item_types))]
+    return tuple(items) if tuple in (annotation, origin) else items

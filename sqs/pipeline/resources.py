@@ -6,6 +6,9 @@ Anything that changes results (the global batch size, say) belongs in the stage'
 """
 
 from dataclasses import dataclass, field
+from typing import Annotated
+
+from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
 
 
 @dataclass
@@ -18,11 +21,11 @@ class TaskResources:
     (`train.max_failures`).
     """
 
-    num_cpus: float | None = None  # None: 1, or 0 for a stage with a train table
-    num_gpus: float = 0
-    memory: int | None = None  # bytes
+    num_cpus: Annotated[float, NON_NEGATIVE] | None = None  # None: 1, or 0 for a stage with a train table
+    num_gpus: Annotated[float, NON_NEGATIVE] = 0
+    memory: Annotated[int, POSITIVE] | None = None  # bytes
     resources: dict = field(default_factory=dict)  # custom Ray resources, e.g. {"big_disk": 1}
-    max_retries: int = 0
+    max_retries: Annotated[int, NON_NEGATIVE] = 0
 
     def task_options(self, trains: bool) -> dict:
         """Keyword arguments for `remote_fn.options(...)`."""
@@ -39,11 +42,11 @@ class TaskResources:
 class TrainResources:
     """A training stage's Ray Train settings (`[stages.NAME.train]`), handed to the stage as `ctx.train`."""
 
-    num_workers: int = 1
+    num_workers: Annotated[int, POSITIVE] = 1
     use_gpu: bool = False
-    cpus_per_worker: float = 1.0
-    gpus_per_worker: float | None = None  # None: 1 when use_gpu
-    max_failures: int = 0  # FailureConfig: restarts of the worker group from the last checkpoint
+    cpus_per_worker: Annotated[float, NON_NEGATIVE] = 1.0
+    gpus_per_worker: Annotated[float, NON_NEGATIVE] | None = None  # None: 1 when use_gpu
+    max_failures: Annotated[int, NON_NEGATIVE] = 0  # FailureConfig: restarts of the worker group from the last checkpoint
 
     def scaling_config(self):
         """A `ray.train.ScalingConfig` for these workers."""

@@ -13,7 +13,9 @@ in when this module is imported.
 
 from dataclasses import dataclass
 from functools import partial
+from typing import Annotated
 
+from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE
 from sqs.pipeline.context import StageContext
 from sqs.train.export import ExportConfig
 from sqs.train.finetune_detection import DetectionFinetuneConfig
@@ -27,10 +29,10 @@ DATASET_DIR = "dataset"  # ingest's shards/, samples.parquet, quarantine.parquet
 
 @dataclass
 class SynthParams:
-    scenes: int = 2
-    samples_per_scene: int = 4
-    seed: int = 0
-    image_size: tuple[int, int] = (900, 1600)  # (H, W) of the generated camera images
+    scenes: Annotated[int, POSITIVE] = 2
+    samples_per_scene: Annotated[int, POSITIVE] = 4
+    seed: Annotated[int, NON_NEGATIVE] = 0
+    image_size: Annotated[tuple[int, int], POSITIVE] = (900, 1600)  # (H, W) of the generated camera images
 
 
 def synth(ctx: StageContext, p: SynthParams) -> dict:
@@ -44,11 +46,11 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
 
 @dataclass
 class IngestParams:
-    image_size: tuple[int, int] = (256, 704)  # (H, W) of the shard images after resize/crop
-    shard_size: int = 32  # samples per zarr shard
-    depth_range: tuple[float, float] = (1.0, 50.0)  # metres kept from the LiDAR projection
+    image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)  # (H, W) of the shard images after resize/crop
+    shard_size: Annotated[int, POSITIVE] = 32  # samples per zarr shard
+    depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)  # metres kept from the LiDAR projection
     strict: bool = False  # fail the stage if any input was quarantined
-    workers: int = 0  # shard tasks in flight; 0: one per CPU of the cluster
+    workers: Annotated[int, NON_NEGATIVE] = 0  # shard tasks in flight; 0: one per CPU of the cluster
 
 
 def ingest(ctx: StageContext, p: IngestParams) -> dict:
@@ -146,7 +148,7 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig) -> dict:
 @dataclass
 class EvaluateOccupancyParams:
     split: str = "val"  # the samples.parquet split evaluated ("" = every sample)
-    max_samples: int = 0  # 0 = all of the split; n = its first n (a quick look)
+    max_samples: Annotated[int, NON_NEGATIVE] = 0  # 0 = all of the split; n = its first n (a quick look)
     device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
 
 
@@ -200,8 +202,8 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig) -> dict:
 @dataclass
 class EvaluateDetectionParams:
     split: str = "val"  # a dataset card role ("val") or a samples.parquet split name; "" = every sample
-    max_samples: int = 0  # 0 = all of the split; n = its first n (a quick look)
-    batch_size: int = 1
+    max_samples: Annotated[int, NON_NEGATIVE] = 0  # 0 = all of the split; n = its first n (a quick look)
+    batch_size: Annotated[int, POSITIVE] = 1
     device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
 
 
@@ -249,7 +251,7 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
 @dataclass
 class ReportParams:
     title: str = ""  # the report's heading; "" = "Report of run <run id>"
-    previews: int = 3  # render previews copied per pre-training run (the first, the last, evenly between)
+    previews: Annotated[int, NON_NEGATIVE] = 3  # render previews copied per pre-training run (the first, the last, evenly between)
 
 
 def report(ctx: StageContext, p: ReportParams) -> dict:
