@@ -37,7 +37,7 @@ from sqs.data.depth import project_depths
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
 from sqs.data.occupancy import GRID, NOISE, load_occupancy
-from sqs.data.sample import BadInput, BadInputError, Sample
+from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
 from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
 
 SKIPPED = "sample skipped"
@@ -103,9 +103,21 @@ def read_source(source: str | Path, fmt: str, version: str | None = None, occupa
         items = mcap_reader.read_samples(source, cache, occupancy_root, cameras)
     else:
         raise ValueError(f"unknown ingest format {fmt!r}; expected 'nuscenes', 'mmdet3d' or 'mcap'")
-    samples, bad = [], []
+    samples, bad, scene_of = [], [], {}
     for item in items:
-        (samples if isinstance(item, Sample) else bad).append(item)
+        if not isinstance(item, Sample):
+            bad.append(item)
+            continue
+        try:  # a reader's value that shards or samples.parquet cannot hold must not reach them
+            check_sample(item, str(source))
+            if item.token in scene_of:
+                raise BadInputError(BadInput(item.token, str(source), "token",
+                                             f"duplicate sample token (first seen in scene {scene_of[item.token]!r})"))
+        except BadInputError as e:
+            bad.append(e.bad)
+            continue
+        scene_of[item.token] = item.scene
+        samples.append(item)
     return samples, bad
 
 
@@ -299,6 +311,8 @@ def _write_one_shard(group: list[Sample], path: str, params: IngestParams, count
             arrays, notes = convert_sample(sample, params)
         except BadInputError as e:
             quarantine.append(_record(e.bad, SKIPPED))
+        except Exception as e:  # noqa: BLE001 - one sample's surprise must not cost the shard its other samples
+            quarantine.append(_record(BadInput(sample.token, "", "convert_sample", _reason(e)), SKIPPED))
         else:
             kept.append(sample.token)
             converted.append(arrays)
@@ -341,8 +355,8 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
                 raise ValueError(f"image is {full_w}x{full_h}, the tables say {cam.width}x{cam.height}")
             rc = ResizeCrop.fit(full_h, full_w, out_h, out_w)
             image, _, _ = decode_jpeg(data, rc.scale)
-        except ValueError as e:
-            raise BadInputError(BadInput(sample.token, cam.path, f"{cam.channel}.image", str(e))) from None
+        except Exception as e:  # noqa: BLE001 - whatever a damaged image provokes in the decoder
+            raise BadInputError(BadInput(sample.token, cam.path, f"{cam.channel}.image", _reason(e))) from None
         images.append(resize_crop(image, full_h, full_w, rc))
         Ks.append(rc.intrinsics(cam.intrinsics))
         cam2lidar.append(cam.cam2lidar)
@@ -371,14 +385,17 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
 def _read(sample: Sample, path: str, field: str, load):
     try:
         return load(path)
-    except (OSError, ValueError) as e:
+    except Exception as e:  # noqa: BLE001 - whatever a damaged file provokes in its loader
         raise BadInputError(BadInput(sample.token, path, field, _reason(e))) from None
 
 
 def _reason(e: Exception) -> str:
+    """The message of an expected error (OSError, ValueError); an unexpected type is named: `KeyError: 'x'`."""
     if isinstance(e, FileNotFoundError):
         return "file not found"
-    return str(e) or type(e).__name__
+    if isinstance(e, (OSError, ValueError)):
+        return str(e) or type(e).__name__
+    return f"{type(e).__name__}: {e}"
 
 
 def _record(bad: BadInput, action: str) -> dict:
