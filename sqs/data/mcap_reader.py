@@ -46,13 +46,13 @@ from pathlib import Path
 
 import numpy as np
 from mcap.exceptions import EndOfFile
-from mcap.records import Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Message, MessageIndex, Metadata, Schema
 from mcap_protobuf.decoder import DecoderFactory
 
 from sqs.data import foxglove as fg
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.geometry import invert, transform
+from sqs.data.mcap_records import Limits, Skipped, read_records
 from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, MINI_SPLITS
 from sqs.data.sample import BadInput, BadInputError, Boxes, Camera, Sample
 
@@ -63,11 +63,12 @@ UNKNOWN_LIDAR_PTS = -1
 
 
 def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Path | None = None,
-                 cameras: list[str] | None = None) -> Iterator[Sample | BadInput]:
+                 cameras: list[str] | None = None, limits: Limits = Limits()) -> Iterator[Sample | BadInput]:
     """Every keyframe of every recording under `source`, in file order then time order; see the module docstring.
 
     Images and sweeps are extracted under `cache`; `occupancy_root` holds SurroundOcc files named
-    `<log>__LIDAR_TOP__<us>.pcd.bin.npy`, found by their LiDAR timestamp.
+    `<log>__LIDAR_TOP__<us>.pcd.bin.npy`, found by their LiDAR timestamp. `limits` caps decompressed chunk and
+    message sizes (`sqs.data.mcap_records.Limits`).
     """
     source = Path(source)
     files = [source] if source.is_file() else sorted(source.rglob("*.mcap"))
@@ -79,7 +80,7 @@ def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Pa
     for path in files:
         folder = Path(cache) / path.relative_to(base).with_suffix("")
         yield from read_recording(path, folder, list(cameras or NUSCENES_CAMERAS), splits, occupancy,
-                                  Path(occupancy_root) if occupancy_root else None)
+                                  Path(occupancy_root) if occupancy_root else None, limits)
 
 
 def _splits(path: Path) -> dict[str, str]:
@@ -189,6 +190,9 @@ class Recording:
     annotations: dict[int, list] = field(default_factory=dict)  # log time -> SceneEntity list
     has_annotations: bool = False
     messages: int = 0
+    topics: dict[int, str] = field(default_factory=dict)  # channel id -> topic
+    damaged: dict[int, str] = field(default_factory=dict)  # log time -> why a message logged then is unusable
+    lost_chunks: list[Skipped] = field(default_factory=list)  # chunks over the size cap, not decompressed
     failure: str = ""  # why the read stopped early, "" when the file was read to its end
     ignored: list[str] = field(default_factory=list)  # topics of the layout whose schema was not the expected one
     last: str = ""  # the last message read: topic and log time
@@ -204,40 +208,89 @@ def _topic_kinds(cameras: list[str]) -> dict[str, tuple[str, str, str]]:
     return kinds
 
 
-def _stream(path: Path, kinds: dict, rec: Recording | None = None, wanted: set[int] | None = None):
+def _stream(path: Path, kinds: dict, rec: Recording | None = None, wanted: set[int] | None = None,
+            limits: Limits = Limits()):
     """Yield (ordinal, kind, channel, log time ns, decoded message) for the messages on `kinds`' topics (only the
     `wanted` ordinals, if given), in file order.
 
-    Metadata records go into `rec`. A read that fails stops the iteration and is recorded in `rec.failure`: the
-    stream reader and the decoder raise whatever the damaged bytes provoke (EndOfFile, struct.error, a zstd error,
-    a CRC mismatch, a protobuf DecodeError), and all of them mean the same thing here.
+    Metadata records go into `rec`. One message that cannot be used (over the size cap, on a channel no record
+    defines, or failing to decode) is noted in `rec.damaged` at its log time and the read goes on; so is a chunk over
+    the cap (`rec.lost_chunks`, with the message counts of the message indexes that follow it). A read that fails
+    stops the iteration and is recorded in `rec.failure`: the record reader raises whatever the damaged bytes
+    provoke (EndOfFile, struct.error, a zstd error, a CRC mismatch), and all of them mean the same thing here.
     """
     schemas, channels, decoders = {}, {}, {}
     factory = DecoderFactory()
     ordinal = 0
+    lost = None  # the chunk just skipped: the message indexes after it say what it held
+    note = rec.damaged.setdefault if rec is not None else (lambda t, reason: None)
     with open(path, "rb") as f:
         try:
-            for record in StreamReader(f, validate_crcs=True).records:
+            for record in read_records(f, limits):
+                if isinstance(record, MessageIndex):
+                    if lost is not None:
+                        lost.messages[record.channel_id] = len(record.records)
+                    continue
+                lost = None
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):
                     channels[record.id] = record
+                    if rec is not None:
+                        rec.topics[record.id] = record.topic
                 elif isinstance(record, Metadata) and rec is not None:
                     _metadata(rec, record)
-                elif isinstance(record, Message):
-                    channel = channels[record.channel_id]
-                    kind = kinds.get(channel.topic.lower())
-                    if kind is not None and channel.id not in decoders:
-                        decoders[channel.id] = _decoder(factory, channel, schemas.get(channel.schema_id), kind, rec)
-                    decode = decoders.get(channel.id)
-                    if decode is not None and (wanted is None or ordinal in wanted):
-                        yield ordinal, kind[0], kind[1], record.log_time, decode(record.data)
+                elif isinstance(record, Skipped) and record.what == "chunk":
+                    lost = record
                     if rec is not None:
-                        rec.messages, rec.last = ordinal + 1, f"{channel.topic}, log time {record.log_time / 1e9:.6f} s"
+                        rec.lost_chunks.append(record)
+                elif isinstance(record, (Skipped, Message)):
+                    item = _message_item(record, channels, schemas, decoders, factory, kinds, rec, note,
+                                         wanted is None or ordinal in wanted)
+                    if item is not None:
+                        yield (ordinal, *item)
+                    if rec is not None:
+                        topic = channels[record.channel_id].topic if record.channel_id in channels else "?"
+                        rec.messages, rec.last = ordinal + 1, f"{topic}, log time {_log_ns(record) / 1e9:.6f} s"
                     ordinal += 1
         except Exception as e:  # noqa: BLE001 - see the docstring: any failure means the rest is unreadable
             if rec is not None:
                 rec.failure = "unexpected end of file" if isinstance(e, EndOfFile) else f"{type(e).__name__}: {e}"
+
+
+def _log_ns(record: Message | Skipped) -> int:
+    return record.log_time if isinstance(record, Message) else record.start_ns
+
+
+def _message_item(record, channels, schemas, decoders, factory, kinds, rec, note, wanted: bool):
+    """(kind, channel, log time, decoded message) of one message, or None: not on a layout topic, not wanted, or
+    unusable (then noted at its log time)."""
+    channel = channels.get(record.channel_id)
+    t = _log_ns(record)
+    if channel is None:
+        note(t, f"message at log time {t / 1e9:.6f} s on channel id {record.channel_id}, which no channel record "
+                f"defines (it may have been in a chunk that was not read)")
+        return None
+    kind = kinds.get(channel.topic.lower())
+    if kind is None:
+        return None
+    if kind[0] == "annotations" and rec is not None and (isinstance(record, Skipped) or wanted):
+        rec.has_annotations = True
+        rec.annotations.setdefault(t, [])  # an unusable update still marks its keyframe: it is then quarantined
+    if isinstance(record, Skipped):
+        note(t, f"{channel.topic} message at log time {t / 1e9:.6f} s is {record.size} bytes, over the "
+                f"{record.limit}-byte cap; not read")
+        return None
+    if channel.id not in decoders:
+        decoders[channel.id] = _decoder(factory, channel, schemas.get(channel.schema_id), kind, rec)
+    decode = decoders[channel.id]
+    if decode is None or not wanted:
+        return None
+    try:
+        return kind[0], kind[1], record.log_time, decode(record.data)
+    except Exception as e:  # noqa: BLE001 - a damaged payload provokes any protobuf error
+        note(t, f"{channel.topic} message at log time {t / 1e9:.6f} s does not decode: {type(e).__name__}: {e}")
+        return None
 
 
 def _decoder(factory: DecoderFactory, channel: Channel, schema: Schema | None, kind: tuple, rec: Recording | None):
@@ -255,35 +308,46 @@ def _metadata(rec: Recording, record: Metadata) -> None:
     if record.name == fg.SCENE_INFO:
         rec.info = dict(record.metadata)
     elif record.name == fg.KEYFRAMES:
-        rec.declared = {int(k): v for k, v in record.metadata.items()}
+        rec.declared = {int(k): v for k, v in record.metadata.items() if k.isdigit()}
+        if len(rec.declared) < len(record.metadata):
+            rec.ignored.append(f"{fg.KEYFRAMES} metadata: {len(record.metadata) - len(rec.declared)} keys are not "
+                               f"LiDAR timestamps in microseconds; ignored")
 
 
-def index_recording(path: Path, cameras: list[str]) -> Recording:
+def index_recording(path: Path, cameras: list[str], limits: Limits = Limits()) -> Recording:
     """The first pass: sensor message times, calibrations, poses and annotations of one file."""
     rec = Recording(path)
-    for ordinal, kind, channel, log_ns, msg in _stream(path, _topic_kinds(cameras), rec):
-        if kind == "tf":
-            for tf in (msg.transforms if hasattr(msg, "transforms") else [msg]):
-                _add_transform(rec, tf)
-        elif kind == "image":
-            problem = "" if msg.format.lower() in ("jpeg", "jpg") else f"image format {msg.format!r}, expected jpeg"
-            rec.images.setdefault(channel, []).append(SensorMessage(
-                ordinal, msg.timestamp.ToNanoseconds(), log_ns, (msg.frame_id or channel).lower(), problem))
-        elif kind == "calibration":
-            rec.calibrations.setdefault(channel, []).append(
-                (msg.timestamp.ToNanoseconds(), np.asarray(msg.K, dtype=np.float64), msg.width, msg.height))
-        elif kind == "lidar":
-            try:
-                _point_dtype(msg)
-                problem = ""
-            except ValueError as e:
-                problem = str(e)
-            rec.lidar.append(SensorMessage(ordinal, msg.timestamp.ToNanoseconds(), log_ns,
-                                           (msg.frame_id or LIDAR).lower(), problem))
-        elif kind == "annotations":
-            rec.has_annotations = True
-            rec.annotations[log_ns] = list(msg.entities)
+    for ordinal, kind, channel, log_ns, msg in _stream(path, _topic_kinds(cameras), rec, limits=limits):
+        try:
+            _index_message(rec, ordinal, kind, channel, log_ns, msg)
+        except Exception as e:  # noqa: BLE001 - one message's surprise costs its keyframe, not the recording
+            rec.damaged.setdefault(log_ns, f"{kind} message at log time {log_ns / 1e9:.6f} s: {type(e).__name__}: {e}")
     return rec
+
+
+def _index_message(rec: Recording, ordinal: int, kind: str, channel: str, log_ns: int, msg) -> None:
+    """Add one decoded message of the first pass to `rec`."""
+    if kind == "tf":
+        for tf in (msg.transforms if hasattr(msg, "transforms") else [msg]):
+            _add_transform(rec, tf)
+    elif kind == "image":
+        problem = "" if msg.format.lower() in ("jpeg", "jpg") else f"image format {msg.format!r}, expected jpeg"
+        rec.images.setdefault(channel, []).append(SensorMessage(
+            ordinal, msg.timestamp.ToNanoseconds(), log_ns, (msg.frame_id or channel).lower(), problem))
+    elif kind == "calibration":
+        rec.calibrations.setdefault(channel, []).append(
+            (msg.timestamp.ToNanoseconds(), np.asarray(msg.K, dtype=np.float64), msg.width, msg.height))
+    elif kind == "lidar":
+        try:
+            _point_dtype(msg)
+            problem = ""
+        except ValueError as e:
+            problem = str(e)
+        rec.lidar.append(SensorMessage(ordinal, msg.timestamp.ToNanoseconds(), log_ns,
+                                       (msg.frame_id or LIDAR).lower(), problem))
+    elif kind == "annotations":
+        rec.has_annotations = True
+        rec.annotations[log_ns] = list(msg.entities)
 
 
 def _quat(q) -> np.ndarray:
@@ -339,16 +403,17 @@ def sweep_points(msg) -> np.ndarray:
 # --- keyframes -> samples ---------------------------------------------------------------------------------------
 
 def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str, str],
-                   occupancy: dict[int, str] | None = None,
-                   occupancy_root: Path | None = None) -> list[Sample | BadInput]:
+                   occupancy: dict[int, str] | None = None, occupancy_root: Path | None = None,
+                   limits: Limits = Limits()) -> list[Sample | BadInput]:
     """One recording's keyframes as Samples (their files extracted under `cache`), and what could not be used."""
-    rec = index_recording(path, cameras)
+    rec = index_recording(path, cameras, limits)
     scene = rec.info.get("name") or path.stem
     annotated = set(rec.annotations)
     keyframes = [m for m in rec.lidar if not rec.has_annotations or m.log_ns in annotated]
     velocities = _velocities(rec, keyframes)
     out: list[Sample | BadInput] = []
     wanted: dict[int, Path] = {}
+    needed_by: dict[int, list[tuple[int, str]]] = {}  # message ordinal -> (index in `out`, field)
     for lidar in keyframes:
         stamp_us = lidar.stamp_ns // 1000
         token = rec.declared.get(stamp_us) or f"{scene}@{stamp_us}"
@@ -357,17 +422,57 @@ def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str
         except BadInputError as e:
             out.append(e.bad)
             continue
+        except Exception as e:  # noqa: BLE001 - one keyframe's surprise must not end the run
+            out.append(BadInput(token, str(path), "sample", f"{type(e).__name__}: {e}"))
+            continue
         sample.split = splits.get(scene, "unknown")
         if occupancy is not None:  # a missing file is quarantined by ingest as "file not found", naming this pattern
             expected = occupancy_root / f"*__{LIDAR}__{stamp_us}.pcd.bin.npy"
             sample.occupancy_path = occupancy.get(stamp_us) or str(expected)
-        wanted.update(files)
+        for ordinal, (file, name) in files.items():
+            wanted[ordinal] = file
+            needed_by.setdefault(ordinal, []).append((len(out), name))
         out.append(sample)
-    _extract(rec, cameras, wanted)
+    for ordinal, reason in _extract(rec, cameras, wanted, limits).items():
+        for i, name in needed_by[ordinal]:
+            if isinstance(out[i], Sample):
+                out[i] = BadInput(out[i].token, str(path), name, reason)
     out += [BadInput("", str(path), "mcap", note) for note in rec.ignored]
+    out += _losses(rec, out, keyframes)
     if rec.failure or not rec.messages:
         out.append(_damage(rec, out))
     return out
+
+
+def _losses(rec: Recording, out: list, keyframes: list[SensorMessage]) -> list[BadInput]:
+    """What chunks over the cap and unusable messages cost, beyond the keyframes already quarantined for them: one
+    record per chunk, one per declared keyframe that never appeared (unless the read failed: `_damage` counts
+    those), one for unusable messages outside any keyframe."""
+    path = str(rec.path)
+    bad = [BadInput("", path, f"mcap.chunk@{c.offset}", _chunk_loss(rec, c)) for c in rec.lost_chunks]
+    named = {item.token if isinstance(item, Sample) else item.sample for item in out}
+    for stamp_us, token in ([] if rec.failure else sorted(rec.declared.items())):
+        if token not in named:
+            t = stamp_us * 1000
+            chunk = next((c for c in rec.lost_chunks if c.start_ns <= t <= c.end_ns), None)
+            why = (rec.damaged.get(t) or (chunk and f"its messages were in the chunk at byte {chunk.offset}, which "
+                                                    f"was not read") or "the recording has no keyframe at that time")
+            bad.append(BadInput(token, path, "mcap.keyframe", f"keyframe declared at {stamp_us} us is missing: {why}"))
+    used = {m.log_ns for m in keyframes} | {t * 1000 for t in rec.declared}
+    other = [reason for t, reason in sorted(rec.damaged.items()) if t not in used]
+    if other:
+        bad.append(BadInput("", path, "mcap.message",
+                            f"{len(other)} unusable message(s) outside any keyframe; the first: {other[0]}"))
+    return bad
+
+
+def _chunk_loss(rec: Recording, c: Skipped) -> str:
+    why = c.note or f"it declares {c.size} bytes decompressed, over the {c.limit}-byte cap"
+    counts = ", ".join(f"{rec.topics.get(i, f'channel {i}')} {n}" for i, n in sorted((c.messages or {}).items()))
+    inside = [token for t, token in sorted(rec.declared.items()) if c.start_ns <= t * 1000 <= c.end_ns]
+    return (f"chunk at byte {c.offset} not decompressed: {why}; lost its messages logged {c.start_ns / 1e9:.6f} to "
+            f"{c.end_ns / 1e9:.6f} s ({counts or 'no message index follows it'}); declared keyframes in that time: "
+            f"{', '.join(inside) or 'none'}")
 
 
 class _Unusable(Exception):
@@ -376,20 +481,22 @@ class _Unusable(Exception):
 
 def _sample(rec: Recording, lidar: SensorMessage, token: str, scene: str, cameras: list[str], cache: Path,
             velocities: dict) -> tuple[Sample, dict[int, Path]]:
-    """The keyframe at `lidar` and the files to extract for it ({message ordinal: cache path}); BadInputError
+    """The keyframe at `lidar` and the files to extract for it ({message ordinal: (cache path, field)}); BadInputError
     naming the sample, the recording and the field when a part is missing or unusable."""
     try:
+        if lidar.log_ns in rec.damaged:  # a message of this keyframe (logged at its LiDAR time) is unusable
+            raise _Unusable("mcap.message", rec.damaged[lidar.log_ns])
         if lidar.problem:
             raise _Unusable(f"{LIDAR}.points", lidar.problem)
         lidar2ego = _calibration(rec, lidar.frame, lidar.stamp_ns, LIDAR)
         ego2global = _ego_pose(rec, lidar.stamp_ns, LIDAR)
         global2lidar = invert(ego2global @ lidar2ego)
         stamp_us = lidar.stamp_ns // 1000
-        files = {lidar.ordinal: cache / LIDAR / f"{stamp_us}.pcd.bin"}
+        files = {lidar.ordinal: (cache / LIDAR / f"{stamp_us}.pcd.bin", f"{LIDAR}.points")}
         cams = []
         for channel in cameras:
             image, camera = _camera(rec, channel, lidar.stamp_ns, global2lidar, cache)
-            files[image.ordinal] = Path(camera.path)
+            files[image.ordinal] = (Path(camera.path), f"{channel}.image")
             cams.append(camera)
         try:
             boxes = _boxes(rec.annotations.get(lidar.log_ns, []), global2lidar, velocities, stamp_us)
@@ -397,7 +504,7 @@ def _sample(rec: Recording, lidar: SensorMessage, token: str, scene: str, camera
             raise _Unusable("markers/annotations", str(e)) from None
     except _Unusable as e:
         raise BadInputError(BadInput(token, str(rec.path), *e.args)) from None
-    sample = Sample(token=token, scene=scene, timestamp=stamp_us, split="unknown", lidar_path=str(files[lidar.ordinal]),
+    sample = Sample(token=token, scene=scene, timestamp=stamp_us, split="unknown", lidar_path=str(files[lidar.ordinal][0]),
                     lidar2ego=lidar2ego, ego2global=ego2global, cameras=cams, boxes=boxes)
     return sample, files
 
@@ -500,16 +607,24 @@ def _boxes(entities: list, global2lidar: np.ndarray, velocities: dict, stamp_us:
                  num_lidar_pts=np.array(counts, dtype=np.int64), tokens=tokens)
 
 
-def _extract(rec: Recording, cameras: list[str], wanted: dict[int, Path]) -> None:
-    """The second pass: write the matched images (JPEG bytes as recorded) and sweeps ((N, 5) float32)."""
+def _extract(rec: Recording, cameras: list[str], wanted: dict[int, Path], limits: Limits = Limits()) -> dict[int, str]:
+    """The second pass: write the matched images (JPEG bytes as recorded) and sweeps ((N, 5) float32); returns
+    {ordinal: why} for the messages that could not be written (their samples are quarantined)."""
     if not wanted:
-        return
-    left = set(wanted)
-    for ordinal, kind, _, _, msg in _stream(rec.path, _topic_kinds(cameras), wanted=left):
-        _write_atomic(wanted[ordinal], msg.data if kind == "image" else sweep_points(msg).tobytes())
+        return {}
+    left, failed = set(wanted), {}
+    for ordinal, kind, _, _, msg in _stream(rec.path, _topic_kinds(cameras), wanted=left, limits=limits):
+        try:
+            data = msg.data if kind == "image" else sweep_points(msg).tobytes()
+        except Exception as e:  # noqa: BLE001 - what a damaged sweep provokes costs its sample only
+            failed[ordinal] = str(e) if isinstance(e, ValueError) else f"{type(e).__name__}: {e}"
+        else:
+            _write_atomic(wanted[ordinal], data)
         left.discard(ordinal)
         if not left:  # the rest of the file holds nothing these samples use
             break
+    failed.update({ordinal: "the message could not be read again on the second pass" for ordinal in left})
+    return failed
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
