@@ -504,8 +504,9 @@ def _sample(rec: Recording, lidar: SensorMessage, token: str, scene: str, camera
             raise _Unusable("markers/annotations", str(e)) from None
     except _Unusable as e:
         raise BadInputError(BadInput(token, str(rec.path), *e.args)) from None
-    sample = Sample(token=token, scene=scene, timestamp=stamp_us, split="unknown", lidar_path=str(files[lidar.ordinal][0]),
-                    lidar2ego=lidar2ego, ego2global=ego2global, cameras=cams, boxes=boxes)
+    sample = Sample(token=token, scene=scene, timestamp=stamp_us, split="unknown",
+                    lidar_path=str(files[lidar.ordinal][0]), lidar2ego=lidar2ego, ego2global=ego2global,
+                    cameras=cams, boxes=boxes)
     return sample, files
 
 
@@ -607,7 +608,8 @@ def _boxes(entities: list, global2lidar: np.ndarray, velocities: dict, stamp_us:
                  num_lidar_pts=np.array(counts, dtype=np.int64), tokens=tokens)
 
 
-def _extract(rec: Recording, cameras: list[str], wanted: dict[int, Path], limits: Limits = Limits()) -> dict[int, str]:
+def _extract(rec: Recording, cameras: list[str], wanted: dict[int, Path],
+             limits: Limits = Limits()) -> dict[int, str]:
     """The second pass: write the matched images (JPEG bytes as recorded) and sweeps ((N, 5) float32); returns
     {ordinal: why} for the messages that could not be written (their samples are quarantined)."""
     if not wanted:
