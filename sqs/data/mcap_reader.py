@@ -31,14 +31,22 @@ of ingest reads them exactly as it reads a nuScenes tree. The reader makes two p
 decodes everything but keeps only times and small messages; the second extracts just the matched images and
 sweeps (a recording with sweeps holds ten times more sensor data than its keyframes use).
 
-Damage. MCAP is read as a stream (a truncated file has no summary to seek with), with chunk CRCs checked. A read
-that fails midway (truncation, a corrupt chunk, a bad CRC) ends the recording there: everything before it is
-used, and one `BadInput` for the file says after which message it failed and how many declared keyframes are lost.
+Damage. MCAP is read as a stream (a truncated file has no summary to seek with), with chunk CRCs checked, by
+`sqs.data.mcap_records` with size caps (`Limits`: 256 MiB per decompressed chunk, 64 MiB per message). A read that
+fails midway (truncation, a corrupt chunk, a bad CRC) ends the recording there: everything before it is used, and
+one `BadInput` for the file says after which message it failed and how many declared keyframes are lost. What
+costs less than the rest of the file is isolated and the read goes on:
+- a chunk over the cap (or decompressing to more than it declares) is not decompressed: one `BadInput` names its
+  byte offset, the size, its log-time range and its messages per topic (from the message indexes after it), and the
+  declared keyframes in that range;
+- a message over the cap, on an undefined channel, or that does not decode marks its log time damaged: the keyframe
+  logged at that time (the converter logs all of a keyframe's messages at its LiDAR time) is quarantined naming it;
+- a sweep that cannot be turned into points quarantines the keyframes that use it;
+- a keyframe listed in `sqs-keyframes` that never appears gets its own `BadInput` saying why, as far as known.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -53,7 +61,7 @@ from sqs.data import foxglove as fg
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.geometry import invert, transform
 from sqs.data.mcap_records import Limits, Skipped, read_records
-from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, MINI_SPLITS
+from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, read_splits
 from sqs.data.sample import BadInput, BadInputError, Boxes, Camera, Sample
 
 MAX_CAMERA_GAP_NS = 100_000_000  # an image further than this from the LiDAR sweep belongs to another keyframe
@@ -75,21 +83,12 @@ def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Pa
     if not files:
         raise FileNotFoundError(f"{source}: no .mcap recordings")
     base = source.parent if source.is_file() else source
-    splits = _splits(base / "splits.json")
+    splits = read_splits(base / "splits.json")
     occupancy = _occupancy_index(occupancy_root) if occupancy_root else None
     for path in files:
         folder = Path(cache) / path.relative_to(base).with_suffix("")
         yield from read_recording(path, folder, list(cameras or NUSCENES_CAMERAS), splits, occupancy,
                                   Path(occupancy_root) if occupancy_root else None, limits)
-
-
-def _splits(path: Path) -> dict[str, str]:
-    """scene name -> split, from a `splits.json` ({split: [scene names]}) when there is one, else the mini lists."""
-    named = MINI_SPLITS
-    if path.is_file():
-        with open(path) as f:
-            named = json.load(f)
-    return {scene: split for split, scenes in named.items() for scene in scenes}
 
 
 def _occupancy_index(root: str | Path) -> dict[int, str]:

@@ -3,6 +3,10 @@
 The devkit is not a dependency (it pins numpy < 2); this reads the same tables and composes the same chain as
 `NuScenesExplorer.map_pointcloud_to_image`: camera -> ego at the camera time -> global -> ego at the LiDAR time ->
 LiDAR, in float64 (the devkit rounds global coordinates to float32 and is the less exact of the two).
+
+Tables come from elsewhere: every field used is checked (type, shape, finite numbers, links to existing rows) and a
+bad one costs the sample that uses it, as a `BadInput` naming `<table>[<token>].<key>`; any other error while reading
+one sample is quarantined with its type. Only a table file that is missing or not a JSON list raises.
 """
 
 from __future__ import annotations
@@ -87,7 +91,7 @@ class NuScenesTables:
                 self.annotations_of.setdefault(sample, []).append(ann["token"])
         for token in [t for t in self.broken if t not in self.tables["sample"]]:
             self.notes.append(self.broken.pop(token))  # blamed on a sample that does not exist: keep it visible
-        self.splits = self._splits(folder / "splits.json")
+        self.splits = read_splits(folder / "splits.json")
 
     def file(self, table: str) -> str:
         return f"{self.version}/{table}.json"
@@ -139,17 +143,6 @@ class NuScenesTables:
         """The row of `token`, or None (also for a token that is not a string)."""
         return self.tables[table].get(token) if isinstance(token, str) else None
 
-    def _splits(self, path: Path) -> dict[str, str]:
-        """scene name -> split name, from `splits.json` when present, else the devkit's mini lists."""
-        named = MINI_SPLITS
-        if path.is_file():
-            named = _read_json(path)
-            ok = isinstance(named, dict) and all(
-                isinstance(v, list) and all(isinstance(s, str) for s in v) for v in named.values())
-            if not ok:
-                raise ValueError(f"{path}: expected {{split: [scene names]}}")
-        return {scene: split for split, scenes in named.items() for scene in scenes}
-
     def get(self, table: str, token, sample: str, what: str) -> dict:
         """A row by token, or a BadInputError naming the sample and the dangling key."""
         row = self.row(table, token)
@@ -160,6 +153,19 @@ class NuScenesTables:
     def link(self, table: str, row: dict, key: str, target: str, sample: str) -> dict:
         """The `target` row that `table[row].key` names; BadInputError naming that field when it dangles."""
         return self.get(target, text(self, table, row, key, sample), sample, f"{table}[{row['token']}].{key}")
+
+
+def read_splits(path: Path) -> dict[str, str]:
+    """scene name -> split name, from a `splits.json` ({split: [scene names]}) when present, else the devkit's mini
+    lists; ValueError naming the file when it is not that."""
+    named = MINI_SPLITS
+    if path.is_file():
+        named = _read_json(path)
+        ok = isinstance(named, dict) and all(
+            isinstance(v, list) and all(isinstance(s, str) for s in v) for v in named.values())
+        if not ok:
+            raise ValueError(f"{path}: expected {{split: [scene names]}}")
+    return {scene: split for split, scenes in named.items() for scene in scenes}
 
 
 def _read_json(path: Path):
