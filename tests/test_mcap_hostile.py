@@ -157,15 +157,18 @@ BOMB_SCRIPT = textwrap.dedent("""
 
     size = int(open("/proc/self/status").read().split("VmSize:")[1].split()[0]) * 1024
     resource.setrlimit(resource.RLIMIT_AS, (size + 768 * 2**20, resource.RLIM_INFINITY))
-    # a zstd frame that really holds 1 GiB (its header says so) in a chunk that declares 1000 bytes
-    buf = io.BytesIO()
-    w = zstandard.ZstdCompressor().stream_writer(buf, size=2**30, closefd=False)
-    for _ in range(1024):
-        w.write(bytes(2**20))
-    w.flush(zstandard.FLUSH_FRAME)
-    real_bomb = decompress("zstd", buf.getvalue(), 1000)
+    # zstd frames that really hold 1 GiB (with and without their header saying so) in chunks declaring 1000 bytes
+    real_bomb = []
+    for header_size in (2**30, -1):
+        buf = io.BytesIO()
+        w = zstandard.ZstdCompressor().stream_writer(buf, size=header_size, closefd=False)
+        for _ in range(1024):
+            w.write(bytes(2**20))
+        w.flush(zstandard.FLUSH_FRAME)
+        assert zstandard.frame_content_size(buf.getvalue()) == header_size
+        real_bomb.append(decompress("zstd", buf.getvalue(), 1000))
     items = list(mcap_reader.read_samples(sys.argv[1], sys.argv[2]))
-    print(json.dumps({"real_bomb": real_bomb is None,
+    print(json.dumps({"real_bomb": real_bomb == [None, None],
                       "samples": [s.token for s in items if hasattr(s, "cameras")],
                       "bad": [[b.sample, b.field, b.reason] for b in items if not hasattr(b, "cameras")]}))
 """)
@@ -232,3 +235,27 @@ def test_decompress_checks_the_declared_size_both_ways():
     for damaged in (b"\x28\xb5\x2f\xfd" + bytes(20), zstandard.ZstdCompressor().compress(data)[:100]):
         with pytest.raises(ValueError):  # a broken frame is damage (the recording ends there), not a skipped chunk
             decompress("zstd", damaged, len(data))
+
+
+def test_records_over_the_record_cap_are_stepped_over_and_the_rest_is_read(tmp_path):
+    from mcap.records import Message, Metadata
+
+    from sqs.data.mcap_records import Skipped, read_records
+
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f, use_chunking=False)
+        writer.start()
+        schema = writer.register_schema("raw", "", b"")
+        channel = writer.register_channel("/big", "", schema)
+        writer.add_metadata("huge", {"k": "v" * (3 << 20)})
+        writer.add_message(channel, 5_000, bytes(3 << 20), 5_000)
+        writer.add_message(channel, 6_000, b"small", 6_000)
+        writer.finish()
+    with open(path, "rb") as f:
+        records = [r for r in read_records(f, Limits(chunk_bytes=1 << 20)) if isinstance(r, (Skipped, Message,
+                                                                                            Metadata))]
+    meta, big, small = records
+    assert (meta.what, big.what) == ("metadata", "message")
+    assert (big.channel_id, big.start_ns, big.size) == (channel, 5_000, 3 << 20)
+    assert isinstance(small, Message) and small.data == b"small" and small.log_time == 6_000

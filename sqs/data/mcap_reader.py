@@ -239,6 +239,10 @@ def _stream(path: Path, kinds: dict, rec: Recording | None = None, wanted: set[i
                         rec.topics[record.id] = record.topic
                 elif isinstance(record, Metadata) and rec is not None:
                     _metadata(rec, record)
+                elif isinstance(record, Skipped) and record.what not in ("chunk", "message"):
+                    if rec is not None:
+                        rec.ignored.append(f"{record.what} record at byte {record.offset} is {record.size} bytes, "
+                                           f"over the {record.limit}-byte cap; not read")
                 elif isinstance(record, Skipped) and record.what == "chunk":
                     lost = record
                     if rec is not None:

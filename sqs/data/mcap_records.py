@@ -64,7 +64,7 @@ class Skipped:
     bytes it declares (decompressed, for a chunk); `messages` channel id -> count, from a chunk's message indexes.
     """
 
-    what: str  # "chunk" or "message"
+    what: str  # "chunk", "message", or the name of another record over `Limits.record_bytes()`
     offset: int
     size: int
     limit: int
@@ -115,6 +115,8 @@ def _step_over(stream: ReadDataStream, opcode: int, offset: int, length: int, li
                       note=f"its record is {length} bytes, over the {limits.record_bytes()} a chunk may take")
     elif opcode == Opcode.MESSAGE and len(head) == MESSAGE_HEADER:
         yield _skipped_message(head, offset, length - MESSAGE_HEADER, limits)
+    elif opcode in _PARSED:  # a schema, channel or metadata record that large is not one a reader can trust
+        yield Skipped(Opcode(opcode).name.lower(), offset, length, limits.record_bytes())
 
 
 def _message(body: bytes, offset: int, limits: Limits) -> Message | Skipped:
@@ -180,8 +182,14 @@ def decompress(compression: str, data, size: int) -> bytes | None:
         import zstandard
 
         try:
-            reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=False)
-            out = _read_up_to(reader, size + 1)
+            declared = zstandard.frame_content_size(data)
+            if declared == size:  # the frame's own header agrees: one allocation of `size`, zstd checks the rest
+                out = zstandard.ZstdDecompressor().decompress(data)
+            elif declared > size:  # the header admits more than the chunk declares (-1: unknown, stream it)
+                return None
+            else:
+                reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=False)
+                out = _read_up_to(reader, size + 1)
         except zstandard.ZstdError as e:
             raise ValueError(f"zstd: {e}") from None
     elif compression == "lz4":

@@ -191,8 +191,11 @@ def text(db: NuScenesTables, table: str, row: dict, key: str, sample: str, empty
 
 def integer(db: NuScenesTables, table: str, row: dict, key: str, sample: str, default: int | None = None,
             minimum: int | None = None) -> int:
-    """An integer field (JSON numbers with no fraction; never a bool or a string), in int64."""
-    value = row.get(key, default)
+    """An integer field (JSON numbers with no fraction; never a bool or a string), in int64; absent or null is
+    `default` when one is given."""
+    value = row.get(key)
+    if value is None and default is not None:
+        value = default
     if isinstance(value, float) and value.is_integer():
         value = int(value)
     ok = isinstance(value, int) and not isinstance(value, bool) and -2**63 <= value < 2**63
