@@ -277,17 +277,19 @@ def _message_item(record, channels, schemas, decoders, factory, kinds, rec, note
     kind = kinds.get(channel.topic.lower())
     if kind is None:
         return None
-    if kind[0] == "annotations" and rec is not None and (isinstance(record, Skipped) or wanted):
+    if channel.id not in decoders:
+        decoders[channel.id] = _decoder(factory, channel, schemas.get(channel.schema_id), kind, rec)
+    decode = decoders[channel.id]
+    if decode is None:  # a topic of the layout with another schema: ignored, and noted once by `_decoder`
+        return None
+    if kind[0] == "annotations" and rec is not None:
         rec.has_annotations = True
         rec.annotations.setdefault(t, [])  # an unusable update still marks its keyframe: it is then quarantined
     if isinstance(record, Skipped):
         note(t, f"{channel.topic} message at log time {t / 1e9:.6f} s is {record.size} bytes, over the "
                 f"{record.limit}-byte cap; not read")
         return None
-    if channel.id not in decoders:
-        decoders[channel.id] = _decoder(factory, channel, schemas.get(channel.schema_id), kind, rec)
-    decode = decoders[channel.id]
-    if decode is None or not wanted:
+    if not wanted:
         return None
     try:
         return kind[0], kind[1], record.log_time, decode(record.data)
