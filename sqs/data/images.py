@@ -2,6 +2,11 @@
 
 Pixel coordinates are continuous with pixel (i, j) covering [i, i+1) x [j, j+1) (centre at +0.5), the renderer's
 convention; a resize by s then maps u to s*u exactly, the way cv2.resize and libjpeg's DCT scaling sample.
+
+Camera files come from elsewhere, so decoding refuses rather than repairs: a frame header outside
+1..MAX_SIDE pixels (or not the size the tables give) is refused before anything is allocated, and libjpeg-turbo's
+corrupt-data warnings (a truncated or damaged entropy-coded stream) are errors. Every refusal is a ValueError
+with its reason, which ingest quarantines (sqs/data/ingest.py, convert_sample).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import simplejpeg
 
 
 @dataclass(frozen=True)
@@ -44,8 +50,26 @@ class ResizeCrop:
                 "out_h": self.out_h, "out_w": self.out_w}
 
 
-def jpeg_size(data: bytes) -> tuple[int, int]:
-    """(height, width) from a JPEG's frame header, without decoding; ValueError if there is none."""
+MAX_SIDE = 16384  # pixels: the largest height or width decoded; 16384^2 RGB is 768 MiB
+
+
+def jpeg_size(data: bytes, expected: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(height, width) from a JPEG's frame header, without decoding; ValueError unless 0 < each <= MAX_SIDE.
+
+    `expected` (h, w), where the caller knows it (the camera's calibration in the dataset's tables), must match.
+    """
+    h, w = _frame_size(data)
+    if not (0 < h <= MAX_SIDE and 0 < w <= MAX_SIDE):
+        raise ValueError(f"JPEG frame header says {w}x{h}; each side must be in 1..{MAX_SIDE}")
+    if expected is not None and (h, w) != tuple(expected):
+        raise ValueError(f"image is {w}x{h}, the tables say {expected[1]}x{expected[0]}")
+    return h, w
+
+
+def _frame_size(data: bytes) -> tuple[int, int]:
+    """The first start-of-frame marker's (height, width), walking the marker segments before it."""
+    if not data:
+        raise ValueError("empty JPEG file")
     if data[:2] != b"\xff\xd8":
         raise ValueError("corrupt JPEG (no start-of-image marker)")
     i = 2
@@ -63,26 +87,44 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
     raise ValueError("truncated JPEG (no frame header)")
 
 
-def decode_jpeg(data: bytes, min_scale: float = 1.0) -> tuple[np.ndarray, int, int]:
+def reduction(full_h: int, full_w: int, min_scale: float) -> int:
+    """The DCT-domain shrink (1, 2, 4 or 8) libjpeg applies while 1/factor stays >= `min_scale`.
+
+    Decoded sides are then ceil(full / factor) and a pixel's position scales by exactly 1/factor. libjpeg-turbo
+    also offers n/8 scalings; asking for ceil(full / factor) pixels lands on 1/factor, not a smaller n/8, only
+    when a side is at least 8 pixels (each n/8 step then loses at least one pixel), so tinier images decode whole.
+    """
+    factor = 1
+    if max(full_h, full_w) >= 8:
+        while factor < 8 and 1.0 / (factor * 2) >= min_scale:
+            factor *= 2
+    return factor
+
+
+def decode_jpeg(data: bytes, min_scale: float = 1.0,
+                expected: tuple[int, int] | None = None) -> tuple[np.ndarray, int, int]:
     """Decode to RGB uint8 (h, w, 3), letting libjpeg shrink by 2, 4 or 8 while it stays >= `min_scale` of full size.
 
-    Returns (image, full_height, full_width). Raises ValueError on a corrupt or truncated file: libjpeg would
-    otherwise return a truncated image padded with grey and only warn.
+    Returns (image, full_height, full_width). The header is checked before anything is decoded or allocated (see
+    `jpeg_size`; `expected` is the (h, w) the caller's tables give). libjpeg-turbo (through simplejpeg) decodes with
+    its default accurate integer DCT and smooth chroma upsampling, as cv2.imdecode does, and `strict`: a corrupt
+    or truncated entropy-coded stream, which libjpeg would otherwise pad with grey and only warn about, is a
+    ValueError.
     """
-    full_h, full_w = jpeg_size(data)
+    full_h, full_w = jpeg_size(data, expected)
     if b"\xff\xd9" not in data[-64:]:
         raise ValueError("truncated JPEG (no end-of-image marker)")
-    factor = 1
-    while factor < 8 and 1.0 / (factor * 2) >= min_scale:
-        factor *= 2
-    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
-            4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
-    if bgr is None:
-        raise ValueError("corrupt JPEG (the decoder rejected it)")
-    if bgr.shape[:2] != (math.ceil(full_h / factor), math.ceil(full_w / factor)):
-        raise ValueError(f"decoded {bgr.shape[:2]} from a {full_h}x{full_w} header")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), full_h, full_w
+    factor = reduction(full_h, full_w, min_scale)
+    size = (math.ceil(full_h / factor), math.ceil(full_w / factor))
+    try:
+        # libjpeg's own reading of the header must give the size parsed above, so the buffer it fills is that size
+        h, w, _, _ = simplejpeg.decode_jpeg_header(data, min_height=size[0], min_width=size[1], strict=True)
+        if (h, w) != size:
+            raise ValueError(f"libjpeg would decode {w}x{h}, the frame header says {full_w}x{full_h}")
+        image = simplejpeg.decode_jpeg(data, "RGB", min_height=size[0], min_width=size[1], strict=True)
+    except ValueError as e:
+        raise ValueError(f"corrupt JPEG ({e})") from None
+    return image, full_h, full_w
 
 
 def resize_crop(image: np.ndarray, full_h: int, full_w: int, rc: ResizeCrop) -> np.ndarray:
