@@ -123,7 +123,7 @@ def decode_jpeg(data: bytes, min_scale: float = 1.0,
             raise ValueError(f"libjpeg would decode {w}x{h}, the frame header says {full_w}x{full_h}")
         image = simplejpeg.decode_jpeg(data, "RGB", min_height=size[0], min_width=size[1], strict=True)
     except ValueError as e:
-        raise ValueError(f"corrupt JPEG ({e})") from None
+        raise ValueError(f"corrupt JPEG (libjpeg-turbo: {e})") from None
     return image, full_h, full_w
 
 
