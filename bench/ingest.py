@@ -1,6 +1,6 @@
 """Ingest throughput: 1600x900 nuScenes keyframes -> 256x704 shards, beside two baselines measured in the same run.
 
-    python bench/ingest.py [--samples 64] [--shard-size 8] [--repeats 3]
+    python bench/ingest.py [--samples 64] [--shard-size 8] [--repeats 3] [--decode-repeats 7] [--decode-only]
 
 Prints JSON lines. Inputs are the real keyframe in ../shared/data/nuscenes-sample, listed `--samples` times in an
 mmdet3d info pickle (real JPEGs and a real sweep; the page cache holds them, as it would on a warm node).
@@ -9,6 +9,11 @@ Baselines:
   reference  per camera what the devkit's `map_pointcloud_to_image` does (read the sweep, four in-place float32
              rotate/translate steps, pinhole, mask) plus a resize and a separate file write per camera
 Rates are samples/s, medians over `--repeats` runs; each ingest run writes a fresh output folder.
+
+The decode rows time ingest's JPEG decode (`sqs.data.images.decode_jpeg`: header checks, strict libjpeg-turbo
+through simplejpeg) against the cv2.imdecode path it replaced (reduced-size imdecode, BGR -> RGB), on the six real
+1600x900 JPEGs at the scales ingest uses for 256x704 and 128x352 shards and at full size: ms per image, medians of
+`--decode-repeats` interleaved runs, and strict / cv2. Single-threaded OpenCV, as in ingest's shard tasks.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ PKL = SAMPLE / "n015-2018-07-24-11-22-45+0800.pkl"
 sys.path.insert(0, str(ROOT))
 
 from sqs.data.geometry import invert  # noqa: E402
-from sqs.data.images import ResizeCrop  # noqa: E402
+from sqs.data.images import ResizeCrop, decode_jpeg  # noqa: E402
 from sqs.data.mmdet3d import load_infos, read_samples  # noqa: E402
 
 
@@ -57,6 +62,58 @@ def floor(sample, n: int) -> float:
         for d in data:
             cv2.imdecode(np.frombuffer(d, np.uint8), cv2.IMREAD_COLOR)
     return n / (time.perf_counter() - t)
+
+
+def cv2_decode(data: bytes, min_scale: float) -> np.ndarray:
+    """The decode ingest used before strict decoding, the baseline: cv2.imdecode at libjpeg's reduced size."""
+    factor = 1
+    while factor < 8 and 1.0 / (factor * 2) >= min_scale:
+        factor *= 2
+    flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
+            4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
+    if b"\xff\xd9" not in data[-64:]:
+        raise ValueError("truncated JPEG (no end-of-image marker)")
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), flag), cv2.COLOR_BGR2RGB)
+
+
+def ms_per_image(decode, data: list[bytes], min_scale: float, loops: int) -> float:
+    t = time.perf_counter()
+    for _ in range(loops):
+        for d in data:
+            decode(d, min_scale)
+    return (time.perf_counter() - t) / (loops * len(data)) * 1e3
+
+
+def decode_rows(sample, repeats: int, loops: int = 4) -> list[dict]:
+    """Strict decode vs the cv2 baseline on the keyframe's JPEGs, interleaved run by run, per output size."""
+    data = [Path(c.path).read_bytes() for c in sample.cameras]
+    outputs = {"256x704": ResizeCrop.fit(900, 1600, 256, 704).scale,
+               "128x352": ResizeCrop.fit(900, 1600, 128, 352).scale, "full": 1.0}
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    runs = {name: {"cv2": [], "strict": []} for name in outputs}
+    try:
+        for name, scale in outputs.items():  # warm both paths once
+            ms_per_image(cv2_decode, data, scale, 1), ms_per_image(decode_jpeg, data, scale, 1)
+        for _ in range(repeats):
+            for name, scale in outputs.items():
+                runs[name]["cv2"].append(ms_per_image(cv2_decode, data, scale, loops))
+                runs[name]["strict"].append(ms_per_image(decode_jpeg, data, scale, loops))
+    finally:
+        cv2.setNumThreads(threads)
+    rows = []
+    for name, scale in outputs.items():
+        image, _, _ = decode_jpeg(data[0], scale)
+        diff = np.abs(image.astype(int) - cv2_decode(data[0], scale).astype(int))
+        old, new = statistics.median(runs[name]["cv2"]), statistics.median(runs[name]["strict"])
+        rows.append({"bench": "ingest", "path": "decode", "output": name, "min_scale": scale,
+                     "decoded": f"{image.shape[1]}x{image.shape[0]}", "images": len(data), "repeats": repeats,
+                     "cv2_ms": round(old, 3), "strict_ms": round(new, 3), "strict_vs_cv2": round(new / old, 3),
+                     "target": "strict_vs_cv2 <= 1.10", "max_abs_diff": int(diff.max()),
+                     "mean_abs_diff": round(float(diff.mean()), 4),
+                     "runs_cv2": [round(v, 3) for v in runs[name]["cv2"]],
+                     "runs_strict": [round(v, 3) for v in runs[name]["strict"]]})
+    return rows
 
 
 def reference(sample, n: int, out: Path) -> float:
@@ -107,7 +164,15 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=64)
     parser.add_argument("--shard-size", type=int, default=8)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--decode-repeats", type=int, default=7)
+    parser.add_argument("--decode-only", action="store_true", help="only the decode rows (no Ray)")
     args = parser.parse_args()
+
+    (sample,) = [s for s in read_samples(PKL)]
+    for row in decode_rows(sample, args.decode_repeats):
+        print(json.dumps(row), flush=True)
+    if args.decode_only:
+        return
 
     import ray
 
@@ -115,7 +180,6 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         pkl = replicated_infos(tmp, args.samples)
-        (sample,) = [s for s in read_samples(PKL)]
         ingest_rate(pkl, 2, args.shard_size, tmp / "warmup")  # start and warm the Ray workers once
         rates = {"floor": [], "reference": [], "ingest_1_worker": [], "ingest_2_workers": []}
         for r in range(args.repeats):
