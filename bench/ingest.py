@@ -37,7 +37,7 @@ PKL = SAMPLE / "n015-2018-07-24-11-22-45+0800.pkl"
 sys.path.insert(0, str(ROOT))
 
 from sqs.data.geometry import invert  # noqa: E402
-from sqs.data.images import ResizeCrop, decode_jpeg  # noqa: E402
+from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, reduction  # noqa: E402
 from sqs.data.mmdet3d import load_infos, read_samples  # noqa: E402
 
 
@@ -65,10 +65,9 @@ def floor(sample, n: int) -> float:
 
 
 def cv2_decode(data: bytes, min_scale: float) -> np.ndarray:
-    """The decode ingest used before strict decoding, the baseline: cv2.imdecode at libjpeg's reduced size."""
-    factor = 1
-    while factor < 8 and 1.0 / (factor * 2) >= min_scale:
-        factor *= 2
+    """The decode ingest used before strict decoding, the baseline: the same header walk, then cv2.imdecode at
+    libjpeg's reduced size (which lets corrupt-data warnings pass) and BGR -> RGB."""
+    factor = reduction(*jpeg_size(data), min_scale)
     flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
             4: cv2.IMREAD_REDUCED_COLOR_4, 8: cv2.IMREAD_REDUCED_COLOR_8}[factor]
     if b"\xff\xd9" not in data[-64:]:

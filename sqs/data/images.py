@@ -106,10 +106,10 @@ def decode_jpeg(data: bytes, min_scale: float = 1.0,
     """Decode to RGB uint8 (h, w, 3), letting libjpeg shrink by 2, 4 or 8 while it stays >= `min_scale` of full size.
 
     Returns (image, full_height, full_width). The header is checked before anything is decoded or allocated (see
-    `jpeg_size`; `expected` is the (h, w) the caller's tables give). libjpeg-turbo (through simplejpeg) decodes with
-    its default accurate integer DCT and smooth chroma upsampling, as cv2.imdecode does, and `strict`: a corrupt
-    or truncated entropy-coded stream, which libjpeg would otherwise pad with grey and only warn about, is a
-    ValueError.
+    `jpeg_size`; `expected` is the (h, w) the caller's tables give). libjpeg-turbo (through simplejpeg) decodes
+    with its defaults, the accurate integer DCT and smooth chroma upsampling, as cv2.imdecode did (same pixels),
+    and in strict mode: a corrupt or truncated entropy-coded stream, which libjpeg would otherwise pad with grey
+    and only warn about, is a ValueError.
     """
     full_h, full_w = jpeg_size(data, expected)
     if b"\xff\xd9" not in data[-64:]:
@@ -117,10 +117,13 @@ def decode_jpeg(data: bytes, min_scale: float = 1.0,
     factor = reduction(full_h, full_w, min_scale)
     size = (math.ceil(full_h / factor), math.ceil(full_w / factor))
     try:
-        # libjpeg's own reading of the header must give the size parsed above, so the buffer it fills is that size
         h, w, _, _ = simplejpeg.decode_jpeg_header(data, min_height=size[0], min_width=size[1], strict=True)
-        if (h, w) != size:
-            raise ValueError(f"libjpeg would decode {w}x{h}, the frame header says {full_w}x{full_h}")
+    except ValueError as e:
+        raise ValueError(f"corrupt JPEG header (libjpeg-turbo: {e})") from None
+    # libjpeg's own reading of the header must agree with the one checked above: it sizes the buffer it fills
+    if (h, w) != size:
+        raise ValueError(f"corrupt JPEG (libjpeg would decode {w}x{h}, the frame header says {full_w}x{full_h})")
+    try:
         image = simplejpeg.decode_jpeg(data, "RGB", min_height=size[0], min_width=size[1], strict=True)
     except ValueError as e:
         raise ValueError(f"corrupt JPEG (libjpeg-turbo: {e})") from None
