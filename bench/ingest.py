@@ -75,16 +75,22 @@ def cv2_decode(data: bytes, min_scale: float) -> np.ndarray:
     return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), flag), cv2.COLOR_BGR2RGB)
 
 
-def ms_per_image(decode, data: list[bytes], min_scale: float, loops: int) -> float:
-    t = time.perf_counter()
-    for _ in range(loops):
-        for d in data:
-            decode(d, min_scale)
-    return (time.perf_counter() - t) / (loops * len(data)) * 1e3
+def paired_ms(data: list[bytes], min_scale: float, loops: int) -> tuple[float, float]:
+    """ms per image of (cv2 baseline, strict decode), alternating image by image and which goes first, so that a
+    load change on a shared machine falls on both alike."""
+    total = {cv2_decode: 0.0, decode_jpeg: 0.0}
+    for k in range(loops * len(data)):
+        pair = (cv2_decode, decode_jpeg) if k % 2 == 0 else (decode_jpeg, cv2_decode)
+        for decode in pair:
+            t = time.perf_counter()
+            decode(data[k % len(data)], min_scale)
+            total[decode] += time.perf_counter() - t
+    n = loops * len(data)
+    return total[cv2_decode] / n * 1e3, total[decode_jpeg] / n * 1e3
 
 
 def decode_rows(sample, repeats: int, loops: int = 4) -> list[dict]:
-    """Strict decode vs the cv2 baseline on the keyframe's JPEGs, interleaved run by run, per output size."""
+    """Strict decode vs the cv2 baseline on the keyframe's JPEGs, per output size: medians over `repeats` runs."""
     data = [Path(c.path).read_bytes() for c in sample.cameras]
     outputs = {"256x704": ResizeCrop.fit(900, 1600, 256, 704).scale,
                "128x352": ResizeCrop.fit(900, 1600, 128, 352).scale, "full": 1.0}
@@ -92,12 +98,13 @@ def decode_rows(sample, repeats: int, loops: int = 4) -> list[dict]:
     cv2.setNumThreads(1)
     runs = {name: {"cv2": [], "strict": []} for name in outputs}
     try:
-        for name, scale in outputs.items():  # warm both paths once
-            ms_per_image(cv2_decode, data, scale, 1), ms_per_image(decode_jpeg, data, scale, 1)
+        for scale in outputs.values():
+            paired_ms(data, scale, 1)  # warm both paths
         for _ in range(repeats):
             for name, scale in outputs.items():
-                runs[name]["cv2"].append(ms_per_image(cv2_decode, data, scale, loops))
-                runs[name]["strict"].append(ms_per_image(decode_jpeg, data, scale, loops))
+                old, new = paired_ms(data, scale, loops)
+                runs[name]["cv2"].append(old)
+                runs[name]["strict"].append(new)
     finally:
         cv2.setNumThreads(threads)
     rows = []
