@@ -13,7 +13,8 @@ Rates are samples/s, medians over `--repeats` runs; each ingest run writes a fre
 The decode rows time ingest's JPEG decode (`sqs.data.images.decode_jpeg`: header checks, strict libjpeg-turbo
 through simplejpeg) against the cv2.imdecode path it replaced (reduced-size imdecode, BGR -> RGB), on the six real
 1600x900 JPEGs at the scales ingest uses for 256x704 and 128x352 shards and at full size: ms per image, medians of
-`--decode-repeats` interleaved runs, and strict / cv2. Single-threaded OpenCV, as in ingest's shard tasks.
+`--decode-repeats` runs that alternate the two image by image, strict / cv2 of the medians and the median of each
+run's strict / cv2 (paired: steadier on a loaded machine). Single-threaded OpenCV, as in ingest's shard tasks.
 """
 
 from __future__ import annotations
@@ -115,6 +116,8 @@ def decode_rows(sample, repeats: int, loops: int = 4) -> list[dict]:
         rows.append({"bench": "ingest", "path": "decode", "output": name, "min_scale": scale,
                      "decoded": f"{image.shape[1]}x{image.shape[0]}", "images": len(data), "repeats": repeats,
                      "cv2_ms": round(old, 3), "strict_ms": round(new, 3), "strict_vs_cv2": round(new / old, 3),
+                     "strict_vs_cv2_paired": round(statistics.median(
+                         n / o for o, n in zip(runs[name]["cv2"], runs[name]["strict"])), 3),
                      "target": "strict_vs_cv2 <= 1.10", "max_abs_diff": int(diff.max()),
                      "mean_abs_diff": round(float(diff.mean()), 4),
                      "runs_cv2": [round(v, 3) for v in runs[name]["cv2"]],
