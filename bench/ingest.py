@@ -111,7 +111,8 @@ def decode_rows(sample, repeats: int, loops: int = 4) -> list[dict]:
     rows = []
     for name, scale in outputs.items():
         image, _, _ = decode_jpeg(data[0], scale)
-        diff = np.abs(image.astype(int) - cv2_decode(data[0], scale).astype(int))
+        diff = np.concatenate([np.abs(decode_jpeg(d, scale)[0].astype(int) - cv2_decode(d, scale)).ravel()
+                               for d in data])  # over all six images
         old, new = statistics.median(runs[name]["cv2"]), statistics.median(runs[name]["strict"])
         rows.append({"bench": "ingest", "path": "decode", "output": name, "min_scale": scale,
                      "decoded": f"{image.shape[1]}x{image.shape[0]}", "images": len(data), "repeats": repeats,
