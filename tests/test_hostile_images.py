@@ -259,8 +259,7 @@ def test_ingest_quarantines_each_damaged_file_and_lands_the_rest(ray_session, tm
     samples = _keyframe_files(root)
     assert len(samples) == 14
     expected = {}  # token -> (file, field, phrase)
-    image_kinds = [kind for kind in DAMAGED]
-    for (token, files), kind in zip(samples, image_kinds):
+    for (token, files), kind in zip(samples, DAMAGED):
         channel = ["CAM_FRONT", "CAM_BACK_LEFT", "CAM_FRONT_RIGHT"][len(expected) % 3]
         path = files[channel]
         damage, phrase, _ = DAMAGED[kind]
@@ -271,7 +270,7 @@ def test_ingest_quarantines_each_damaged_file_and_lands_the_rest(ray_session, tm
         "empty LiDAR sweep": lambda raw: b"",
         "no finite point": lambda raw: np.full(len(raw) // 4, np.nan, np.float32).tobytes(),
     }
-    for (token, files), (phrase, damage) in zip(samples[len(image_kinds):], sweep_cases.items()):
+    for (token, files), (phrase, damage) in zip(samples[len(DAMAGED):], sweep_cases.items()):
         path = files["LIDAR_TOP"]
         path.write_bytes(damage(path.read_bytes()))
         expected[token] = (path, "lidar_path", phrase)
