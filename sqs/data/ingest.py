@@ -350,9 +350,7 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
     for cam in sample.cameras:
         data = _read(sample, cam.path, f"{cam.channel}.filename", lambda p: Path(p).read_bytes())
         try:
-            full_h, full_w = jpeg_size(data)
-            if cam.width and cam.height and (full_h, full_w) != (cam.height, cam.width):
-                raise ValueError(f"image is {full_w}x{full_h}, the tables say {cam.width}x{cam.height}")
+            full_h, full_w = jpeg_size(data, (cam.height, cam.width) if cam.width and cam.height else None)
             rc = ResizeCrop.fit(full_h, full_w, out_h, out_w)
             image, _, _ = decode_jpeg(data, rc.scale)
         except Exception as e:  # noqa: BLE001 - whatever a damaged image provokes in the decoder
