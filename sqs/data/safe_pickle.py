@@ -820,6 +820,7 @@ def _op_memoize(m, pos):
 def _global(m: _Machine, module: str, name: str):
     value = _GLOBALS.get((module, name))
     if value is None:
+        module, name = (text.encode("unicode_escape").decode("ascii")[:200] for text in (module, name))
         raise _Refused(f"refusing to unpickle {module}.{name}: only numpy arrays, numpy scalars and builtin "
                        "containers, strings and numbers are allowed")
     _push(m, value)
