@@ -220,7 +220,7 @@ def _read_sample(info: dict, at: _At, pkl: Path, split: str, classes: list[str],
         img_path = at.string(at.get(image, "img_path", f"{field}.img_path"), f"{field}.img_path")
         cams.append(Camera(
             channel=channel,
-            path=_locate(root, img_path, channel, token, f"{field}.img_path"),
+            path=_locate(root, img_path, channel, token, f"{at.prefix}.{field}.img_path"),
             timestamp=at.seconds(at.get(image, "timestamp", f"{field}.timestamp"), f"{field}.timestamp"),
             intrinsics=at.matrix(at.get(image, "cam2img", f"{field}.cam2img"), (3, 3), f"{field}.cam2img"),
             cam2lidar=invert(lidar2cam),
@@ -228,7 +228,7 @@ def _read_sample(info: dict, at: _At, pkl: Path, split: str, classes: list[str],
             height=0,
         ))
     lidar_name = at.string(at.get(lidar, "lidar_path", "lidar_points.lidar_path"), "lidar_points.lidar_path")
-    lidar_path = _locate(root, lidar_name, "LIDAR_TOP", token, "lidar_points.lidar_path")
+    lidar_path = _locate(root, lidar_name, "LIDAR_TOP", token, f"{at.prefix}.lidar_points.lidar_path")
     occupancy_path = str(Path(occupancy_root) / (Path(lidar_path).name + ".npy")) if occupancy_root else ""
     scene = info.get("scene_token", "")
     if not isinstance(scene, str):
