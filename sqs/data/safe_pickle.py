@@ -156,6 +156,7 @@ _CONTAINERS = frozenset({list, dict, set, frozenset, tuple})
 _SPECIAL = frozenset({_Global, _Dtype, _PendingArray, _ArgTuple})
 _NOT_LEAF = _CONTAINERS | _SPECIAL
 _KEY_TYPES = frozenset({str, int, bool, type(None)})
+_STR = frozenset({str})
 _INT64 = 1 << 63
 
 _unpack_d = struct.Struct(">d").unpack_from
@@ -163,7 +164,6 @@ _unpack_i = struct.Struct("<i").unpack_from
 _unpack_I = struct.Struct("<I").unpack_from
 _unpack_H = struct.Struct("<H").unpack_from
 _unpack_Q = struct.Struct("<Q").unpack_from
-
 _NAMES = {}  # opcode byte -> pickletools name, for messages
 for _op in __import__("pickletools").opcodes:
     _NAMES[ord(_op.code)] = _op.name
@@ -232,6 +232,8 @@ class _Machine:
             raise UnsafePickleError(f"{self.name}: empty file")
         max_str = min(limits.max_string_bytes, limits.max_total_bytes)
         rare = _RARE
+        max_memo = limits.max_memo
+        open_ = self.open
         pos = start = op = 0
         try:
             while True:
@@ -245,7 +247,7 @@ class _Machine:
                     else:
                         i = data[pos]
                         pos += 1
-                    if i == len(memo):
+                    if i == len(memo) < max_memo:
                         memo.append(stack[-1])
                     else:
                         self._put(i, stack[-1])
@@ -297,23 +299,29 @@ class _Machine:
                     self.marks.append(len(stack))
                 elif op == 0x65:  # APPENDS
                     items = self._pop_mark()
-                    self._fill(stack[-1], list, items)
-                    stack[-1].extend(items)
+                    target = stack[-1]
+                    # Most batches are numbers into a list still being filled: checked in C, nothing to track.
+                    if not (type(target) is list and id(target) in open_ and _NOT_LEAF.isdisjoint(map(type, items))):
+                        self._fill(target, list, items)
+                    target.extend(items)
                 elif op == 0x75:  # SETITEMS
                     items = self._pop_mark()
                     target = stack[-1]
-                    self._fill(target, dict, items, keys=items[::2])
-                    target.update(zip(items[::2], items[1::2]))
+                    keys = items[::2]
+                    if not (type(target) is dict and id(target) in open_ and _NOT_LEAF.isdisjoint(map(type, items))
+                            and _STR.issuperset(map(type, keys))):
+                        self._fill(target, dict, items, keys=keys)
+                    target.update(zip(keys, items[1::2]))
                 elif op == 0x4B:  # BININT1
                     stack.append(data[pos])
                     pos += 1
                 elif op == 0x5D:  # EMPTY_LIST
                     v = []
-                    self.open[id(v)] = 1
+                    open_[id(v)] = 1
                     stack.append(v)
                 elif op == 0x7D:  # EMPTY_DICT
                     v = {}
-                    self.open[id(v)] = 1
+                    open_[id(v)] = 1
                     stack.append(v)
                 elif op == 0x88:  # NEWTRUE
                     stack.append(True)
