@@ -62,14 +62,29 @@ def split(items):
 P2_OS_SYSTEM = b"\x80\x02cposix\nsystem\nX\x05\x00\x00\x00touch\x85R."
 ONE_TIB = (b"\x80\x02cnumpy._core.multiarray\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R(K\x01(\x8a\x06"
            + (1 << 40).to_bytes(6, "little") + b"tcnumpy\ndtype\nX\x02\x00\x00\x00u1\x89\x88\x87R"
-           b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb\x89C\x08\x00\x00\x00\x00\x00\x00\x00\x00"
-           b"tb.")
+           b"(K\x03X\x01\x00\x00\x00|NNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tb"
+           b"\x89C\x08\x00\x00\x00\x00\x00\x00\x00\x00tb.")  # _reconstruct + BUILD of a (2^40,) uint8 array
+
+
+def _call(module, name, arg="1"):
+    return f"\x80\x02c{module}\n{name}\nX\x01\x00\x00\x00{arg}\x85R.".encode("latin-1")
+
+
+# numpy.dtype('V8') + BUILD of a state declaring an object field, then scalar(dtype, 8 bytes the file chose)
+FORGED_SCALAR = (b"\x80\x02cnumpy.core.multiarray\nscalar\ncnumpy\ndtype\nX\x02\x00\x00\x00V8\x89\x88\x87R"
+                 b"(K\x03X\x01\x00\x00\x00|N(X\x01\x00\x00\x00at}X\x01\x00\x00\x00acnumpy\ndtype\n"
+                 b"X\x02\x00\x00\x00O8\x89\x88\x87RK\x00\x86sK\x08K\x01K\x1btbC\x08AAAAAAAA\x86R.")
 
 
 def test_each_hostile_pickle_is_one_record_and_the_good_sample_is_unchanged(folder, infos):
     (alone,) = list(read_samples(folder))
     hostile = {
         "os_system.pkl": (P2_OS_SYSTEM, "refusing to unpickle posix.system"),
+        "eval.pkl": (_call("builtins", "eval"), "refusing to unpickle builtins.eval"),
+        "getattr.pkl": (_call("builtins", "getattr"), "refusing to unpickle builtins.getattr"),
+        "forged_scalar.pkl": (FORGED_SCALAR, "dtype 'V8' refused"),
+        "structured.pkl": (pickle.dumps({"data_list": [np.zeros(2, "f4,i4")]}), "dtype 'V8' refused"),
+        "object_array.pkl": (pickle.dumps({"data_list": np.array([1, "a"], object)}), "dtype 'O8' refused"),
         "one_tib.pkl": (ONE_TIB, "over the limit of"),
         "truncated.pkl": (PKL.read_bytes()[:5000], "truncated"),
         "empty.pkl": (b"", "empty file"),

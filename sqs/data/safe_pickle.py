@@ -29,6 +29,7 @@ from __future__ import annotations
 import codecs
 import math
 import os
+import pickletools
 import re
 import struct
 from dataclasses import dataclass
@@ -164,9 +165,7 @@ _unpack_i = struct.Struct("<i").unpack_from
 _unpack_I = struct.Struct("<I").unpack_from
 _unpack_H = struct.Struct("<H").unpack_from
 _unpack_Q = struct.Struct("<Q").unpack_from
-_NAMES = {}  # opcode byte -> pickletools name, for messages
-for _op in __import__("pickletools").opcodes:
-    _NAMES[ord(_op.code)] = _op.name
+_NAMES = {ord(op.code): op.name for op in pickletools.opcodes}  # opcode byte -> name, for messages
 
 
 def load(path: str | Path, limits: PickleLimits = DEFAULT_LIMITS):
@@ -884,7 +883,6 @@ _RARE = {
     0x8E: _bin(8, bytes),  # BINBYTES8
     0x96: _bin(8, bytearray),  # BYTEARRAY8
     0x56: _op_unicode,
-    0x58: _bin(4, lambda raw: raw.decode("utf-8", "surrogatepass")),  # BINUNICODE (inlined; kept for clarity)
     0x8D: _bin(8, lambda raw: raw.decode("utf-8", "surrogatepass")),  # BINUNICODE8
     0x29: _op_empty(tuple),
     0x8F: _op_empty(set),
