@@ -27,6 +27,7 @@ make collide (an int or float key table can be made quadratic). Sizes are capped
 from __future__ import annotations
 
 import codecs
+import gc
 import math
 import os
 import pickletools
@@ -183,7 +184,15 @@ def loads(data: bytes, name: str = "<bytes>", limits: PickleLimits = DEFAULT_LIM
     """The value pickled in `data`; `name` is the file named in errors."""
     if len(data) > limits.max_file_bytes:
         raise UnsafePickleError(f"{name}: {len(data)} bytes is over the {limits.max_file_bytes}-byte limit")
-    return _Machine(bytes(data), name, limits).run()
+    # What this builds holds no reference cycles (a container cannot be placed inside itself), so the cyclic
+    # collector would only rescan the growing result, again and again: a quarter of the time on a large file.
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        return _Machine(bytes(data), name, limits).run()
+    finally:
+        if collecting:
+            gc.enable()
 
 
 class _Refused(Exception):
