@@ -200,6 +200,9 @@ class _Refused(Exception):
 
 
 class _Machine:
+    """One load: the stack, the stack positions of pending MARKs, the memo (a list: pickles number it from 0), the
+    depth of each open container, and the running payload total."""
+
     def __init__(self, data: bytes, name: str, limits: PickleLimits):
         self.data, self.name, self.limits = data, name, limits
         self.stack: list = []
@@ -224,8 +227,8 @@ class _Machine:
             if self.at[1] >= len(self.data):
                 raise UnsafePickleError(f"{self.name}: byte {self.at[1]}: the file ends before STOP "
                                         "(truncated)") from None
-            raise UnsafePickleError(f"{self.name}: {self._where()}: malformed or truncated pickle "
-                                    f"({type(e).__name__}: {e})") from None
+            detail = f"{type(e).__name__}: {e}".replace("\n", " ")[:300]
+            raise UnsafePickleError(f"{self.name}: {self._where()}: malformed or truncated pickle ({detail})") from None
 
     def _where(self) -> str:
         op, pos = self.at
