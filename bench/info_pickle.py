@@ -2,6 +2,8 @@
 
     python bench/info_pickle.py [--entries 28130] [--repeats 3]
 
+Peak memory is about 0.4 MB per entry for either reader (~12 GB at 28,130 entries), one process at a time.
+
 Builds a synthetic info dict shaped like mmdet3d's nuScenes trainval infos: the real keyframe's entry in
 ../shared/data/nuscenes-sample (numpy scalars and all) replicated to `--entries` entries with distinct tokens,
 pickled at the real file's protocol (2, as mmengine's pickle handler writes it; printed from its PROTO opcode) into a
@@ -95,17 +97,23 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--entries", type=int, default=28130)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--read", nargs=2, metavar=("READER", "FILE"), help=argparse.SUPPRESS)  # the child's job
+    p.add_argument("--read", nargs=2, metavar=("READER", "FILE"), help=argparse.SUPPRESS)  # a child's job
+    p.add_argument("--write", metavar="FILE", help=argparse.SUPPRESS)  # a child's job
     args = p.parse_args()
     if args.read:
         print(json.dumps(read_once(args.read[0], Path(args.read[1]))))
         return
-
     protocol = protocol_of(PKL)
+    if args.write:
+        print(json.dumps(write_infos(Path(args.write), args.entries, protocol)))
+        return
+
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "nuscenes_infos_train.pkl"
         t = time.perf_counter()
-        built = write_infos(path, args.entries, protocol)
+        # Built in a child too, so this process holds none of it while the readers run.
+        built = json.loads(subprocess.run([sys.executable, __file__, "--entries", str(args.entries), "--write",
+                                           str(path)], check=True, capture_output=True, text=True).stdout)
         print(json.dumps({"bench": "info_pickle", "file": built, "real_file_protocol": protocol,
                           "build_seconds": round(time.perf_counter() - t, 1)}), flush=True)
         runs = {"restricted": [], "safe": []}
