@@ -6,7 +6,8 @@ Peak memory is about 0.4 MB per entry for either reader (~12 GB at 28,130 entrie
 
 Builds a synthetic info dict shaped like mmdet3d's nuScenes trainval infos: the real keyframe's entry in
 ../shared/data/nuscenes-sample (numpy scalars and all) replicated to `--entries` entries with distinct tokens,
-pickled at the real file's protocol (2, as mmengine's pickle handler writes it; printed from its PROTO opcode) into a
+pickled at the real file's protocol (2: open-mmlab/mmengine mmengine/fileio/handlers/pickle_handler.py defaults to
+it; printed from the real file's PROTO opcode) into a
 temporary file. Each run reads it in a fresh child process, one at a time, and reports wall seconds and the child's
 peak RSS; the JSON lines give the median over `--repeats` runs of each reader and the ratio.
 

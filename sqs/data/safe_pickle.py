@@ -47,11 +47,11 @@ class UnsafePickleError(ValueError):
 class PickleLimits:
     """Caps on what one file may make this reader allocate.
 
-    Sized from mmdet3d's nuScenes trainval infos (28,130 train entries, info_version 1.1): the real keyframe's entry
-    pickles to ~30 KB at protocol 2 with ~3,600 memo slots and ~14 KB of strings, so the train file is ~0.85 GB with
-    ~100 M memo slots and ~0.4 GB of string payload (`bench/info_pickle.py` builds one). Arrays: the v1.1 infos hold
-    numpy scalars only; older infos hold (N, 7) boxes and 4x4 matrices, so 2^24 elements per array is far above need.
-    Nesting: a real entry is 7 deep.
+    Sized from mmdet3d's nuScenes trainval infos (info_version 1.1, 28,130 train entries): the real keyframe's entry
+    in ../shared/data/nuscenes-sample is 59 KB at protocol 2, 3,633 memo slots and 11.8 KB of string payload, so
+    its train file (`bench/info_pickle.py` builds one) is ~1.7 GB with ~102 M memo slots and ~0.33 GB of payload;
+    the caps leave 2-6x room. Arrays: v1.1 infos hold numpy scalars only, older ones (N, 7) boxes and 4x4
+    matrices, so 2^24 elements (128 MiB of float64) per array is far above need. Nesting: a real entry is 7 deep.
     """
 
     max_file_bytes: int = 4 << 30  # the file read into memory
@@ -59,7 +59,7 @@ class PickleLimits:
     max_array_elements: int = 1 << 24  # per array
     max_string_bytes: int = 256 << 20  # per str/bytes (raw array data travels as one: 2^24 complex128)
     max_depth: int = 32  # container nesting
-    max_memo: int = 1 << 27  # memo slots
+    max_memo: int = 1 << 28  # memo slots (8 bytes each)
 
 
 DEFAULT_LIMITS = PickleLimits()
