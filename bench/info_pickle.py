@@ -6,10 +6,10 @@ Peak memory is about 0.4 MB per entry for either reader (~12 GB at 28,130 entrie
 
 Builds a synthetic info dict shaped like mmdet3d's nuScenes trainval infos: the real keyframe's entry in
 ../shared/data/nuscenes-sample (numpy scalars and all) replicated to `--entries` entries with distinct tokens,
-pickled at the real file's protocol (2: open-mmlab/mmengine mmengine/fileio/handlers/pickle_handler.py defaults to
-it; printed from the real file's PROTO opcode) into a
-temporary file. Each run reads it in a fresh child process, one at a time, and reports wall seconds and the child's
-peak RSS; the JSON lines give the median over `--repeats` runs of each reader and the ratio.
+pickled at the real file's protocol (read from its PROTO opcode: 2, the default of open-mmlab/mmengine
+mmengine/fileio/handlers/pickle_handler.py) into a temporary file. Each run reads it in a fresh child process, one
+at a time, and reports wall and CPU seconds (CPU is the steadier number on a shared machine) and the child's peak
+RSS; the JSON lines give the medians over `--repeats` runs of each reader and the ratios.
 
 Baseline ("restricted"): the C `pickle.Unpickler` with a `find_class` allow-list of numpy's reconstructors, what
 sqs/data/mmdet3d.py used before safe_pickle (commit d457d0a), copied below so it can still be measured.
