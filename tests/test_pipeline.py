@@ -17,6 +17,7 @@ from sqs.pipeline.cache import MANIFEST, Store
 from sqs.pipeline.events import read_events
 from sqs.pipeline.executor import StageFailed, plan, run_local, run_pipeline
 from sqs.pipeline.graph import PipelineError, apply_override, load, resolve
+from sqs.pipeline.outputs import Output
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -29,11 +30,10 @@ def source(ctx, p: dict) -> dict:
     return {"value": p["value"], "pid": os.getpid()}
 
 
-def scale(ctx, p: dict) -> dict:
+def scale(ctx, p: dict, up: Output) -> dict:
     """Reads its one input's value.txt, sleeps, writes value * factor; waits while `hold_while` exists and
     fails if `fail_if` exists (files, so that a test can change them without changing the stage's key)."""
-    (name,) = ctx.inputs
-    value = int((ctx.local(name) / "value.txt").read_text())
+    value = int((up.dir() / "value.txt").read_text())
     time.sleep(p.get("sleep", 0))
     while p.get("hold_while") and Path(p["hold_while"]).exists():
         time.sleep(0.1)
@@ -43,8 +43,8 @@ def scale(ctx, p: dict) -> dict:
     return {"value": value * p.get("factor", 2), "pid": os.getpid()}
 
 
-def total(ctx, p: dict) -> dict:
-    values = {name: int((ctx.local(name) / "value.txt").read_text()) for name in ctx.inputs}
+def total(ctx, p: dict, **inputs: Output) -> dict:
+    values = {name: int((up.dir() / "value.txt").read_text()) for name, up in inputs.items()}
     (ctx.out / "value.txt").write_text(str(sum(values.values())))
     return {"value": sum(values.values()), "inputs": values}
 
@@ -76,7 +76,7 @@ def test_variants_expand_into_branches_followed_paired_and_gathered():
     raw = {"stages": {
         "ingest": {"kind": "source", "value": 1},
         "pretrain": {"kind": "scale", "inputs": ["ingest"], "variants": ["full", "nodepth"]},
-        "finetune": {"kind": "scale", "inputs": ["ingest", "pretrain"], "variants": ["scratch", "sqs"],
+        "finetune": {"kind": "total", "inputs": ["ingest", "pretrain"], "variants": ["scratch", "sqs"],
                      "variant": {"scratch": {"inputs": ["ingest"], "factor": 1}}},
         "evaluate": {"kind": "scale", "inputs": ["finetune"]},
         "report": {"kind": "total", "inputs": ["evaluate[*]"]},

@@ -1,9 +1,15 @@
 """The content-keyed stage cache: keys, manifests, and publishing stage outputs into a run root.
 
 A stage's output lives at `<root>/<stage>/<key>/`. The key hashes what determines the output: the stage's name
-and kind, its resolved parameters, its variant, its inputs' keys, the dataset card, and KEY_VERSION. The folder
-is complete exactly when its `manifest.json` exists, so the manifest is written last and its presence is the
-cache hit.
+and kind, its resolved parameters, its variant, its inputs' keys, the dataset card and the fingerprint of its
+data, the fingerprint of the code the stage function runs (fingerprint.py), and KEY_VERSION. The folder is
+complete exactly when its `manifest.json` exists, so the manifest is written last; it is a cache hit when its
+files pass the manifest's list and sizes (verify.py) and its inputs' build ids are those of the inputs' current
+outputs (a recomputed input makes it stale even under the same key).
+
+Every computation gets a build id (a uuid, `build` in the manifest); the manifest records its inputs' keys
+(`inputs`) and build ids (`input_builds`), its code and data fingerprints (`code`, `data`) and its parameters,
+so `sqs status` can say why an older output of a stage no longer fits.
 
 The root is a local path or a URI (`s3://`, `gs://`, `hdfs://`, `file://` through pyarrow; any other fsspec
 protocol through pyarrow's fsspec handler). Stages never see the root directly: they write into a local folder
@@ -15,7 +21,7 @@ and read their inputs from local folders, and the Store moves outputs between th
   `<tmp>/sqs-scratch`; the Store carries it to every task), the files are uploaded to `<root>/<stage>/<key>/`,
   and `manifest.json` is uploaded last. Object stores have no atomic folder rename; a half-uploaded folder has
   no manifest, is a cache miss, and is replaced on the next run. Inputs are downloaded once per machine into
-  `<scratch>/inputs/<stage>/<key>/` and reused while their manifest's build id matches. A stage whose own Ray
+  `<scratch>/inputs/<stage>/<key>/` and reused while their manifest's build id matches; a download is checked against `files.sha256` before use. A stage whose own Ray
   tasks write into its output folder from other machines (ingest's shard tasks) needs `$SQS_SCRATCH` on a
   volume all nodes share.
 """
@@ -32,17 +38,18 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-KEY_VERSION = 1  # bump when the key recipe or the manifest layout changes: every cached output is then a miss
-MANIFEST = "manifest.json"
+from sqs.pipeline.verify import CHECKSUMS, MANIFEST, local_problems
+
+KEY_VERSION = 2  # bump when the key recipe or the manifest layout changes: every cached output is then a miss
 RUNS = "_runs"  # <root>/_runs/<run id>/: events.jsonl and logs/<node>.log (no stage is named like this)
-CHECKSUMS = "files.sha256"  # every output file, in `sha256sum -c` format
 PACKAGES = ("sqs", "ray", "torch", "numpy", "pyarrow", "zarr", "opencv-python-headless", "mcap", "gsplat")
 
 
-def stage_key(stage: str, kind: str, params: dict, variant: dict, input_keys: dict, card: dict | None) -> str:
+def stage_key(stage: str, kind: str, params: dict, variant: dict, input_keys: dict, card: dict | None,
+              code: str = "", data: str = "") -> str:
     """The cache key: 16 hex digits of the SHA-256 of everything that determines the stage's output."""
     recipe = {"v": KEY_VERSION, "stage": stage, "kind": kind, "params": params, "variant": variant,
-              "inputs": input_keys, "card": card}
+              "inputs": input_keys, "card": card, "code": code, "data": data}
     blob = json.dumps(recipe, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
@@ -114,6 +121,12 @@ class Store:
         checkpoints: `<root>/<stage>/<key>.work`. Removed once the stage succeeds."""
         return self.path(stage, key + ".work")
 
+    def local_work_dir(self, stage: str, key: str) -> Path:
+        """A local folder that survives a failed attempt (the completed shards of ingest and export): the work
+        folder itself when the root is local, else `<scratch>/work/<stage>/<key>` on this machine. Removed once
+        the stage succeeds. Only the holder of the key's lock writes in it."""
+        return Path(self.work_path(stage, key)) if self.is_local else self.scratch / "work" / stage / key
+
     # -- reading ------------------------------------------------------------------------------------------------
 
     def exists(self, path: str) -> bool:
@@ -130,12 +143,16 @@ class Store:
         """The manifest of a finished stage output, or None (a cache miss)."""
         return self.read_json(self.path(stage, key, MANIFEST))
 
+    def lock_path(self, stage: str, key: str) -> str:
+        """`<root>/<stage>/<key>.lock`: who computes this output now (lock.py)."""
+        return self.path(stage, key + ".lock")
+
     def keys(self, stage: str) -> list[str]:
         """Keys of the finished outputs of `stage` in this root (any parameters)."""
         sel = pafs.FileSelector(self.path(stage), allow_not_found=True)
         found = []
         for info in self.fs.get_file_info(sel):
-            name = info.base_name  # keys have no dot: .tmp-*, .old-* and *.work folders are not outputs
+            name = info.base_name  # keys have no dot: .tmp-*, .old-*, *.work and *.lock are not outputs
             is_key = info.type == pafs.FileType.Directory and "." not in name
             if is_key and self.exists(self.path(stage, name, MANIFEST)):
                 found.append(name)
@@ -153,6 +170,12 @@ class Store:
         tmp.parent.mkdir(parents=True, exist_ok=True)
         pafs.copy_files(self.path(stage, key), str(tmp), source_filesystem=self.fs,
                         destination_filesystem=pafs.LocalFileSystem())
+        problems = local_problems(tmp, manifest)
+        if _build_id(tmp) != manifest["build"]:
+            problems.insert(0, f"{MANIFEST}: another build than the one asked for (republished meanwhile?)")
+        if problems:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise CorruptOutput(self.location(stage, key), problems)
         if _build_id(cached) == manifest["build"]:  # another task on this machine got there first
             shutil.rmtree(tmp, ignore_errors=True)
         else:
@@ -162,7 +185,8 @@ class Store:
     # -- writing ------------------------------------------------------------------------------------------------
 
     def begin(self, stage: str, key: str) -> Path:
-        """A fresh, empty local folder for the stage to write its outputs into."""
+        """A fresh, empty local folder for the stage to write its outputs into. Call it holding the key's lock:
+        the `.tmp-<key>-*` folders it removes belong to earlier holders, whose lock is gone."""
         tag = f".tmp-{key}-{uuid.uuid4().hex[:8]}"
         if self.is_local:
             folder = Path(self.path(stage)) / tag
@@ -176,7 +200,7 @@ class Store:
     def publish(self, folder: Path, manifest: dict) -> dict:
         """Make `folder` the output `<root>/<stage>/<key>/`: checksums, then manifest last. Returns the manifest."""
         stage, key = manifest["stage"], manifest["key"]
-        manifest = dict(manifest, build=uuid.uuid4().hex, outputs=write_checksums(folder))
+        manifest = dict(manifest, build=manifest.get("build") or uuid.uuid4().hex, outputs=write_checksums(folder))
         text = json.dumps(manifest, indent=2, sort_keys=True, default=str)
         if self.is_local:
             (folder / MANIFEST).write_text(text)
@@ -196,6 +220,7 @@ class Store:
         work = self.work_path(stage, key)
         if self.exists(work):
             self.fs.delete_dir(work)
+        shutil.rmtree(self.local_work_dir(stage, key), ignore_errors=True)
         return manifest
 
     def write_text(self, path: str, text: str) -> None:
@@ -210,6 +235,15 @@ class Store:
             return
         self.fs.create_dir(path.rsplit("/", 1)[0], recursive=True)
         pafs.copy_files(str(local), path, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs)
+
+
+class CorruptOutput(RuntimeError):
+    """A published output whose files do not match its manifest."""
+
+    def __init__(self, where: str, problems: list[str]):
+        self.where, self.problems = where, problems
+        super().__init__(f"{where}: {'; '.join(problems[:5])}" + (f" (+{len(problems) - 5} more)" if len(problems) > 5
+                                                                 else ""))
 
 
 def write_checksums(folder: Path) -> list[dict]:

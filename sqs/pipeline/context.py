@@ -1,23 +1,29 @@
-"""What a stage function sees: where to write, its inputs, the dataset card, its resources, a logger.
+"""What a stage function sees besides its parameters and its inputs: where to write, the dataset card, its
+resources, a logger.
 
-A stage function is `def NAME(ctx: StageContext, p: ParamsDataclass) -> dict`: it writes its outputs under
-`ctx.out`, reads upstream outputs through `ctx.local(name)` (or streams them from `ctx.uri(name)`), and returns
+A stage function is `def NAME(ctx: StageContext, p: ParamsDataclass, <inputs>) -> dict`: it writes its outputs
+under `ctx.out`, takes each upstream output as a typed parameter (outputs.py, signature.py), and returns
 JSON-able metrics, which land in its manifest.
 """
 
+from __future__ import annotations
+
+import json
 import logging
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from sqs.pipeline.cache import Store
-from sqs.pipeline.graph import Node
+
+BUILDS = "inputs.json"  # in a work folder: the input builds its contents were computed from
 
 
 @dataclass
 class StageContext:
-    node: Node
+    node: "Node"  # noqa: F821  (sqs.pipeline.graph.Node; not imported, so stage code does not import the graph)
     out: Path  # an empty local folder: everything written here is the stage's output
-    inputs: dict  # input name -> upstream manifest (stage, key, params, metrics, outputs, ...)
+    input_builds: dict  # input name -> the build id of the upstream output this computation reads
     store: Store
     card: object  # sqs.data.card.DatasetCard, or None
     card_path: str
@@ -45,24 +51,26 @@ class StageContext:
         storage_filesystem=ctx.store.fs)` so that a rerun resumes from the last checkpoint."""
         return self.store.work_path(self.node.stage, self.node.key)
 
-    def local(self, name: str) -> Path:
-        """Upstream `name`'s outputs as a local folder (downloaded into the scratch folder if the root is remote)."""
-        return self.store.local_dir(self._input(name))
+    def local_work(self) -> Path:
+        """A local folder that survives a failed or killed attempt and is removed when the stage succeeds, for
+        stages that resume piece by piece (ingest's shards, export's query stores): compute into it, then
+        `publish_work()` it into `out`. What it holds is kept only while it was computed from the same input
+        builds (an input recomputed under the same key empties it)."""
+        folder = self.store.local_work_dir(self.node.stage, self.node.key)
+        stamp = folder / BUILDS
+        builds = json.dumps(self.input_builds, sort_keys=True)
+        if folder.exists() and (not stamp.is_file() or stamp.read_text() != builds):
+            self.log.info("stage %s: work folder %s was computed from other inputs; starting afresh",
+                          self.node.id, folder)
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        stamp.write_text(builds)
+        return folder
 
-    def uri(self, name: str) -> str:
-        """Where upstream `name`'s outputs live in the run root (a path or a URI), for readers that stream."""
-        manifest = self._input(name)
-        return self.store.location(manifest["stage"], manifest["key"])
-
-    def input_of_kind(self, kind: str) -> str:
-        """The name of the one input produced by a stage of `kind` (e.g. the `synth` feeding an ingest)."""
-        names = [n for n, m in self.inputs.items() if m["kind"] == kind]
-        if len(names) != 1:
-            raise ValueError(f"stage {self.node.id}: expected one input of kind {kind!r}, "
-                             f"found {names or 'none'} among {list(self.inputs) or 'no inputs'}")
-        return names[0]
-
-    def _input(self, name: str) -> dict:
-        if name not in self.inputs:
-            raise KeyError(f"stage {self.node.id} has no input {name!r} (inputs: {', '.join(self.inputs) or 'none'})")
-        return self.inputs[name]
+    def publish_work(self) -> None:
+        """Move everything in `local_work()` into `out` (renames, on a local root): call it once the stage's
+        work is complete."""
+        folder = self.store.local_work_dir(self.node.stage, self.node.key)
+        for entry in sorted(folder.iterdir()):
+            if entry.name != BUILDS:
+                shutil.move(str(entry), str(self.out / entry.name))

@@ -5,6 +5,11 @@ ObjectRefs as arguments, and lets Ray order them: a stage starts when its inputs
 independent branches run side by side as far as resources allow. A failing stage fails its dependants without
 running them; every other stage still finishes and is cached, so the rerun computes only the failed stage and
 what depends on it.
+
+Two runs on one root may overlap: each stage takes its key's lock before computing (lock.py), so the second run
+waits (a `waiting` event names the holder) and then serves the first run's output as `cached`. SIGTERM is
+turned into the same interruption as Ctrl-C by the command line (cli.py): queued and running stages are
+cancelled, `run_interrupted` is logged and the event log is uploaded.
 """
 
 import time
@@ -17,7 +22,7 @@ from ray.util.queue import Queue
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
 from sqs.pipeline.graph import Graph
-from sqs.pipeline.runner import run_stage
+from sqs.pipeline.runner import LOCK_TIMEOUT_S, reusable, run_stage
 
 
 @dataclass
@@ -47,28 +52,41 @@ def new_run_id(name: str) -> str:
 def plan(graph: Graph, store: Store, only=(), force=()) -> dict:
     """node id -> its manifest if it is a cache hit, None if it must run; in dependency order.
 
-    `only` names the stages wanted (default: all); a stage that must run needs its inputs, a cache hit needs
-    nothing. `force` names stages to recompute, with everything downstream of them.
+    A cache hit is a published output of the node's key whose files pass the manifest's list and sizes and whose
+    inputs are hits with the very builds it was computed from (so an input recomputed under the same key makes
+    it run again). `only` names the stages wanted (default: all); a stage that must run needs its inputs, a
+    cache hit needs nothing. `force` names stages to recompute, with everything downstream of them.
     """
     wanted = graph.select(only) if only else list(graph.nodes)
     forced = set(graph.select(force))
     forced |= graph.descendants(forced)
+    hits = {}
+    for node in graph.nodes.values():  # dependency order: every input is decided first
+        manifest = None if node.id in forced else store.manifest(node.stage, node.key)
+        ups = {name: hits[up] for name, up in node.inputs.items()}
+        if manifest is not None and (None in ups.values() or not reusable(
+                store, manifest, {name: m["build"] for name, m in ups.items()})):
+            manifest = None
+        hits[node.id] = manifest
     needed, steps = set(wanted), {}
     for node in reversed(graph.nodes.values()):
         if node.id in needed:
-            steps[node.id] = None if node.id in forced else store.manifest(node.stage, node.key)
+            steps[node.id] = hits[node.id]
             if steps[node.id] is None:
                 needed.update(node.inputs.values())
     return {n: steps[n] for n in graph.nodes if n in steps}
 
 
 def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=(), force=(),
-                 stream=None) -> RunResult:
-    """Run what `only`/`force` and the cache say must run; raise StageFailed naming every stage that failed."""
-    if stages is None:
-        from sqs.pipeline.stages import STAGES as stages
+                 stream=None, lock_timeout_s: float = LOCK_TIMEOUT_S) -> RunResult:
+    """Run what `only`/`force` and the cache say must run; raise StageFailed naming every stage that failed.
+    `stages` defaults to the graph's own (those it was resolved with); a stage lock whose heartbeat is older
+    than `lock_timeout_s` is taken over."""
+    stages = stages or graph.stages
     store = store or Store.from_uri(graph.root)
     steps = plan(graph, store, only, force)
+    forced = set(graph.select(force)) if force else set()
+    forced |= graph.descendants(forced)
     log = _open_log(graph, store, steps, stream, only=list(only), force=list(force))
     run_id = log.run_id
     # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none.
@@ -83,7 +101,8 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             continue
         task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None))
         refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
-                                    list(node.inputs), *[refs[up] for up in node.inputs.values()])
+                                    node.id not in forced, lock_timeout_s, list(node.inputs),
+                                    *[refs[up] for up in node.inputs.values()])
     log.show()
     pending = {ref: n for n, ref in refs.items() if isinstance(ref, ray.ObjectRef)}
     order = list(graph.nodes)
@@ -91,7 +110,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
-            news = [(e["started"], "started", e["node"], {"started": e["started"]}) for e in _drain(queue)]
+            news = [(e.pop("t"), e.pop("event"), e.pop("node"), e) for e in _drain(queue)]
             for ref in sorted(ready, key=lambda r: order.index(pending[r])):  # upstream before downstream
                 node = graph.nodes[pending.pop(ref)]
                 try:
@@ -107,9 +126,15 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
                             "key": node.key, "error": describe(errors[node.id]),
                             "log": store.run_path(run_id, "logs", f"{node.id}.log")}))
                     continue
-                manifests[node.id], states[node.id] = manifest, "finished"
+                manifests[node.id] = manifest
+                if manifest["run"] != run_id:  # another run computed it while this one waited for the lock
+                    states[node.id] = "cached"
+                    news.append((time.time(), "cached", node.id, {
+                        "key": node.key, "seconds": manifest["timings"]["seconds"], "from_run": manifest["run"]}))
+                    continue
+                states[node.id] = "finished"
                 news.append((manifest["timings"]["finished"], "finished", node.id,
-                             {"key": node.key, **manifest["timings"]}))
+                             {"key": node.key, "build": manifest["build"], **manifest["timings"]}))
             for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
                 log.emit(event, node_id, **fields)
     except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
@@ -132,12 +157,12 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     return RunResult(run_id, manifests, states, store.run_path(run_id, "events.jsonl"))
 
 
-def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None) -> dict:
+def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None,
+              lock_timeout_s: float = LOCK_TIMEOUT_S) -> dict:
     """Run one stage in this process, without a Ray task for it, on its cached inputs (computing, here too,
     any input that is missing). The stage always runs; what it publishes replaces a cached output of the same
     key. Returns its manifest; raises StageFailed naming the stage that failed."""
-    if stages is None:
-        from sqs.pipeline.stages import STAGES as stages
+    stages = stages or graph.stages
     store = store or Store.from_uri(graph.root)
     steps = plan(graph, store, only=[target], force=[target])
     log = _open_log(graph, store, steps, stream, only=[target], local=True)
@@ -152,14 +177,20 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
                 continue
             inputs = {name: manifests[up] for name, up in node.inputs.items()}
             try:
-                manifests[node_id] = run_stage(node, stages[node.kind], store, inputs, graph.card, graph.card_path,
-                                               run_id, lambda t: log.emit("started", node_id, started=t))
+                manifests[node_id] = run_stage(
+                    node, stages[node.kind], store, inputs, graph.card, graph.card_path, run_id,
+                    lambda event, **fields: log.emit(event, node_id, **fields), reuse=node_id != target,
+                    lock_timeout_s=lock_timeout_s)
             except Exception as e:
                 log_path = store.run_path(run_id, "logs", f"{node_id}.log")
                 log.emit("failed", node_id, key=node.key, error=describe(e), log=log_path)
                 log.emit("run_failed", failed=[node_id])
                 raise StageFailed({node_id: e}, {node_id: log_path}, run_id) from e
-            log.emit("finished", node_id, key=node.key, **manifests[node_id]["timings"])
+            if manifests[node_id]["run"] != run_id:  # another run published it while this one waited
+                _log_cached(log, node, manifests[node_id])
+                continue
+            log.emit("finished", node_id, key=node.key, build=manifests[node_id]["build"],
+                     **manifests[node_id]["timings"])
         log.emit("run_finished", seconds=round(time.time() - log.t0, 3))
     finally:
         log.show(final=True)
@@ -168,16 +199,17 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
 
 
 @ray.remote
-def _stage_task(node, fn, store, card, card_path, run_id, queue, names, *upstream):
+def _stage_task(node, fn, store, card, card_path, run_id, queue, reuse, lock_timeout_s, names, *upstream):
     """One stage as a Ray task: its upstream manifests arrive resolved from their ObjectRefs."""
 
-    def report_start(started):
+    def report(event, **fields):
         try:
-            queue.put_nowait({"node": node.id, "started": started})
+            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()), **fields})
         except Exception:  # progress reporting must never fail a stage
             pass
 
-    return run_stage(node, fn, store, dict(zip(names, upstream)), card, card_path, run_id, report_start)
+    return run_stage(node, fn, store, dict(zip(names, upstream)), card, card_path, run_id, report, reuse,
+                     lock_timeout_s)
 
 
 def _open_log(graph: Graph, store: Store, steps: dict, stream, **fields) -> EventLog:
@@ -192,7 +224,7 @@ def _log_cached(log: EventLog, node, manifest: dict) -> None:
 
 
 def _drain(queue: Queue) -> list:
-    """The `started` reports the stage tasks have sent since the last call."""
+    """The `started` and `waiting` reports the stage tasks have sent since the last call."""
     n = queue.qsize()
     return queue.get_nowait_batch(n) if n else []
 

@@ -24,19 +24,26 @@ one label. A stage downstream of a variant stage follows it, branch by branch: `
 `inputs = ["finetune"]` becomes `evaluate[scratch]` and `evaluate[sqs]`. Two inputs that share a variant axis
 are paired by label, inputs on different axes are crossed. `"finetune[sqs]"` takes one branch; `"evaluate[*]"`
 gathers every branch into one node (its inputs are then named by node id, e.g. `evaluate[sqs]`).
+
+Each node's inputs are checked against its stage function's signature here (signature.py), so a missing, extra
+or wrongly kinded input is an error naming the file and the stage before anything runs. Each node's key also
+hashes the fingerprint of the code its function runs and of the dataset card's data (fingerprint.py).
+
+The default stage functions (sqs/pipeline/stages.py) are imported only by `load` and `resolve` when no
+`stages` mapping is given; nothing a stage function imports imports this module.
 """
 
 import dataclasses
-import inspect
 import re
 import tomllib
-import typing
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqs.pipeline.cache import stage_key
 from sqs.pipeline.config import PipelineError, from_table
+from sqs.pipeline.fingerprint import CodeIndex, card_fingerprint, code_fingerprint
 from sqs.pipeline.resources import TaskResources, TrainResources
+from sqs.pipeline.signature import bind, params_type
 
 RESERVED = ("kind", "inputs", "variants", "variant", "resources", "train")
 TOP_LEVEL = ("name", "root", "dataset", "stages")
@@ -57,6 +64,8 @@ class Node:
     resources: TaskResources
     train: TrainResources | None
     key: str = ""
+    code: str = ""  # fingerprint of the code the stage function runs (fingerprint.py)
+    data: str = ""  # fingerprint of the dataset card's data ("" without one, or for a synthetic card)
 
 
 @dataclass
@@ -67,6 +76,7 @@ class Graph:
     card: object = None  # sqs.data.card.DatasetCard, or None when the pipeline names no dataset
     card_path: str = ""
     path: str = ""  # the pipeline file
+    stages: dict = field(default_factory=dict)  # kind -> stage function
 
     def select(self, names) -> list:
         """Node ids for stage names or node ids (a stage name selects all its branches)."""
@@ -95,7 +105,7 @@ class Graph:
         return found - set(ids)
 
 
-def load(path, overrides=(), stages=None, root: str | None = None) -> Graph:
+def load(path, overrides=(), stages=None, root: str | None = None, code: CodeIndex | None = None) -> Graph:
     """Read a pipeline file, apply `--set` overrides (`stage.key=value`), and resolve it into a Graph."""
     path = Path(path)
     try:
@@ -108,7 +118,7 @@ def load(path, overrides=(), stages=None, root: str | None = None) -> Graph:
         apply_override(raw, text, str(path))
     if root is not None:
         raw["root"] = root
-    return resolve(raw, str(path), stages)
+    return resolve(raw, str(path), stages, code)
 
 
 def apply_override(raw: dict, text: str, where: str = "--set") -> None:
@@ -132,8 +142,9 @@ def apply_override(raw: dict, text: str, where: str = "--set") -> None:
         target[parts[-1]] = value
 
 
-def resolve(raw: dict, where: str = "<pipeline>", stages=None) -> Graph:
-    """The Graph of a parsed pipeline file: every stage checked against its function's parameters."""
+def resolve(raw: dict, where: str = "<pipeline>", stages=None, code: CodeIndex | None = None) -> Graph:
+    """The Graph of a parsed pipeline file: every stage checked against its function's parameters and inputs.
+    `code` fingerprints the stage functions (default: this checkout's `sqs`)."""
     if stages is None:
         from sqs.pipeline.stages import STAGES as stages
     for key in raw:
@@ -145,27 +156,21 @@ def resolve(raw: dict, where: str = "<pipeline>", stages=None) -> Graph:
         raise PipelineError(f"{where}: no [stages.NAME] tables")
     card, card_path = _load_card(raw.get("dataset", ""), where)
     card_dict = dataclasses.asdict(card) if dataclasses.is_dataclass(card) else card
+    data = card_fingerprint(card)
 
     nodes, by_stage = {}, {}
     for stage in _dependency_order(tables, where):
         nodes_of_stage = _expand(stage, tables[stage], by_stage, stages, f"{where}: stages.{stage}")
         for node in nodes_of_stage:
+            fn = stages[node.kind]
+            bind(fn, {n: nodes[up].kind for n, up in node.inputs.items()}, f"{where}: stages.{node.id}")
+            node.code, node.data = code_fingerprint(fn, code), data
             node.key = stage_key(node.stage, node.kind, node.params, node.variant,
-                                 {n: nodes[up].key for n, up in node.inputs.items()}, card_dict)
+                                 {n: nodes[up].key for n, up in node.inputs.items()}, card_dict, node.code, data)
             nodes[node.id] = node
         by_stage[stage] = nodes_of_stage
     return Graph(name=name, root=raw.get("root") or f"runs/{name}", nodes=nodes, card=card,
-                 card_path=card_path, path=where)
-
-
-def params_type(fn):
-    """The dataclass a stage function takes its parameters as (the annotation of its second argument), or None
-    for a function that takes the plain dict."""
-    args = list(inspect.signature(fn).parameters.values())
-    if len(args) < 2:
-        raise PipelineError(f"stage function {fn.__name__} must take (ctx, params)")
-    hint = typing.get_type_hints(fn).get(args[1].name)
-    return hint if dataclasses.is_dataclass(hint) else None
+                 card_path=card_path, path=where, stages=dict(stages))
 
 
 def _load_card(dataset: str, where: str):

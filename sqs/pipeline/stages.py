@@ -1,28 +1,54 @@
 """The stage functions, and STAGES: the one explicit map from the `kind` names pipeline files use to them.
 
-A stage is `def NAME(ctx: StageContext, p: NameParams) -> dict`. `NameParams` is a plain dataclass: its fields
-are the parameters a pipeline file may set (unknown keys are errors), its defaults fill the rest, and the
-resolved values are part of the stage's cache key. The function writes its outputs under `ctx.out` and returns
-JSON-able metrics. Adding a stage is one function here and one entry in STAGES, then a table in a pipeline file.
+A stage is `def NAME(ctx: StageContext, p: NameParams, <inputs>) -> dict`. `NameParams` is a plain dataclass:
+its fields are the parameters a pipeline file may set (unknown keys are errors), its defaults fill the rest, and
+the resolved values are part of the stage's cache key. Each input is a parameter annotated with the class that
+owns its producer's folder layout (sqs/pipeline/outputs.py), checked against the pipeline file when it is loaded
+(sqs/pipeline/signature.py). The function writes its outputs under `ctx.out` and returns JSON-able metrics.
+Adding a stage is one function here and one entry in STAGES, then a table in a pipeline file.
 
-Heavy imports stay inside the functions, so that reading a pipeline (and `sqs --help`) stays fast. The one
-exception is the training stages' parameter classes (PretrainConfig, ExportConfig, FinetuneConfig,
-DetectionFinetuneConfig): they resolve their presets against the model's and the loss's presets, which brings torch
-in when this module is imported.
+Heavy imports stay inside the functions, so that reading a pipeline (and `sqs --help`, `sqs status`) stays
+fast and does not import torch. The training stages' parameter classes live beside their loops in sqs/train/;
+annotations here are text (`from __future__ import annotations`) and the module-level `__getattr__` below
+imports a class's module only when a pipeline that uses the stage is read (signature.stage_hints). Reading such
+a pipeline is then torch-free exactly when those modules import no torch at top level.
 """
 
+from __future__ import annotations
+
+import typing
 from dataclasses import dataclass
-from functools import partial
 
 from sqs.pipeline.context import StageContext
-from sqs.train.export import ExportConfig
-from sqs.train.finetune_detection import DetectionFinetuneConfig
-from sqs.train.finetune_occupancy import FinetuneConfig
-from sqs.train.pretrain import PretrainConfig
+from sqs.pipeline.outputs import (Dataset, DetectionModel, Evaluation, Export, OccupancyModel, Pretrained,
+                                  SynthOutput)
 
-# Where each stage puts its data inside its output folder (beside the executor's manifest.json).
-SYNTH_DIR = "nuscenes"  # a nuScenes-layout dataset
-DATASET_DIR = "dataset"  # ingest's shards/, samples.parquet, quarantine.parquet and its own manifest.json
+if typing.TYPE_CHECKING:
+    from sqs.train.export import ExportConfig
+    from sqs.train.finetune_detection import DetectionFinetuneConfig
+    from sqs.train.finetune_occupancy import FinetuneConfig
+    from sqs.train.pretrain import PretrainConfig
+
+
+def __getattr__(name: str):
+    """The training stages' parameter classes, imported when first asked for (PEP 562)."""
+    if name == "PretrainConfig":
+        from sqs.train.pretrain import PretrainConfig
+
+        return PretrainConfig
+    if name == "ExportConfig":
+        from sqs.train.export import ExportConfig
+
+        return ExportConfig
+    if name == "FinetuneConfig":
+        from sqs.train.finetune_occupancy import FinetuneConfig
+
+        return FinetuneConfig
+    if name == "DetectionFinetuneConfig":
+        from sqs.train.finetune_detection import DetectionFinetuneConfig
+
+        return DetectionFinetuneConfig
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 @dataclass
@@ -38,7 +64,7 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
     from sqs.data.synthetic import write_dataset
 
     version = ctx.card.version if ctx.card is not None and ctx.card.version else "v1.0-mini"
-    return write_dataset(ctx.out / SYNTH_DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene, seed=p.seed,
+    return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene, seed=p.seed,
                          image_size=tuple(p.image_size), version=version)
 
 
@@ -51,12 +77,13 @@ class IngestParams:
     workers: int = 0  # shard tasks in flight; 0: one per CPU of the cluster
 
 
-def ingest(ctx: StageContext, p: IngestParams) -> dict:
+def ingest(ctx: StageContext, p: IngestParams, synth: SynthOutput | None = None) -> dict:
     """The dataset card's data -> zarr shards with LiDAR depth under `out/dataset/` (see sqs.data.ingest).
 
-    A synthetic card reads the output of the `synth` stage among the inputs. Run this stage's own task with
-    `resources = { num_cpus = 0 }`: it only reads the tables and waits on its shard tasks (one CPU each), so a
-    CPU held by it is a core no shard can use.
+    A synthetic card reads the `synth` input. Run this stage's own task with `resources = { num_cpus = 0 }`: it
+    only reads the tables and waits on its shard tasks (one CPU each), so a CPU held by it is a core no shard
+    can use. The shards are written into the key's work folder, which outlives a failed or killed attempt, and
+    moved into the output at the end: a rerun writes only the shards still missing.
     """
     from sqs.data.ingest import ingest as ingest_dataset
 
@@ -64,8 +91,9 @@ def ingest(ctx: StageContext, p: IngestParams) -> dict:
     if card is None:
         raise ValueError(f"stage {ctx.node.id}: the pipeline names no dataset card (top-level `dataset = ...`)")
     if card.format == "synthetic":
-        source = ctx.local(ctx.input_of_kind("synth")) / SYNTH_DIR
-        fmt, occupancy = "nuscenes", source / "surroundocc" / "samples"
+        if synth is None:
+            raise ValueError(f"stage {ctx.node.id}: a synthetic dataset card needs the synth stage as an input")
+        source, fmt, occupancy = synth.nuscenes(), "nuscenes", synth.occupancy()
     elif card.format in ("nuscenes", "mmdet3d", "mcap"):
         if not card.root:
             raise ValueError(f"{ctx.card_path}: root is empty; the ingest stage reads the dataset from it")
@@ -73,17 +101,18 @@ def ingest(ctx: StageContext, p: IngestParams) -> dict:
     else:
         raise ValueError(f"{ctx.card_path}: the ingest stage reads nuscenes, mmdet3d, mcap or synthetic data, "
                          f"not {card.format!r}")
-    summary = ingest_dataset(source, fmt, ctx.out / DATASET_DIR, image_size=tuple(p.image_size),
+    summary = ingest_dataset(source, fmt, ctx.local_work() / Dataset.DIR, image_size=tuple(p.image_size),
                              shard_size=p.shard_size, workers=p.workers or None, strict=p.strict,
                              depth_range=tuple(p.depth_range), occupancy_root=occupancy,
                              version=card.version or None, cameras=list(card.cameras), progress=ctx.log.info)
     metrics = summary.to_dict()
     metrics.pop("quarantine", None)  # the full list is in quarantine.parquet; the manifest keeps the count
     metrics.pop("out", None)  # a scratch path, meaningless once published
+    ctx.publish_work()
     return metrics
 
 
-def pretrain(ctx: StageContext, p: PretrainConfig) -> dict:
+def pretrain(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
     """SQS pre-training on the ingest stage's shards with Ray Train (sqs.train.pretrain), into `out/`:
     model.pt (the final weights, a plain state dict), config.json, metrics.jsonl, previews/*.png.
 
@@ -96,7 +125,7 @@ def pretrain(ctx: StageContext, p: PretrainConfig) -> dict:
     from sqs.train.pretrain import fit
 
     train = ctx.train or TrainResources()
-    data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
+    data = ingest.folder  # called on each worker's machine
     summary = fit(p, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
                   storage_path=ctx.work, storage_filesystem=ctx.store.fs)
     ctx.log.info("pretrain: step %s, loss %s, PSNR %s dB, %s samples/s", summary.get("step"), summary.get("loss"),
@@ -104,27 +133,31 @@ def pretrain(ctx: StageContext, p: PretrainConfig) -> dict:
     return summary
 
 
-def export(ctx: StageContext, p: ExportConfig) -> dict:
+def export(ctx: StageContext, p: ExportConfig, ingest: Dataset, pretrain: Pretrained) -> dict:
     """The frozen pre-trained model's Gaussian queries for every sample of the ingest stage's shards, one zarr
     store per shard under `out/queries/`, plus `out/backbone.pt` and `out/config.json` (sqs.train.export).
 
     One Ray task per shard (one CPU, or `num_gpus`); run the stage's own task with `resources = { num_cpus = 0 }`
-    as for ingest. Stores already written are kept, so a rerun after a failure resumes shard by shard.
+    as for ingest. The stores are written into the key's work folder, where those already written are kept, so
+    a rerun after a failure or a kill resumes shard by shard; everything moves into the output at the end.
     """
     from sqs.train.export import export as export_queries
 
-    data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
-    return export_queries(ctx.local(ctx.input_of_kind("pretrain")), data, ctx.out, p, progress=ctx.log.info)
+    summary = export_queries(pretrain.dir(), ingest.root(), ctx.local_work(), p, progress=ctx.log.info)
+    ctx.publish_work()
+    return summary
 
 
-def finetune_occupancy(ctx: StageContext, p: FinetuneConfig) -> dict:
+def finetune_occupancy(ctx: StageContext, p: FinetuneConfig, ingest: Dataset, export: Export | None = None,
+                       pretrain: Pretrained | None = None) -> dict:
     """GaussianFormer-style occupancy fine-tuning with Ray Train (sqs.train.finetune_occupancy), into `out/`:
     model.pt, config.json, metrics.jsonl, labelled_samples.json.
 
     The mode (scratch | backbone | queries | sqs) is the `mode` parameter, or else the branch's variant label,
     so `variants = ["scratch", "backbone", "queries", "sqs"]` gives the paper's Table 3 rows as parallel branches.
     Inputs: the ingest stage, and an export stage for every mode but scratch (the backbone weights, the queries).
-    Checkpoints live in `ctx.work`, so a rerun resumes, as for pretrain.
+    A `pretrain` input is not read: it puts the branch on one pre-training variant, which its export follows
+    (pipelines/ablation.toml). Checkpoints live in `ctx.work`, so a rerun resumes, as for pretrain.
     """
     import dataclasses
 
@@ -133,9 +166,8 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig) -> dict:
 
     cfg = p if p.mode else dataclasses.replace(p, mode=ctx.variant or None)
     train = ctx.train or TrainResources()
-    data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
-    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
-    export_dir = partial(_input_folder, ctx.store, ctx.inputs[exports[0]], "") if exports else None
+    data = ingest.folder  # called on each worker's machine
+    export_dir = export.folder if export is not None else None
     summary = fit(cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
                   failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
     ctx.log.info("finetune_occupancy[%s]: step %s, loss %s, batch IoU %s", cfg.mode, summary.get("step"),
@@ -150,7 +182,8 @@ class EvaluateOccupancyParams:
     device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
 
 
-def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams) -> dict:
+def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Dataset,
+                       finetune_occupancy: OccupancyModel, export: Export | None = None) -> dict:
     """Geometric IoU and mIoU (SurroundOcc / GaussianFormer definitions, sqs.eval.occupancy) of the upstream
     finetune_occupancy model on `split`: the numbers go into the manifest, the per-class table into
     `out/per_class.csv`. Needs the export input when the model uses the query interaction."""
@@ -158,10 +191,9 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams) -> dict:
 
     from sqs.train.finetune_occupancy import evaluate
 
-    data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
-    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
-    metric = evaluate(ctx.local(ctx.input_of_kind("finetune_occupancy")), data,
-                      ctx.local(exports[0]) if exports else None, p.split or None, p.device or None, p.max_samples)
+    data = ingest.root()
+    metric = evaluate(finetune_occupancy.dir(), data,
+                      export.dir() if export is not None else None, p.split or None, p.device or None, p.max_samples)
     metric.write_csv(ctx.out / "per_class.csv")
     result = metric.compute()
     clean = lambda v: None if isinstance(v, float) and math.isnan(v) else v  # noqa: E731  (manifests are strict JSON)
@@ -171,7 +203,8 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams) -> dict:
             "per_class": result["per_class"], "samples": metric.samples, "split": p.split}
 
 
-def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig) -> dict:
+def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Dataset,
+                       export: Export | None = None) -> dict:
     """SparseBEV-style detection fine-tuning with Ray Train (sqs.train.finetune_detection), into `out/`:
     model.pt, config.json, metrics.jsonl, labelled_samples.json.
 
@@ -187,9 +220,8 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig) -> dict:
 
     cfg = dataclasses.replace(p, variant=p.variant or ctx.variant or "scratch", split=_split_name(ctx, p.split))
     train = ctx.train or TrainResources()
-    data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
-    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
-    export_dir = partial(_input_folder, ctx.store, ctx.inputs[exports[0]], "") if exports else None
+    data = ingest.folder  # called on each worker's machine
+    export_dir = export.folder if export is not None else None
     summary = fit(cfg, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
                   storage_path=ctx.work, storage_filesystem=ctx.store.fs, export=export_dir)
     ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.variant, summary.get("step"),
@@ -205,7 +237,9 @@ class EvaluateDetectionParams:
     device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
 
 
-def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
+def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Dataset,
+                       finetune_detection: DetectionModel, export: Export | None = None,
+                       synth: SynthOutput | None = None) -> dict:
     """The nuScenes detection metrics (sqs.eval.detection) of the upstream finetune_detection model on `split`,
     into `out/`: results_nusc.json (a nuScenes results JSON in the global frame, for the official devkit too),
     metrics.json (all of it, per class and threshold), per_class.csv. Returns NDS, mAP, the five mTP errors and
@@ -223,15 +257,14 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
     from sqs.eval.nuscenes_json import write_results
     from sqs.train.finetune_detection import load_trained, predict
 
-    model, config = load_trained(ctx.local(ctx.input_of_kind("finetune_detection")))
-    data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
-    exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
-    export_dir = ctx.local(exports[0]) if exports and model.cfg.interaction else None
+    model, config = load_trained(finetune_detection.dir())
+    data = ingest.root()
+    export_dir = export.dir() if export is not None and model.cfg.interaction else None
     device = p.device or ("cuda" if torch.cuda.is_available() else "cpu")
     split = _split_name(ctx, p.split)
     results = predict(model, data, split or None, export_dir, p.batch_size, device, p.max_samples)
     write_results(ctx.out / "results_nusc.json", results)
-    tables = _nuscenes_tables(ctx)
+    tables = _nuscenes_tables(ctx, synth)
     if tables is None:
         ctx.log.warning("evaluate_detection: no nuScenes tables behind this dataset: GT attributes unknown, AAE is 1")
     gt = load_ground_truth(data, tokens=list(results), annotations=read_annotation_extras(*tables) if tables else None)
@@ -252,14 +285,16 @@ class ReportParams:
     previews: int = 3  # render previews copied per pre-training run (the first, the last, evenly between)
 
 
-def report(ctx: StageContext, p: ReportParams) -> dict:
+def report(ctx: StageContext, p: ReportParams, **upstream: Pretrained | Evaluation) -> dict:
     """report.md and a self-contained report.html (sqs.eval.report) from the inputs' manifests and everything
     upstream of them, into `out/` and, as a copy, into the run root (`<root>/report.md`, `<root>/report.html`,
     `<root>/_report/`). Gather the branches: `inputs = ["pretrain", "evaluate_occupancy[*]",
-    "evaluate_detection[*]"]`; a section whose stages the pipeline lacks says so."""
+    "evaluate_detection[*]"]` (any number of pre-trainings and evaluations); a section whose stages the pipeline
+    lacks says so."""
     from sqs.eval.report import publish_copy, write_report
 
-    summary = write_report(ctx.inputs, ctx.store, ctx.run_id, ctx.out, title=p.title, previews=p.previews)
+    inputs = {name: output.manifest for name, output in upstream.items()}
+    summary = write_report(inputs, ctx.store, ctx.run_id, ctx.out, title=p.title, previews=p.previews)
     copies = publish_copy(ctx.out, ctx.store)
     ctx.log.info("report: %s (and report.html) in %s", copies[0] if copies else "report.md", ctx.store.uri)
     return dict(summary, copy=ctx.store.uri.rstrip("/") + "/report.md")
@@ -270,22 +305,16 @@ def _split_name(ctx: StageContext, split: str) -> str:
     return (getattr(ctx.card, "splits", None) or {}).get(split, split)
 
 
-def _nuscenes_tables(ctx: StageContext):
+def _nuscenes_tables(ctx: StageContext, synth: SynthOutput | None):
     """(root, version) of the nuScenes tables behind the dataset, or None (mmdet3d infos, MCAP, no card)."""
     card = ctx.card
     if card is None:
         return None
     if card.format == "synthetic":
-        synth = [name for name, m in ctx.inputs.items() if m["kind"] == "synth"]
-        return (ctx.local(synth[0]) / SYNTH_DIR, card.version or "v1.0-mini") if synth else None
+        return (synth.nuscenes(), card.version or "v1.0-mini") if synth is not None else None
     if card.format == "nuscenes" and card.root:
         return card.root, card.version
     return None
-
-
-def _input_folder(store, manifest: dict, subdir: str) -> str:
-    """An upstream output's `subdir` as a folder on the calling machine (what a training worker reads)."""
-    return str(store.local_dir(manifest) / subdir)
 
 
 STAGES = {
