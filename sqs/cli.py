@@ -5,17 +5,33 @@
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
     sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
     sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+    sqs verify PIPELINE.toml [--root DIR|URI] [--set ...] [--deep]
+    sqs graph  PIPELINE.toml [--root DIR|URI] [--set ...] [--format mermaid|dot]
     sqs convert-mcap --source DIR --out DIR [--version V]
     sqs export-mcap RUN_STAGE_DIR --out FILE.mcap
     sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
 
 Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
-message names the failing stage, sample or file).
+message names the failing stage, sample or file), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM: `ray job
+stop`, a pod eviction; handled like Ctrl-C, the event log is finished and uploaded).
 """
 
 import argparse
 import json
+import signal
 import sys
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so that it unwinds like Ctrl-C."""
+
+
+_TERMINATED = []  # set by the handler: Ray may re-raise the handler's exception as a plain KeyboardInterrupt
+
+
+def _on_sigterm(signum, frame):
+    _TERMINATED.append(signum)
+    raise Terminated()
 
 
 def image_size(text: str) -> tuple[int, int]:
@@ -90,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only this stage and what it needs; repeatable")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="recompute this stage and everything downstream of it; repeatable")
+    p.add_argument("--lock-timeout", type=float, default=120.0, metavar="SECONDS",
+                   help="take over a stage lock whose heartbeat is older than this (120)")
     p.set_defaults(func=cmd_run)
 
     p = verbs.add_parser("stage", help="run one stage locally, in this process",
@@ -99,10 +117,27 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline_options(p, positional=False)
     p.set_defaults(func=cmd_stage)
 
-    p = verbs.add_parser("status", help="done / cached / stale / missing per stage",
-                         description="Show, per stage, whether its output for the current parameters exists.")
+    p = verbs.add_parser("status", help="done / cached / stale (why) / corrupt / missing per stage",
+                         description="Show, per stage, whether its output for the current code, data, parameters "
+                                     "and inputs exists and passes its manifest's file list and sizes, and why a "
+                                     "stale stage is stale (code, params, input, data).")
     pipeline_options(p, positional=True)
     p.set_defaults(func=cmd_status)
+
+    p = verbs.add_parser("verify", help="check every published output against its manifest",
+                         description="Check each stage's output for the current key against its manifest: the "
+                                     "file list and sizes, and with --deep every file's SHA-256. Exit 1 naming "
+                                     "each stage and file that is missing or altered.")
+    pipeline_options(p, positional=True)
+    p.add_argument("--deep", action="store_true", help="hash every file (reads all outputs)")
+    p.set_defaults(func=cmd_verify)
+
+    p = verbs.add_parser("graph", help="print the resolved DAG with each stage's state",
+                         description="Print the pipeline's resolved stage graph (variants expanded), each node "
+                                     "with its state, as Mermaid (default) or Graphviz dot.")
+    pipeline_options(p, positional=True)
+    p.add_argument("--format", choices=["mermaid", "dot"], default="mermaid")
+    p.set_defaults(func=cmd_graph)
 
     p = verbs.add_parser("inspect", help="summarise an ingest output and draw one sample",
                          description="Print what an ingest output folder holds (samples per split, shards, "
@@ -129,9 +164,11 @@ def main(argv=None, stages=None) -> int:
     except StageFailed as e:
         print(f"sqs {args.verb}: {e}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        print(f"sqs {args.verb}: interrupted; finished stages are cached, rerun to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        terminated = isinstance(e, Terminated) or bool(_TERMINATED)
+        how = "terminated" if terminated else "interrupted"
+        print(f"sqs {args.verb}: {how}; finished stages are cached, rerun to resume", file=sys.stderr)
+        return 143 if terminated else 130
     except Exception as e:  # synth/ingest errors name their file or sample
         print(f"sqs {args.verb}: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
@@ -150,13 +187,25 @@ def cmd_synth(args, stages=None) -> int:
 
 
 def cmd_ingest(args, stages=None) -> int:
-    from sqs.data.ingest import ingest
+    from pathlib import Path
 
-    # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
-    # --strict once everything is written if anything was quarantined.
-    _init_ray()
-    ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
-           workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+    from sqs.data.ingest import ingest
+    from sqs.pipeline.lock import FileLock, describe
+
+    # One writer per output folder: a second `sqs ingest --out` on it waits (the pipeline's ingest stage takes
+    # its key's lock the same way).
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    lock = FileLock.at(Path(args.out) / ".lock", run_id=f"sqs-ingest-{args.format}")
+    lock.acquire(on_wait=lambda h: print(f"sqs ingest: {args.out} is being written by {describe(h)}; waiting",
+                                         file=sys.stderr, flush=True))
+    try:
+        # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
+        # --strict once everything is written if anything was quarantined.
+        _init_ray()
+        ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
+               workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+    finally:
+        lock.release()
     return 0
 
 
@@ -188,7 +237,9 @@ def cmd_run(args, stages=None) -> int:
     store = Store.from_uri(graph.root)
     graph.select(args.only + args.force)  # a wrong stage name is bad usage, before Ray starts
     _init_ray()
-    result = run_pipeline(graph, store, stages=stages, only=args.only, force=args.force)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+    result = run_pipeline(graph, store, stages=stages, only=args.only, force=args.force,
+                          lock_timeout_s=args.lock_timeout)
     ran = [n for n, s in result.states.items() if s == "finished"]
     print(f"{graph.name}: {len(ran)} stage(s) computed, {len(result.states) - len(ran)} cached; "
           f"outputs in {store.uri}; events: {result.events}")
@@ -205,6 +256,7 @@ def cmd_stage(args, stages=None) -> int:
     if len(chosen) > 1:
         raise PipelineError(f"{args.pipeline}: stage {args.name!r} has branches {', '.join(chosen)}: name one")
     store = Store.from_uri(graph.root)
+    signal.signal(signal.SIGTERM, _on_sigterm)
     manifest = run_local(graph, chosen[0], store, stages=stages)
     print(f"{chosen[0]}: finished in {manifest['timings']['seconds']:.1f} s -> "
           f"{store.location(manifest['stage'], manifest['key'])}")
@@ -222,6 +274,44 @@ def cmd_status(args, stages=None) -> int:
     print(f"{graph.name} in {store.uri}")
     run_id, rows = pipeline_status(graph, store)
     print(format_status(rows, run_id))
+    return 0
+
+
+def cmd_verify(args, stages=None) -> int:
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.graph import load
+    from sqs.pipeline.verify import deep_problems, quick_problems
+
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    store = Store.from_uri(graph.root)
+    check = deep_problems if args.deep else quick_problems
+    bad = checked = 0
+    for node in graph.nodes.values():
+        manifest = store.manifest(node.stage, node.key)
+        if manifest is None:
+            print(f"{node.id}: not computed ({store.location(node.stage, node.key)})")
+            continue
+        checked += 1
+        problems = check(store.fs, store.path(node.stage, node.key), manifest)
+        bad += bool(problems)
+        where = store.location(node.stage, node.key)
+        print(f"{node.id}: ok ({where})" if not problems else
+              "\n".join(f"{node.id}: {where}/{problem}" for problem in problems))
+    depth = "every checksum" if args.deep else "file lists and sizes"
+    print(f"{graph.name}: {checked - bad} of {checked} computed stage(s) verify ({depth})"
+          + (f"; {bad} corrupt: `sqs run` recomputes them" if bad else ""), file=sys.stderr)
+    return 1 if bad else 0
+
+
+def cmd_graph(args, stages=None) -> int:
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.diagram import dot, mermaid
+    from sqs.pipeline.graph import load
+    from sqs.pipeline.status import pipeline_status
+
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    rows = pipeline_status(graph, Store.from_uri(graph.root))[1]
+    print(mermaid(graph, rows) if args.format == "mermaid" else dot(graph, rows), end="")
     return 0
 
 

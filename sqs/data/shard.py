@@ -6,6 +6,12 @@ Arrays (N cameras, images H x W): `images` uint8 (S,N,H,W,3) RGB, one chunk per 
 labels (0 empty, 1-16 classes, 255 noise). Attributes: `tokens`, `cameras`, `image_size`, `resize_crop`, `source`,
 `format_version`, `occupancy_labels`, and `quarantine` (what the writer could not use, so a rerun that skips this
 shard still reports it).
+
+Every chunk carries a CRC-32C checksum (zarr's `crc32c` codec, after compression), so a damaged chunk fails to
+read, naming the checksum mismatch, instead of decoding as garbage or zeros. The codec list is in each array's
+metadata, so shards written before it (FORMAT_VERSION 1 too) read exactly as before, without the check. A
+chunk file that is deleted still reads as the fill value: the stage manifest's file list catches that
+(sqs/pipeline/verify.py).
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec, BloscShuffle, ZstdCodec
+from zarr.codecs import BloscCodec, BloscShuffle, Crc32cCodec, ZstdCodec
 
 FORMAT_VERSION = 1
 OCCUPANCY_LABELS = "surroundocc: 0 empty, 1-16 lidarseg classes, 255 noise/ignore"
@@ -27,6 +33,7 @@ TMP_MARK = ".tmp-"
 # Images barely compress losslessly (1.1-1.5x), so a fast codec; sparse float16 depth shrinks 20-40x with zstd.
 _IMAGE_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle=BloscShuffle.shuffle)
 _DEPTH_CODEC = ZstdCodec(level=3)
+_CHECKSUM = Crc32cCodec()  # needs google-crc32c, which zarr itself depends on
 
 
 def write_shard(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict) -> None:
@@ -41,7 +48,7 @@ def write_shard(path: str | Path, arrays: dict[str, np.ndarray], attrs: dict) ->
         chunks = (1, *data.shape[1:])
         compressor = _IMAGE_CODEC if name == "images" else _DEPTH_CODEC
         # write_empty_chunks: skip zarr's scan of every chunk for all-fill values (it costs more than the write)
-        group.create_array(name, data=data, chunks=chunks, compressors=compressor, fill_value=0,
+        group.create_array(name, data=data, chunks=chunks, compressors=[compressor, _CHECKSUM], fill_value=0,
                            config={"write_empty_chunks": True})
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "consolidated metadata is not part of the v3 spec": it is still read

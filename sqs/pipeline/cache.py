@@ -167,7 +167,7 @@ class Store:
         if _build_id(cached) == manifest["build"]:
             return cached
         tmp = cached.with_name(f".tmp-{key}-{uuid.uuid4().hex[:8]}")
-        tmp.parent.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir(parents=True)  # pyarrow creates the folders below it, not the destination itself
         pafs.copy_files(self.path(stage, key), str(tmp), source_filesystem=self.fs,
                         destination_filesystem=pafs.LocalFileSystem())
         problems = local_problems(tmp, manifest)

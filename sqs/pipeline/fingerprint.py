@@ -49,19 +49,21 @@ class CodeIndex:
         self._imports: dict[str, set] = {}
         self._digests: dict[str, str] = {}
         self._fingerprints: dict = {}
+        self._paths: dict[str, Path | None] = {}
+        self._sources: dict[str, tuple] = {}
 
     # -- modules -------------------------------------------------------------------------------------------
 
     def path_of(self, module: str) -> Path | None:
         """The file of `module` in this package, or None (not ours, or no such module)."""
-        parts = module.split(".")
-        if parts[0] != self.package:
-            return None
-        base = self.dir.joinpath(*parts[1:])
-        for candidate in (base.with_suffix(".py"), base / "__init__.py"):
-            if candidate.is_file():
-                return candidate
-        return None
+        if module not in self._paths:
+            parts = module.split(".")
+            self._paths[module] = None
+            if parts[0] == self.package:
+                base = self.dir.joinpath(*parts[1:])
+                self._paths[module] = next((c for c in (base.with_suffix(".py"), base / "__init__.py")
+                                            if c.is_file()), None)
+        return self._paths[module]
 
     def tree(self, module: str) -> ast.Module | None:
         if module not in self._trees:
@@ -79,7 +81,7 @@ class CodeIndex:
         if module not in self._imports:
             tree = self.tree(module)
             is_package = self.path_of(module) is not None and self.path_of(module).name == "__init__.py"
-            self._imports[module] = self._imported(ast.walk(tree), module, is_package) if tree else set()
+            self._imports[module] = self._imported(_statements(tree), module, is_package) if tree else set()
         return self._imports[module]
 
     def closure(self, modules) -> list:
@@ -133,7 +135,7 @@ class CodeIndex:
     def _function_sources(self, fn) -> tuple[list, set]:
         """The source of `fn` and of the same-module definitions it names, and the modules they import."""
         module = fn.__module__
-        tree, text = self._module_source(fn)
+        tree, lines = self._module_source(fn)
         is_package = Path(getattr(sys.modules.get(module), "__file__", "") or "").name == "__init__.py"
         top = _top_level(tree)
         sources, modules, todo, seen = [], set(), [fn.__name__], set()
@@ -149,20 +151,35 @@ class CodeIndex:
                 modules |= self._imported([node], module, is_package) | _named_module(node, name, module,
                                                                                         is_package, self)
                 continue
-            sources.append(ast.get_source_segment(text, node) or ast.dump(node))
-            modules |= self._imported(ast.walk(node), module, is_package)
+            sources.append("".join(lines[node.lineno - 1:node.end_lineno]))
+            modules |= self._imported(_statements(node), module, is_package)
             todo += [n.id for n in ast.walk(node) if isinstance(n, ast.Name)]
             todo += [a for a in _annotation_names(node)]
         return sorted(sources), modules
 
-    def _module_source(self, fn) -> tuple[ast.Module, str]:
-        path = self.path_of(fn.__module__)
-        if path is None:  # a stage defined outside the package (a test's toy stages)
-            import inspect
+    def _module_source(self, fn) -> tuple[ast.Module, list]:
+        """The parsed module of `fn` and its lines (of our copy of the file when the module is ours)."""
+        if fn.__module__ not in self._sources:
+            path = self.path_of(fn.__module__)
+            if path is None:  # a stage defined outside the package (a test's toy stages)
+                import inspect
 
-            path = Path(inspect.getsourcefile(fn))
-        text = path.read_text()
-        return ast.parse(text, str(path)), text
+                path = Path(inspect.getsourcefile(fn))
+            text = path.read_text()
+            self._sources[fn.__module__] = ast.parse(text, str(path)), text.splitlines(keepends=True)
+        return self._sources[fn.__module__]
+
+
+def _statements(node):
+    """Every statement in `node`, nested blocks included (imports are statements: expressions need no visit)."""
+    todo = [node]
+    while todo:
+        node = todo.pop()
+        yield node
+        for name in ("body", "orelse", "finalbody", "handlers", "cases"):
+            block = getattr(node, name, None)
+            if isinstance(block, list):
+                todo.extend(block)
 
 
 def _absolute(node: ast.ImportFrom, module: str, is_package: bool) -> str:
@@ -234,30 +251,17 @@ def code_fingerprint(fn, index: CodeIndex | None = None) -> str:
 
 # -- data ---------------------------------------------------------------------------------------------------
 
-_CARD_CACHE: dict = {}
-
-
 def card_fingerprint(card) -> str:
-    """16 hex digits for the data a dataset card names (see the module); "" for no card or a synthetic one."""
+    """16 hex digits for the data a dataset card names (see the module); "" for no card or a synthetic one.
+    Computed afresh on every call (a dataset may change under a long-lived driver); a missing root
+    fingerprints as missing, so status works on a machine without the data."""
     if card is None or card.format == "synthetic":
         return ""
-    roots = tuple(r for r in (card.root, card.occupancy_root) if r)
-    state = tuple(_root_state(r) for r in roots)  # cheap: one stat per root, to key the per-process cache
-    if (roots, state) not in _CARD_CACHE:
-        h = hashlib.sha256()
-        for root in roots:
-            h.update(f"root {root}\n".encode())
-            _hash_tree(Path(root), h)
-        _CARD_CACHE[(roots, state)] = h.hexdigest()[:16]
-    return _CARD_CACHE[(roots, state)]
-
-
-def _root_state(root: str):
-    try:
-        st = os.stat(root)
-        return st.st_mtime_ns, st.st_size
-    except OSError:
-        return None
+    h = hashlib.sha256()
+    for root in (r for r in (card.root, card.occupancy_root) if r):
+        h.update(f"root {root}\n".encode())
+        _hash_tree(Path(root), h)
+    return h.hexdigest()[:16]
 
 
 def _hash_tree(root: Path, h) -> None:

@@ -1,10 +1,14 @@
 """Where each stage of a pipeline stands in a run root, without running anything.
 
-- done: its output for the current key exists and the latest run of this pipeline computed it
-- cached: its output for the current key exists, from an earlier run
+- done: its output for the current key exists, verifies, and the latest run of this pipeline computed it
+- cached: the same, from an earlier run
+- corrupt: its output for the current key exists but its files do not match the manifest's list and sizes
+  (`sqs verify --deep` checks every checksum); `sqs run` recomputes it
+- stale (why): it would be recomputed, because of `code` (the fingerprint of the code it runs), `params`,
+  `input` (an input's key, or an input rebuilt or missing since it was computed), `data` (the dataset card's
+  data), or `key` (anything else in the key: variant, card fields, the key recipe). The reasons compare the
+  current node with the latest manifest of the same node in the root.
 - failed: no output for the current key, and it failed in the latest run
-- stale: no output for the current key, but outputs of this node with other keys exist (its parameters, an
-  upstream stage or the dataset card changed since)
 - missing: never computed
 """
 
@@ -15,6 +19,9 @@ import pyarrow.fs as pafs
 
 from sqs.pipeline.cache import RUNS, Store
 from sqs.pipeline.graph import Graph
+from sqs.pipeline.verify import quick_problems
+
+REASONS = ("code", "params", "input", "data")
 
 
 def latest_run(store: Store, name: str) -> tuple[str, list]:
@@ -33,32 +40,74 @@ def latest_run(store: Store, name: str) -> tuple[str, list]:
 
 
 def pipeline_status(graph: Graph, store: Store) -> tuple[str, list]:
-    """The latest run's id, and one row per node: node, state, key, seconds (of the run that computed it),
-    location, other_keys."""
+    """The latest run's id, and one row per node: node, state, reasons (for stale), problems (for corrupt), key,
+    seconds (of the run that computed it), location, other_keys."""
     run_id, events = latest_run(store, graph.name)
     failed = {e["node"] for e in events if e["event"] == "failed"}
-    rows = []
+    rows, usable = [], {}  # usable: node id -> the manifest a run would serve for it
     for node in graph.nodes.values():
         manifest = store.manifest(node.stage, node.key)
         row = {"node": node.id, "key": node.key, "seconds": None, "location": store.location(node.stage, node.key),
-               "other_keys": []}
+               "other_keys": [], "reasons": [], "problems": []}
         if manifest is not None:
-            row["state"] = "done" if manifest.get("run") == run_id else "cached"
             row["seconds"] = manifest["timings"]["seconds"]
+            row["problems"] = quick_problems(store.fs, store.path(node.stage, node.key), manifest)
+            builds = {name: (usable.get(up) or {}).get("build") for name, up in node.inputs.items()}
+            if row["problems"]:
+                row["state"] = "corrupt"
+            elif manifest.get("input_builds", {}) != builds:
+                row["state"], row["reasons"] = "stale", ["input"]
+            else:
+                row["state"] = "done" if manifest.get("run") == run_id else "cached"
+                usable[node.id] = manifest
         else:
-            row["other_keys"] = [k for k in store.keys(node.stage)
-                                 if (store.manifest(node.stage, k) or {}).get("node") == node.id]
-            row["state"] = "failed" if node.id in failed else "stale" if row["other_keys"] else "missing"
+            others = [m for m in (store.manifest(node.stage, k) for k in store.keys(node.stage))
+                      if m is not None and m.get("node") == node.id]
+            row["other_keys"] = [m["key"] for m in others]
+            if node.id in failed:
+                row["state"] = "failed"
+            elif others:
+                latest = max(others, key=lambda m: m.get("timings", {}).get("finished", 0))
+                row["state"], row["reasons"] = "stale", stale_reasons(graph, node, latest)
+            else:
+                row["state"] = "missing"
         rows.append(row)
     return run_id, rows
 
 
+def stale_reasons(graph: Graph, node, previous: dict) -> list[str]:
+    """Why `node`'s key differs from the one `previous` (an older manifest of the same node) was computed under."""
+    now = {"code": node.code, "params": node.params, "data": node.data,
+           "input": {name: graph.nodes[up].key for name, up in node.inputs.items()}}
+    before = {"code": previous.get("code"), "params": previous.get("params"), "data": previous.get("data", ""),
+              "input": previous.get("inputs", {})}
+    reasons = [r for r in REASONS if _canonical(now[r]) != _canonical(before[r])]
+    return reasons or ["key"]
+
+
+def state_label(row: dict) -> str:
+    """`done`, `stale (code, input)`, ..."""
+    return f"{row['state']} ({', '.join(row['reasons'])})" if row.get("reasons") else row["state"]
+
+
 def format_status(rows: list[dict], run_id: str = "") -> str:
     width = max(len(r["node"]) for r in rows)
+    labels = [state_label(r) for r in rows]
+    state_width = max(7, *(len(label) for label in labels))
     lines = [f"latest run: {run_id or 'none'}"]
-    for r in rows:
+    for r, label in zip(rows, labels):
         took = f"{r['seconds']:.1f}s" if r["seconds"] is not None else "-"
-        where = r["location"] if r["state"] in ("done", "cached") else (
-            "other keys: " + ", ".join(r["other_keys"]) if r["other_keys"] else "")
-        lines.append(f"{r['node']:<{width}}  {r['state']:<7}  {r['key']}  {took:>8}  {where}".rstrip())
+        if r["state"] in ("done", "cached"):
+            where = r["location"]
+        elif r["state"] == "corrupt":
+            where = "; ".join(r["problems"][:3]) + (f" (+{len(r['problems']) - 3} more)" if len(r["problems"]) > 3
+                                                    else "")
+        else:
+            where = "other keys: " + ", ".join(r["other_keys"]) if r["other_keys"] else ""
+        lines.append(f"{r['node']:<{width}}  {label:<{state_width}}  {r['key']}  {took:>8}  {where}".rstrip())
     return "\n".join(lines)
+
+
+def _canonical(value) -> str:
+    """JSON text with tuples as lists, as manifests store them."""
+    return json.dumps(value, sort_keys=True, default=str)

@@ -47,6 +47,10 @@ def quick_problems(fs: pafs.FileSystem, folder: str, manifest: dict, files: dict
             problems.append(f"{entry['path']}: {got[1]} files, the manifest lists {entry['files']}")
         elif got[0] != entry["bytes"]:
             problems.append(f"{entry['path']}: {got[0]} bytes, the manifest says {entry['bytes']}")
+    if problems and CHECKSUMS in files:  # name the files: one more read, only when something is wrong
+        listed = _checksums(fs, folder)
+        problems += [f"{rel}: missing" for rel in sorted(set(listed) - set(files))]
+        problems += [f"{rel}: not in {CHECKSUMS}" for rel in sorted(set(files) - set(listed) - {MANIFEST, CHECKSUMS})]
     return problems
 
 
@@ -56,8 +60,7 @@ def deep_problems(fs: pafs.FileSystem, folder: str, manifest: dict) -> list[str]
     problems = quick_problems(fs, folder, manifest, files)
     if CHECKSUMS not in files:
         return problems
-    with fs.open_input_stream(f"{folder.rstrip('/')}/{CHECKSUMS}") as f:
-        expected = dict(reversed(line.split("  ", 1)) for line in f.read().decode().splitlines() if line)
+    expected = _checksums(fs, folder)
     for rel in sorted(set(expected) | set(files)):
         if rel in (MANIFEST, CHECKSUMS):
             continue
@@ -73,6 +76,12 @@ def deep_problems(fs: pafs.FileSystem, folder: str, manifest: dict) -> list[str]
 def local_problems(folder: Path, manifest: dict) -> list[str]:
     """`deep_problems` of a local folder (a downloaded copy)."""
     return deep_problems(pafs.LocalFileSystem(), str(Path(folder).resolve()), manifest)
+
+
+def _checksums(fs: pafs.FileSystem, folder: str) -> dict:
+    """relative path -> SHA-256, from the folder's files.sha256."""
+    with fs.open_input_stream(f"{folder.rstrip('/')}/{CHECKSUMS}") as f:
+        return dict(reversed(line.split("  ", 1)) for line in f.read().decode().splitlines() if line)
 
 
 def _sha256(fs: pafs.FileSystem, path: str) -> str:
