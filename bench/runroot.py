@@ -8,7 +8,8 @@ Prints JSON lines, medians over `--repeats` runs, each beside its baseline measu
                   into a temporary folder; it imported torch to load a pipeline)
   load_warm       a second `graph.load` in the same process (code fingerprints cached per process) vs the same
                   for the old code
-  fingerprint     CodeIndex().fingerprint of every demo stage function from a cold index (parse + import graph)
+  fingerprint     the fingerprints of every demo stage function from one cold CodeIndex (parse + import graph),
+                  in a process that has imported torch (as `sqs run` has)
   hit_check       `executor.plan` on a root where every demo node is published (a few dummy files each; ingest a
                   shard-like folder of 200 chunk files): manifests, file lists and sizes, input builds. Baseline:
                   reading the manifests alone, which was the whole check before
@@ -120,7 +121,7 @@ def main() -> None:
 
         graph = load(DEMO, root=str(tmp / "root"))
         fns = {node.kind: graph.stages[node.kind] for node in graph.nodes.values()}
-        fp = timed(lambda: [CodeIndex().fingerprint(fn) for fn in fns.values()], args.repeats)
+        fp = timed(lambda: (lambda index: [index.fingerprint(fn) for fn in fns.values()])(CodeIndex()), args.repeats)
         emit(bench="fingerprint", pipeline="demo", stage_functions=len(fns), seconds=round(fp, 4))
 
         store = fake_root(graph, tmp / "root")

@@ -8,14 +8,15 @@ import pytest
 from ray import cloudpickle
 
 from sqs.cli import main
+from sqs.pipeline.outputs import Output
 
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # toy stages travel to Ray workers by value
 
 
-def emit(ctx, p: dict) -> dict:
+def emit(ctx, p: dict, **inputs: Output) -> dict:
     if p.get("fail"):
         raise RuntimeError(f"{ctx.node.id} was told to fail")
-    upstream = sum(int((ctx.local(name) / "n.txt").read_text()) for name in ctx.inputs)
+    upstream = sum(int((up.dir() / "n.txt").read_text()) for up in inputs.values())
     (ctx.out / "n.txt").write_text(str(p.get("n", 1) + upstream))
     return {}
 
@@ -48,7 +49,7 @@ def status_of(capsys, *argv):
     return {line.split()[0]: line.split()[1] for line in lines}
 
 
-@pytest.mark.parametrize("verb", ["synth", "ingest", "run", "stage", "status"])
+@pytest.mark.parametrize("verb", ["synth", "ingest", "run", "stage", "status", "verify", "graph"])
 def test_every_verb_has_help(verb, capsys):
     with pytest.raises(SystemExit) as done:
         main([verb, "--help"])

@@ -429,3 +429,24 @@ def _status_text(graph, store) -> str:
     from sqs.pipeline.status import format_status
 
     return format_status(pipeline_status(graph, store)[1])
+
+
+def test_standalone_ingest_on_one_output_waits_for_the_writer_holding_it(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    sqs = [sys.executable, "-m", "sqs.cli"]
+    subprocess.run([*sqs, "synth", "--out", str(tmp_path / "src"), "--scenes", "1", "--samples-per-scene", "1",
+                    "--image-size", "90x160"], check=True, capture_output=True, env=env)
+    out = tmp_path / "out"
+    out.mkdir()
+    holder = FileLock.at(out / ".lock", run_id="another-ingest", timeout_s=60)
+    assert holder.try_acquire() is None
+    second = subprocess.Popen([*sqs, "ingest", "--source", str(tmp_path / "src"), "--format", "nuscenes", "--out",
+                               str(out), "--image-size", "64x176", "--workers", "1"], stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True, env=env)
+    time.sleep(3)
+    assert second.poll() is None and not (out / "samples.parquet").exists()  # it waits, writing nothing
+    holder.release()
+    output = second.communicate(timeout=300)[0]
+    assert second.returncode == 0, output
+    assert "is being written by run another-ingest" in output and (out / "samples.parquet").exists()
+    assert not (out / ".lock").exists()

@@ -1,10 +1,12 @@
 """A run's event log (JSON lines) and its one-line progress of the DAG.
 
 Every event is one JSON object per line in `<root>/_runs/<run_id>/events.jsonl`:
-`{"t": unix seconds, "run": id, "event": ..., "node": ..., ...}` with events `run_started`, `cached`,
-`started`, `finished` (with `started`, `finished`, `seconds`, `key`), `failed` (with `error`), `skipped` (an
-upstream failed), and `run_finished` / `run_failed` / `run_interrupted`. Only the driver writes the file; stage
-tasks report `started` through the executor.
+`{"t": unix seconds, "run": id, "event": ..., "node": ..., ...}` with events `run_started`, `cached` (with
+`from_run`: also an output another run published while this one waited for its lock), `waiting` (with `holder`
+and `holder_run`: the stage's lock is held by another run), `started`, `finished` (with `started`, `finished`,
+`seconds`, `key`, `build`), `failed` (with `error`), `skipped` (an upstream failed), and `run_finished` /
+`run_failed` / `run_interrupted` (Ctrl-C or SIGTERM, with `pending`). Only the driver writes the file; stage
+tasks report `started` and `waiting` through the executor.
 """
 
 import json

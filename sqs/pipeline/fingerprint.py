@@ -24,6 +24,8 @@ own: its data is the synth stage's output, already keyed.
 from __future__ import annotations
 
 import ast
+import contextlib
+import gc
 import hashlib
 import json
 import os
@@ -122,8 +124,9 @@ class CodeIndex:
             return "v:" + str(pinned)
         ident = (fn.__module__, fn.__qualname__)
         if ident not in self._fingerprints:
-            sources, modules = self._function_sources(fn)
-            recipe = {"source": sources, "modules": {m: self.digest(m) for m in self.closure(modules)}}
+            with _no_gc():
+                sources, modules = self._function_sources(fn)
+                recipe = {"source": sources, "modules": {m: self.digest(m) for m in self.closure(modules)}}
             blob = json.dumps(recipe, sort_keys=True).encode()
             self._fingerprints[ident] = hashlib.sha256(blob).hexdigest()[:16]
         return self._fingerprints[ident]
@@ -168,6 +171,19 @@ class CodeIndex:
             text = path.read_text()
             self._sources[fn.__module__] = ast.parse(text, str(path)), text.splitlines(keepends=True)
         return self._sources[fn.__module__]
+
+
+@contextlib.contextmanager
+def _no_gc():
+    """Parsing makes many small objects: with torch in the process, the collector's passes over its heap cost
+    more than the parsing itself (3x measured), and the trees hold no cycles worth collecting meanwhile."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _statements(node):
