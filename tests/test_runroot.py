@@ -1,7 +1,6 @@
 """A run root that can be trusted: code and data in the keys, verified outputs, one writer per key, build lineage,
 resumable ingest, SIGTERM, typed stage inputs checked at load, `sqs graph`."""
 
-import json
 import os
 import shutil
 import signal
@@ -109,7 +108,8 @@ def test_editing_a_module_makes_exactly_the_stages_that_import_it_stale_with_the
     store = Store.from_uri(str(tmp_path / "root"))
     for target in ("after", "card", "pin"):
         run_local(g, target, store, stream=quiet())
-    assert {r["state"] for r in pipeline_status(g, store)[1]} <= {"done", "cached"}
+    assert {r["node"]: r["state"] for r in pipeline_status(g, store)[1]} == {
+        "geo": "cached", "card": "cached", "pin": "done", "after": "cached"}  # done: computed by the latest run
 
     with open(package / "data" / "geometry.py", "a") as f:
         f.write("\n# an edit\n")
@@ -119,7 +119,7 @@ def test_editing_a_module_makes_exactly_the_stages_that_import_it_stale_with_the
     rows = {r["node"]: r for r in pipeline_status(edited, store)[1]}
     assert (rows["geo"]["state"], rows["geo"]["reasons"]) == ("stale", ["code"])
     assert (rows["after"]["state"], rows["after"]["reasons"]) == ("stale", ["input"])
-    assert {rows["card"]["state"], rows["pin"]["state"]} <= {"done", "cached"}
+    assert (rows["card"]["state"], rows["pin"]["state"]) == ("cached", "done")
     assert "stale (code)" in _status_text(edited, store)
 
 
@@ -151,7 +151,7 @@ def test_a_changed_dataset_file_makes_ingest_and_its_dependants_stale(tmp_path):
     where = str(tmp_path / "data.toml")
     store = Store.from_uri(str(tmp_path / "root"))
     run_local(resolve(raw, where, TOY), "after", store, stream=quiet())
-    assert {r["state"] for r in pipeline_status(resolve(raw, where, TOY), store)[1]} <= {"done", "cached"}
+    assert [r["state"] for r in pipeline_status(resolve(raw, where, TOY), store)[1]] == ["done", "done"]
 
     (data / "samples" / "CAM_FRONT" / "a.jpg").write_bytes(b"\xff\xd8" + b"\x00" * 200)  # re-downloaded, bigger
     rows = {r["node"]: r for r in pipeline_status(resolve(raw, where, TOY), store)[1]}
@@ -321,6 +321,7 @@ def test_a_killed_run_resumes_ingest_computing_only_the_missing_shards(ray_sessi
         time.sleep(0.1)
     os.killpg(driver.pid, signal.SIGKILL)  # the driver and its local Ray, mid-ingest
     output = driver.communicate(timeout=60)[0]
+    _settle(shards)  # Ray workers run in their own process groups: the shard in flight may still land
     done_before = [p for p in shards.glob("shard_*.zarr") if (p / "zarr.json").exists() and ".tmp-" not in p.name]
     assert 1 <= len(done_before) < 3, output
     assert not (root / "ingest" / g.nodes["ingest"].key / "manifest.json").exists()
@@ -332,6 +333,16 @@ def test_a_killed_run_resumes_ingest_computing_only_the_missing_shards(ray_sessi
     assert metrics["shards"] == 3 and metrics["skipped_shards"] == len(done_before) and metrics["samples"] == 3
     assert main(["verify", smoke, "--root", str(root), *sets, "--deep"]) == 0
     assert not shards.parent.parent.exists()  # the work folder is gone once published
+
+
+def _settle(folder: Path, quiet_s: float = 3.0) -> None:
+    """Wait until the folder's listing has not changed for `quiet_s` seconds."""
+    last, since = None, time.time()
+    while time.time() - since < quiet_s:
+        now = sorted(p.name for p in folder.iterdir())
+        if now != last:
+            last, since = now, time.time()
+        time.sleep(0.2)
 
 
 # -- 7. SIGTERM ---------------------------------------------------------------------------------------------

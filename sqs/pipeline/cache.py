@@ -21,9 +21,9 @@ and read their inputs from local folders, and the Store moves outputs between th
   `<tmp>/sqs-scratch`; the Store carries it to every task), the files are uploaded to `<root>/<stage>/<key>/`,
   and `manifest.json` is uploaded last. Object stores have no atomic folder rename; a half-uploaded folder has
   no manifest, is a cache miss, and is replaced on the next run. Inputs are downloaded once per machine into
-  `<scratch>/inputs/<stage>/<key>/` and reused while their manifest's build id matches; a download is checked against `files.sha256` before use. A stage whose own Ray
-  tasks write into its output folder from other machines (ingest's shard tasks) needs `$SQS_SCRATCH` on a
-  volume all nodes share.
+  `<scratch>/inputs/<stage>/<key>/` and reused while their manifest's build id matches; a download is checked
+  against `files.sha256` before use. A stage whose own Ray tasks write into its output folder from other
+  machines (ingest's shard tasks) needs `$SQS_SCRATCH` on a volume all nodes share.
 """
 
 import hashlib

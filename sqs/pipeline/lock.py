@@ -194,7 +194,8 @@ def describe(holder: dict | None) -> str:
     if not holder:
         return "nobody"
     age = time.time() - float(holder.get("heartbeat", 0))
-    return f"run {holder.get('run') or '?'} (host {holder.get('host')}, pid {holder.get('pid')}, heartbeat {age:.0f} s ago)"
+    return (f"run {holder.get('run') or '?'} (host {holder.get('host')}, pid {holder.get('pid')}, "
+            f"heartbeat {age:.0f} s ago)")
 
 
 def stage_lock(store, stage: str, key: str, run_id: str, timeout_s: float = 120.0) -> FileLock:

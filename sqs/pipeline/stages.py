@@ -64,8 +64,8 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
     from sqs.data.synthetic import write_dataset
 
     version = ctx.card.version if ctx.card is not None and ctx.card.version else "v1.0-mini"
-    return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene, seed=p.seed,
-                         image_size=tuple(p.image_size), version=version)
+    return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene,
+                         seed=p.seed, image_size=tuple(p.image_size), version=version)
 
 
 @dataclass

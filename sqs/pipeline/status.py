@@ -32,11 +32,20 @@ def latest_run(store: Store, name: str) -> tuple[str, list]:
                   if i.type == pafs.FileType.Directory and run_id.match(i.base_name))
     if not runs:
         return "", []
-    path = store.run_path(runs[-1], "events.jsonl")
-    if not store.exists(path):
-        return runs[-1], []
-    with store.fs.open_input_stream(path) as f:
-        return runs[-1], [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+    # Ids order runs to the second; runs started within the same second are ordered by their first event.
+    second = runs[-1].rsplit("-", 1)[0]
+    tied = [(_events(store, r), r) for r in runs if r.rsplit("-", 1)[0] == second]
+    events, latest = max(tied, key=lambda t: (t[0][0]["t"] if t[0] else 0, t[1]))
+    return latest, events
+
+
+def _events(store: Store, run_id: str) -> list:
+    path = store.run_path(run_id, "events.jsonl")
+    try:
+        with store.fs.open_input_stream(path) as f:
+            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+    except FileNotFoundError:
+        return []
 
 
 def pipeline_status(graph: Graph, store: Store) -> tuple[str, list]:
