@@ -55,14 +55,17 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def load_times(package_root: Path, repeats: int) -> tuple[float, float, bool]:
-    """(cold, warm) medians of a fresh interpreter's first and second demo load, and whether torch came in."""
-    runs = []
+def load_times(roots: list[Path], repeats: int) -> list[tuple[float, float, bool]]:
+    """Per package root: (cold, warm) medians of a fresh interpreter's first and second demo load, and whether
+    torch came in. The roots take turns, so that a busy machine slows them alike."""
+    runs = {root: [] for root in roots}
     for _ in range(repeats):
-        out = subprocess.run([sys.executable, "-c", LOAD.format(demo=str(DEMO))], capture_output=True, text=True,
-                             env=dict(os.environ, PYTHONPATH=str(package_root)), check=True).stdout.split()
-        runs.append((float(out[0]), float(out[1]), out[2] == "True"))
-    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs), runs[0][2]
+        for root in roots:
+            out = subprocess.run([sys.executable, "-c", LOAD.format(demo=str(DEMO))], capture_output=True,
+                                 text=True, env=dict(os.environ, PYTHONPATH=str(root)), check=True).stdout.split()
+            runs[root].append((float(out[0]), float(out[1]), out[2] == "True"))
+    return [(statistics.median(r[0] for r in runs[root]), statistics.median(r[1] for r in runs[root]),
+             runs[root][0][2]) for root in roots]
 
 
 def fake_root(graph, folder: Path) -> Store:
@@ -112,8 +115,7 @@ def main() -> None:
         archive = subprocess.run(["git", "-C", str(ROOT), "archive", args.baseline_commit, "sqs"],
                                  capture_output=True, check=True).stdout
         subprocess.run(["tar", "-x", "-C", str(old)], input=archive, check=True)
-        new_cold, new_warm, new_torch = load_times(ROOT, args.repeats)
-        old_cold, old_warm, old_torch = load_times(old, args.repeats)
+        (new_cold, new_warm, new_torch), (old_cold, old_warm, old_torch) = load_times([ROOT, old], args.repeats)
         emit(bench="load_cold", pipeline="demo", seconds=round(new_cold, 4), baseline_seconds=round(old_cold, 4),
              ratio=round(new_cold / old_cold, 3), imports_torch=new_torch, baseline_imports_torch=old_torch)
         emit(bench="load_warm", pipeline="demo", seconds=round(new_warm, 4), baseline_seconds=round(old_warm, 4),
