@@ -6,6 +6,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -454,10 +455,17 @@ def test_standalone_ingest_on_one_output_waits_for_the_writer_holding_it(tmp_pat
     second = subprocess.Popen([*sqs, "ingest", "--source", str(tmp_path / "src"), "--format", "nuscenes", "--out",
                                str(out), "--image-size", "64x176", "--workers", "1"], stdout=subprocess.PIPE,
                               stderr=subprocess.STDOUT, text=True, env=env)
-    time.sleep(3)
+    lines = []
+    reader = threading.Thread(target=lambda: [lines.append(line) for line in second.stdout], daemon=True)
+    reader.start()
+    deadline = time.time() + 120
+    while not any("waiting" in line for line in lines) and time.time() < deadline and second.poll() is None:
+        time.sleep(0.1)
+    assert any("is being written by run another-ingest" in line for line in lines), lines
+    time.sleep(1)
     assert second.poll() is None and not (out / "samples.parquet").exists()  # it waits, writing nothing
     holder.release()
-    output = second.communicate(timeout=300)[0]
-    assert second.returncode == 0, output
-    assert "is being written by run another-ingest" in output and (out / "samples.parquet").exists()
+    assert second.wait(timeout=300) == 0, lines
+    reader.join(timeout=10)
+    assert (out / "samples.parquet").exists()
     assert not (out / ".lock").exists()
