@@ -313,16 +313,19 @@ def test_a_killed_run_resumes_ingest_computing_only_the_missing_shards(ray_sessi
     smoke = str(REPO / "pipelines" / "smoke.toml")
     env = dict(os.environ, PYTHONPATH=str(REPO))
     driver = subprocess.Popen([sys.executable, "-m", "sqs.cli", "run", smoke, "--root", str(root), "--only", "ingest",
-                               *sets], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                              start_new_session=True)
+                               *sets], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     g = load(smoke, [s for s in sets if s != "--set"], root=str(root))
     shards = root / "ingest" / f"{g.nodes['ingest'].key}.work" / "dataset" / "shards"
     deadline = time.time() + 300
     while not list(shards.glob("shard_*.zarr/zarr.json")) and time.time() < deadline and driver.poll() is None:
         time.sleep(0.1)
-    os.killpg(driver.pid, signal.SIGKILL)  # the driver and its local Ray, mid-ingest
+    for pid in _process_tree(driver.pid):  # the driver, its local Ray and the stage's worker, mid-ingest
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
     output = driver.communicate(timeout=60)[0]
-    _settle(shards)  # Ray workers run in their own process groups: the shard in flight may still land
+    _settle(shards)
     done_before = [p for p in shards.glob("shard_*.zarr") if (p / "zarr.json").exists() and ".tmp-" not in p.name]
     assert 1 <= len(done_before) < 3, output
     assert not (root / "ingest" / g.nodes["ingest"].key / "manifest.json").exists()
@@ -334,6 +337,23 @@ def test_a_killed_run_resumes_ingest_computing_only_the_missing_shards(ray_sessi
     assert metrics["shards"] == 3 and metrics["skipped_shards"] == len(done_before) and metrics["samples"] == 3
     assert main(["verify", smoke, "--root", str(root), *sets, "--deep"]) == 0
     assert not shards.parent.parent.exists()  # the work folder is gone once published
+
+
+def _process_tree(root: int) -> list[int]:
+    """`root` and every process descended from it (Ray's workers set their own process groups)."""
+    children = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            pid, rest = stat.read_text().split(" (", 1)
+        except OSError:
+            continue
+        children.setdefault(int(rest.rsplit(") ", 1)[1].split()[1]), []).append(int(pid))
+    found, todo = [], [root]
+    while todo:
+        pid = todo.pop()
+        found.append(pid)
+        todo += children.get(pid, [])
+    return found
 
 
 def _settle(folder: Path, quiet_s: float = 3.0) -> None:
