@@ -5,6 +5,7 @@
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
     sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
     sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+    sqs config PIPELINE.toml STAGE [--set ...]
     sqs convert-mcap --source DIR --out DIR [--version V]
     sqs export-mcap RUN_STAGE_DIR --out FILE.mcap
     sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
@@ -103,6 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
                          description="Show, per stage, whether its output for the current parameters exists.")
     pipeline_options(p, positional=True)
     p.set_defaults(func=cmd_status)
+
+    p = verbs.add_parser("config", help="a stage's resolved parameters and where each came from",
+                         description="Print every parameter of a stage (each branch of it) as the stage will run "
+                                     "with it, and its source: the class default, the named preset, the "
+                                     "pipeline file, or --set.")
+    pipeline_options(p, positional=True)
+    p.add_argument("stage", metavar="STAGE", help="stage name, or node id such as finetune_occupancy[sqs]")
+    p.set_defaults(func=cmd_config)
 
     p = verbs.add_parser("inspect", help="summarise an ingest output and draw one sample",
                          description="Print what an ingest output folder holds (samples per split, shards, "
@@ -223,6 +232,61 @@ def cmd_status(args, stages=None) -> int:
     run_id, rows = pipeline_status(graph, store)
     print(format_status(rows, run_id))
     return 0
+
+
+def cmd_config(args, stages=None) -> int:
+    import tomllib
+    from pathlib import Path
+
+    from sqs.pipeline.graph import apply_override, load
+
+    if stages is None:
+        from sqs.pipeline.stages import STAGES as stages
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    raw = tomllib.loads(Path(args.pipeline).read_text())
+    sets = {"stages": {name: {} for name in raw.get("stages", {})}}
+    for text in args.set:
+        apply_override(sets, text, args.pipeline)
+    for node_id in graph.select([args.stage]):
+        node = graph.nodes[node_id]
+        table = raw["stages"][node.stage]
+        label = node.variant.get(node.stage)
+        sources = [("--set", _dotted(sets["stages"][node.stage])),
+                   (f"pipeline file, variant {label}", _dotted(table.get("variant", {}).get(label, {}))),
+                   ("pipeline file", _dotted({k: v for k, v in table.items() if k not in ("variant", "variants")}))]
+        print(f"[{node_id}]  kind {node.kind}, key {node.key}")
+        for key, value in _dotted(node.params).items():
+            source = next((name for name, keys in sources if key in keys), None)
+            if source is None:
+                preset = _from_preset(stages[node.kind], node, key)
+                source = f"preset {node.params['preset']}" if preset else "default"
+            print(f"  {key} = {json.dumps(value, default=str)}    ({source})")
+    return 0
+
+
+def _dotted(table: dict, prefix: str = "") -> dict:
+    """Nested tables -> {"a.b.c": value}."""
+    out = {}
+    for key, value in table.items():
+        if isinstance(value, dict) and value:
+            out.update(_dotted(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
+
+
+def _from_preset(fn, node, key: str) -> bool:
+    """Whether the stage function's parameter class leaves `key`'s top-level field to the named preset (a None
+    default, sqs.train.recipe.resolve_preset)."""
+    import dataclasses
+
+    from sqs.pipeline.graph import params_type
+
+    cls = params_type(fn)
+    if cls is None or "preset" not in node.params:
+        return False
+    field = next((f for f in dataclasses.fields(cls) if f.name == key.split(".")[0]), None)
+    return field is not None and field.default is None
 
 
 def cmd_inspect(args, stages=None) -> int:

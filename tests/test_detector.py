@@ -132,8 +132,9 @@ def test_scale_adaptive_attention_is_local_when_tau_is_large():
 @pytest.mark.parametrize("interaction", [False, True])
 def test_shapes_and_gradients(interaction):
     torch.manual_seed(0)
-    cfg = dataclasses.replace(TINY, interaction=interaction, gaussian_dims=16, gaussian_param_dims=14,
-                              interaction_layers=(1,) if interaction else ())  # fmt: skip
+    cfg = dataclasses.replace(TINY, interaction=dataclasses.replace(TINY.interaction, enabled=interaction,
+                                                                    gaussian_dims=16, param_dims=14,
+                                                                    layers=(1,) if interaction else ()))  # fmt: skip
     model = SparseBEVDetector(cfg).train()
     b = 2
     images = torch.randint(0, 255, (b, 6, H, W, 3), dtype=torch.uint8)
@@ -161,7 +162,8 @@ def test_shapes_and_gradients(interaction):
 
 
 def test_interaction_needs_the_exported_queries():
-    model = SparseBEVDetector(dataclasses.replace(TINY, interaction=True, gaussian_dims=16)).eval()
+    interaction = dataclasses.replace(TINY.interaction, enabled=True, gaussian_dims=16)
+    model = SparseBEVDetector(dataclasses.replace(TINY, interaction=interaction)).eval()
     K, cam2lidar = ring_cameras(1)
     with pytest.raises(ValueError, match="exported queries"):
         model(torch.zeros(1, 6, H, W, 3, dtype=torch.uint8), K, cam2lidar)
@@ -263,7 +265,8 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
     from sqs.eval.nuscenes_json import check_results
     from sqs.model.pretrainer import ModelConfig, SQSPretrainer
     from sqs.train.export import ExportConfig, export
-    from sqs.train.finetune_detection import DetectionFinetuneConfig, fit, load_trained, predict
+    from sqs.train.finetune_detection import DETECTION, DetectionFinetuneConfig, load_trained, predict
+    from sqs.train.loop import fit
 
     pre = tmp_path / "pretrain"
     pre.mkdir()
@@ -276,10 +279,10 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
     (pre / "config.json").write_text(json.dumps(pre_config))
     export(pre, synthetic_shards, tmp_path / "export", ExportConfig(alpha_thresh=0.0, flip_views=False))
 
-    cfg = DetectionFinetuneConfig(preset="tiny", variant="sqs", steps=3, checkpoint_every=2, flip_prob=0.5)
+    cfg = DetectionFinetuneConfig(preset="tiny", mode="sqs", steps=3, checkpoint_every=2, flip_prob=0.5)
     out = tmp_path / "finetune"
-    summary = fit(cfg, str(synthetic_shards), out, scaling_config=ScalingConfig(num_workers=1),
-                  storage_path=str(tmp_path / "work"), export=str(tmp_path / "export"))  # fmt: skip
+    summary = fit(DETECTION, cfg, str(synthetic_shards), str(tmp_path / "export"), out,
+                  scaling_config=ScalingConfig(num_workers=1), storage_path=str(tmp_path / "work"))  # fmt: skip
     assert summary["step"] == 3 and summary["loaded_export_backbone"] and summary["loaded_export_fpn"]
     assert np.isfinite(summary["loss"])
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
@@ -288,7 +291,8 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
     assert subset["fraction"] == 1.0 and len(subset["tokens"]) == 4 and not (out / "previews").exists()
 
     model, config = load_trained(out)
-    assert model.cfg.interaction and model.cfg.gaussian_dims == 32 and config["finetune"]["variant"] == "sqs"
+    assert model.cfg.interaction.enabled and model.cfg.interaction.gaussian_dims == 32
+    assert config["finetune"]["mode"] == "sqs"
     results = predict(model, synthetic_shards, export_dir=tmp_path / "export")
     check_results({"meta": {"use_camera": True, "use_lidar": False, "use_radar": False, "use_map": False,
                             "use_external": False}, "results": results})  # fmt: skip

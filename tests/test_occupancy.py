@@ -20,7 +20,8 @@ from sqs.data.shard import write_shard
 from sqs.eval.occupancy import OccupancyMetric
 from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
-from sqs.model.occupancy import OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig, OccupancyModel
+from sqs.model.interaction_config import InteractionConfig
+from sqs.model.occupancy import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
 from sqs.model.occupancy_head import OccupancyHead, inverse_covariance, splat_semantics
 from sqs.model.pretrainer import PRESETS, SQSPretrainer
 from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
@@ -366,7 +367,7 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
 
 
 def test_each_mode_takes_what_it_should_from_pre_training(exported):
-    from sqs.train.finetune_occupancy import FinetuneConfig, build_model
+    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig
 
     _, _, out, _ = exported
     pretrained = torch.load(out / "backbone.pt", weights_only=True)
@@ -374,12 +375,12 @@ def test_each_mode_takes_what_it_should_from_pre_training(exported):
     for mode, loads, interacts in (("scratch", False, False), ("backbone", True, False), ("queries", False, True),
                                    ("sqs", True, True)):  # fmt: skip
         torch.manual_seed(7)
-        model = build_model(FinetuneConfig(mode=mode, model=TINY_NET), out if mode != "scratch" else None)
+        model, _ = OCCUPANCY.build(OccupancyFinetuneConfig(mode=mode, model=TINY_NET), out if mode != "scratch" else None)
         weight = model.net.backbone.state_dict()[key.split(".", 1)[1]]
         assert torch.equal(weight, pretrained[key]) == loads, mode
         assert bool(model.placement) == interacts, mode
     with pytest.raises(ValueError, match="needs an export input"):
-        build_model(FinetuneConfig(mode="queries", model=TINY_NET), None)
+        OCCUPANCY.build(OccupancyFinetuneConfig(mode="queries", model=TINY_NET), None)
 
 
 def test_label_fractions_are_seeded_and_nested():
@@ -396,18 +397,19 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
     import shutil
 
     from sqs.train.checkpoint import read_checkpoint
-    from sqs.train.finetune_occupancy import FinetuneConfig, evaluate, read_finetuned, train, write_output
+    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig, evaluate, read_finetuned
+    from sqs.train.loop import train, write_output
     from sqs.train.run import WorkerEnv
 
     data, _, out, _ = exported
     # Frozen backbone (the FPN, decoder and head train) and no dropout: the loss of the one labelled sample must
     # then fall step after step.
     net = dict(TINY_NET, frozen_stages=4, ffn_drop=0.0, attn_drop=0.0)
-    cfg = FinetuneConfig(preset="demo", mode="sqs", model=net, interaction={"k": 4, "num_heads": 4},
+    cfg = OccupancyFinetuneConfig(preset="demo", mode="sqs", model=net, interaction={"k": 4, "num_heads": 4},
                          input_size=(H, W), label_fraction=0.3, steps=12, lr=2e-2, warmup_steps=1, flip_prob=0.0,
                          checkpoint_every=12, log_every=1)  # fmt: skip
     keep = lambda metrics, folder: folder and shutil.copytree(folder, tmp_path / "checkpoint")  # noqa: E731
-    summary = train(cfg, data, out, tmp_path / "log", WorkerEnv(report=keep))
+    summary = train(OCCUPANCY, cfg, data, out, tmp_path / "log", WorkerEnv(report=keep))
     losses = [json.loads(line)["loss"] for line in (tmp_path / "log" / "metrics.jsonl").read_text().splitlines()]
     assert len(losses) == 12 and summary["labelled"] == 1  # one labelled sample, seen at every step
     assert losses[-1] < 0.985 * losses[0] and sum(b < a for a, b in zip(losses, losses[1:])) >= 9, losses
@@ -415,7 +417,7 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
     assert subset["of"] == 3 and len(subset["tokens"]) == 1
 
     (tmp_path / "result").mkdir()
-    write_output(tmp_path / "result", read_checkpoint(tmp_path / "checkpoint")["model"], cfg, out)
+    write_output(OCCUPANCY, tmp_path / "result", read_checkpoint(tmp_path / "checkpoint")["model"], cfg, out)
     model, again = read_finetuned(tmp_path / "result")
     assert again == cfg and model.placement == (0, 1)  # the interaction in both decoder layers
     trained = ShardDataset(data).rows

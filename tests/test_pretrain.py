@@ -92,14 +92,14 @@ def test_clipping_scales_the_total_gradient_norm_down_to_the_limit():
 
 def test_presets_resolve_every_field_and_errors_name_it():
     paper = PretrainConfig(preset="paper")
-    assert paper.model == dataclass_dict(MODEL_PRESETS["paper"])
-    assert (paper.model["depth"], paper.model["num_gaussians"]) == (101, 25_600)
-    assert paper.loss["render_size"] == (432, 800) and paper.input_size == (864, 1600)
+    assert paper.model == MODEL_PRESETS["paper"]
+    assert (paper.model.depth, paper.model.num_gaussians) == (101, 25_600)
+    assert paper.loss.render_size == (432, 800) and paper.input_size == (864, 1600)
     assert (paper.epochs, paper.batch_size, paper.lr, paper.warmup_steps) == (20.0, 8, 2e-4, 500)
     assert paper.total_steps(28_130) == math.ceil(20 * 28_130 / 8)
     demo = PretrainConfig(steps=50, model={"num_gaussians": 100}, loss={"objective": "rgb"})
-    assert demo.model["depth"] == 18 and demo.model["num_gaussians"] == 100 and demo.steps == 50
-    assert demo.loss["render_size"] == (64, 176) and demo.loss["objective"] == "rgb"
+    assert demo.model.depth == 18 and demo.model.num_gaussians == 100 and demo.steps == 50
+    assert demo.loss.render_size == (64, 176) and demo.loss.objective == "rgb"
     again = PretrainConfig(**dataclass_dict(demo))  # the resolved fields (the stage's cache key) are a fixed point
     assert dataclass_dict(again) == dataclass_dict(demo)
     with pytest.raises(ValueError, match=r"pretrain\.model\.num_gausians: unknown ModelConfig field"):

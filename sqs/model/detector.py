@@ -11,7 +11,7 @@ interaction (paper §3.5):
         next layer starts from the *detached* refined box (SparseBEV); by default one layer's weights serve
         every step (SparseBEV: "params are shared across all decoder layers")
     with SQS: QueryInteraction (sqs/model/interaction.py) inside the layer, after self-attention, on the steps
-        in `interaction_layers` (default: every step): each box query attends to the k exported Gaussian queries
+        in `interaction.layers` (default: every step): each box query attends to the k exported Gaussian queries
         nearest its current centre. The paper does not say where; there the pre-trained geometry reaches the query
         before it chooses where to sample the images, and every step sees the refined centre's neighbourhood.
         Like the layer, one interaction module serves every step.
@@ -31,18 +31,17 @@ trains the BatchNorm affine parameters with fixed statistics.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import partial
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
 
-from sqs.model.backbone import ResNet
 from sqs.model.box_coder import CODE_SIZE, decode_boxes, grid_query_code, to_metric_code, to_query_code
 from sqs.model.deformable import lidar_to_image
-from sqs.model.fpn import FPN, PAPER_STRIDES
-from sqs.model.interaction import PretrainedQueries, QueryInteraction, check_placement
-from sqs.model.pretrainer import IMAGENET_MEAN, IMAGENET_STD
+from sqs.model.fpn import PAPER_STRIDES
+from sqs.model.image_encoder import ImageEncoder
+from sqs.model.interaction import PretrainedQueries, QueryInteractions
+from sqs.model.interaction_config import InteractionConfig
 from sqs.model.sparsebev import SparseBEVLayer
 
 
@@ -60,9 +59,8 @@ class DetectorConfig:
         ±51.2 m, z -5..3); post_center_range: detections outside it are dropped (±61.2 m, z -10..10);
         max_detections (300 highest (query, class) scores) and score_threshold (0.05) at inference.
     Denoising: denoising_groups (10; 0 turns it off), dn_box_noise (0.5), dn_label_noise (0.5).
-    Query interaction (SQS): interaction (off), gaussian_dims (D_g of the exported queries), gaussian_param_dims
-        (width of their g_k rows), gaussian_pc_range (the range the export normalised the means with),
-        interaction_k (16), interaction_heads (8), interaction_layers (the decoder steps that run it; empty = all).
+    Query interaction (SQS): interaction, an InteractionConfig (sqs/model/interaction_config.py; off by default,
+        one module shared by every decoder step, as the steps share their weights).
     Input: image_size (H, W), the ingest size the preset expects; any size works.
     """
 
@@ -89,13 +87,7 @@ class DetectorConfig:
     denoising_groups: int = 10
     dn_box_noise: float = 0.5
     dn_label_noise: float = 0.5
-    interaction: bool = False
-    gaussian_dims: int = 128
-    gaussian_param_dims: int = 14
-    gaussian_pc_range: tuple[float, ...] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    interaction_k: int = 16
-    interaction_heads: int = 8
-    interaction_layers: tuple[int, ...] = ()
+    interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
     image_size: tuple[int, int] = (256, 704)
 
     def __post_init__(self):
@@ -121,7 +113,8 @@ PRESETS: dict[str, DetectorConfig] = {
     "tiny": DetectorConfig(depth=18, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
                            ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
-                           denoising_groups=2, interaction_k=8, interaction_heads=4, image_size=(64, 176)),
+                           denoising_groups=2, image_size=(64, 176),
+                           interaction=InteractionConfig(k=8, num_heads=4, shared=True, param_dims=14)),
 }  # fmt: skip
 
 
@@ -148,19 +141,18 @@ class DetectorOutput:
     denoising: Denoising | None = None
 
 
-class SparseBEVDetector(nn.Module):
+class SparseBEVDetector(ImageEncoder):
     """forward(images (B, N, H, W, 3) RGB uint8 or [0, 1] float, intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
     targets: B dicts {"labels" (K,), "boxes" (K, 10) metric code} (for denoising, training only) or None,
-    pretrained: PretrainedQueries (required when cfg.interaction)) -> DetectorOutput.
+    pretrained: PretrainedQueries (required when cfg.interaction.enabled)) -> DetectorOutput.
 
-    `predict(output)` turns the last step into boxes per sample; `encode_images` and `decode` split forward in two.
+    `predict(output)` turns the last step into boxes per sample; `encode_images` (the image encoder's,
+    sqs/model/image_encoder.py) and `decode` split forward in two.
     """
 
     def __init__(self, cfg: DetectorConfig):
-        super().__init__()
+        super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages)
         self.cfg = cfg
-        self.backbone = ResNet(cfg.depth, cfg.backbone_norm, cfg.frozen_stages)
-        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_strides)
         self.init_boxes = nn.Parameter(grid_query_code(cfg.num_queries))  # (Q, 10) query code, learnable
         self.label_enc = nn.Embedding(cfg.num_classes + 1, cfg.embed_dims - 1)  # last row: "no class" content
         steps = 1 if cfg.share_layers else cfg.num_layers
@@ -170,30 +162,10 @@ class SparseBEVDetector(nn.Module):
                            cfg.ffn_dropout, CODE_SIZE)  # fmt: skip
             for _ in range(steps)
         )
-        self.interaction = None
-        self.interaction_steps: tuple[int, ...] = ()
-        if cfg.interaction:
-            self.interaction = QueryInteraction(cfg.embed_dims, cfg.gaussian_dims, cfg.gaussian_param_dims,
-                                                cfg.interaction_k, cfg.interaction_heads,
-                                                pc_range=cfg.gaussian_pc_range)  # fmt: skip
-            steps = cfg.interaction_layers or tuple(range(cfg.num_layers))
-            self.interaction_steps = check_placement(steps, cfg.num_layers)
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.interactions = QueryInteractions(cfg.interaction, cfg.embed_dims, cfg.num_layers)
 
     def layer(self, step: int) -> SparseBEVLayer:
         return self.layers[0 if self.cfg.share_layers else step]
-
-    def encode_images(self, images: Tensor) -> list[Tensor]:
-        """(B, N, H, W, 3) RGB -> FPN levels [L x (B, N, D, H_l, W_l)], finest first (ImageNet normalisation)."""
-        if images.dim() != 5 or images.shape[-1] != 3:
-            raise ValueError(f"images: expected (B, N, H, W, 3) RGB, got {tuple(images.shape)}")
-        b, n = images.shape[:2]
-        x = images.flatten(0, 1).permute(0, 3, 1, 2).to(self.pixel_mean.dtype)
-        if images.dtype == torch.uint8:
-            x = x / 255.0
-        levels = self.fpn(self.backbone((x - self.pixel_mean) / self.pixel_std))
-        return [level.unflatten(0, (b, n)) for level in levels]
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, targets=None,
                 pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
@@ -207,9 +179,9 @@ class SparseBEVDetector(nn.Module):
                pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
         """The decoder on given FPN levels; see forward."""
         cfg = self.cfg
-        if cfg.interaction and pretrained is None:
+        if cfg.interaction.enabled and pretrained is None:
             raise ValueError("this detector was built with the query interaction: pass the exported queries "
-                             "(`pretrained`), or build it with interaction=False")  # fmt: skip
+                             "(`pretrained`), or build it with interaction.enabled False")  # fmt: skip
         b = feature_maps[0].shape[0]
         dtype = feature_maps[0].dtype
         lidar2img = lidar_to_image(intrinsics.to(dtype), cam2lidar.to(dtype))
@@ -221,12 +193,11 @@ class SparseBEVDetector(nn.Module):
         if dn is not None:
             dn_boxes, dn_queries, blocked, denoising = dn
             boxes, queries = torch.cat([dn_boxes, boxes], 1), torch.cat([dn_queries, queries], 1)
-        interact = None
-        if self.interaction is not None:
-            interact = partial(self.interaction.forward_pretrained, pretrained=pretrained.to(boxes.device, dtype))
+        if pretrained is not None:
+            pretrained = pretrained.to(boxes.device, dtype)
         logits_all, boxes_all = [], []
         for step in range(cfg.num_layers):
-            here = interact if step in self.interaction_steps else None
+            here = self.interactions.at(step, pretrained)
             queries, logits, refined = self.layer(step)(queries, boxes, feature_maps, lidar2img, image_hw, blocked,
                                                         here)  # fmt: skip
             logits_all.append(logits)

@@ -44,8 +44,7 @@ import torch
 from torch import Tensor, nn
 
 from sqs.model.deformable import linear_relu_ln
-
-DEFAULT_PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)  # SurroundOcc / GaussianFormer, metres
+from sqs.model.interaction_config import DEFAULT_PC_RANGE, InteractionConfig
 
 
 def gaussian_params(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, colors: Tensor,
@@ -262,3 +261,29 @@ def check_placement(layers: Sequence[int], num_layers: int) -> tuple[int, ...]:
         raise ValueError(f"interaction layers {tuple(layers)}: expected indices in 0..{num_layers - 1}")
     return out
 
+
+
+class QueryInteractions(nn.ModuleDict):
+    """The interaction modules of one host model, built from its InteractionConfig: keyed by decoder layer
+    ("0", "1", ...), or one module under "shared" when `cfg.shared`; empty when `cfg.enabled` is False.
+
+    `at(layer, pretrained)` is the contract every host uses: the callable (queries (B, Q, D), positions (B, Q, 3)
+    metres) -> queries that layer runs, or None where it runs none.
+    """
+
+    def __init__(self, cfg: InteractionConfig, embed_dims: int, num_layers: int):
+        super().__init__()
+        self.placement: tuple[int, ...] = ()
+        if not cfg.enabled:
+            return
+        self.placement = check_placement(cfg.layers or range(num_layers), num_layers)
+        for key in ("shared",) if cfg.shared else [str(i) for i in self.placement]:
+            self[key] = QueryInteraction(embed_dims, cfg.gaussian_dims, cfg.param_dims, k=cfg.k,
+                                         num_heads=cfg.num_heads, dropout=cfg.dropout, pc_range=cfg.pc_range,
+                                         knn_chunk=cfg.knn_chunk)  # fmt: skip
+
+    def at(self, layer: int, pretrained: PretrainedQueries):
+        if layer not in self.placement:
+            return None
+        module = self["shared"] if "shared" in self else self[str(layer)]
+        return lambda queries, positions: module.forward_pretrained(queries, positions, pretrained)

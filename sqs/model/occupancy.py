@@ -29,7 +29,8 @@ from torch import Tensor, nn
 
 from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.gaussians import Gaussians
-from sqs.model.interaction import PretrainedQueries, QueryInteraction, check_placement, param_dims
+from sqs.model.interaction import PretrainedQueries, QueryInteractions
+from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_head import EMPTY_SCALAR_INIT, OccupancyHead
 from sqs.model.pretrainer import PRESETS, ModelConfig, SQSPretrainer
 
@@ -37,31 +38,9 @@ NUM_SEMANTIC_CLASSES = 16  # SurroundOcc's classes 1..16; channel 0 (empty) come
 
 
 @dataclass(frozen=True)
-class InteractionConfig:
-    """The query interaction's open choices (the paper is silent on all of them; see interaction.py for why).
-
-    enabled: insert it (the `queries` and `sqs` variants).
-    k, num_heads, dropout: neighbours, heads and output dropout of each insertion (16, 8, 0).
-    layers: decoder layers that get one, by index; None = every layer.
-    knn_chunk: task queries per spatial block of the neighbour search.
-    gaussian_dims, param_dims: width of the exported query features and of their g_k rows; the fine-tune stage
-        sets both from the export it reads (the paper preset's pre-training: 128 and 11 + 3 x 16 for SH degree 3).
-    """
-
-    enabled: bool = False
-    k: int = 16
-    num_heads: int = 8
-    dropout: float = 0.0
-    layers: tuple[int, ...] | None = None
-    knn_chunk: int = 256
-    gaussian_dims: int = 128
-    param_dims: int = param_dims(16)
-
-
-@dataclass(frozen=True)
 class OccupancyConfig:
     """net: the Gaussian network (a pretrainer.ModelConfig; its colour fields are ignored: occupancy Gaussians
-    carry semantics instead); interaction: the plug-in; empty_scalar_init: the head's empty-Gaussian weight (10);
+    carry semantics instead); interaction: the plug-in (one module per chosen decoder layer); empty_scalar_init: the head's empty-Gaussian weight (10);
     pairs_per_chunk: the splatting's memory bound. The grid is SurroundOcc's, fixed."""
 
     net: ModelConfig = field(default_factory=lambda: replace(PRESETS["paper"], num_layers=4))
@@ -102,16 +81,8 @@ class OccupancyModel(nn.Module):
         self.cfg = cfg
         net = cfg.gaussian_net
         self.net = SQSPretrainer(net)
-        qi = cfg.interaction
-        self.placement: tuple[int, ...] = ()
-        self.interactions = nn.ModuleDict()
-        if qi.enabled:
-            self.placement = check_placement(range(net.num_layers) if qi.layers is None else qi.layers,
-                                             net.num_layers)  # fmt: skip
-            for i in self.placement:
-                self.interactions[str(i)] = QueryInteraction(
-                    net.embed_dims, qi.gaussian_dims, qi.param_dims, k=qi.k, num_heads=qi.num_heads,
-                    dropout=qi.dropout, pc_range=net.pc_range, knn_chunk=qi.knn_chunk)  # fmt: skip
+        self.interactions = QueryInteractions(cfg.interaction, net.embed_dims, net.num_layers)
+        self.placement = self.interactions.placement
         self.head = OccupancyHead(POINT_CLOUD_RANGE[:3], VOXEL_SIZE, GRID, cfg.empty_scalar_init, cfg.pairs_per_chunk)
 
     @property
@@ -121,19 +92,8 @@ class OccupancyModel(nn.Module):
 
     def load_backbone(self, state: dict[str, Tensor], source: str = "the checkpoint") -> None:
         """Load backbone + FPN weights from a state dict with `backbone.*` / `fpn.*` keys (a pre-trained
-        SQSPretrainer's, or export's backbone.pt); other keys are ignored. Errors name what does not fit."""
-        for part in ("backbone", "fpn"):
-            sub = {k[len(part) + 1:]: v for k, v in state.items() if k.startswith(part + ".")}
-            if not sub:
-                raise KeyError(f"{source}: no {part}.* weights")
-            module = getattr(self.net, part)
-            own = module.state_dict()
-            bad = [k for k, v in sub.items() if k in own and own[k].shape != v.shape]
-            if bad:
-                raise ValueError(f"{source}: {part} weights do not fit this model's (depth / embed_dims / "
-                                 f"fpn_strides must match the pre-training config); e.g. {bad[0]}: "
-                                 f"{tuple(sub[bad[0]].shape)} vs {tuple(own[bad[0]].shape)}")  # fmt: skip
-            module.load_state_dict(sub, strict=True)
+        SQSPretrainer's, or export's backbone.pt); both must fit (sqs/model/image_encoder.py)."""
+        self.net.load_encoder(state, source)
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor,
                 pretrained: PretrainedQueries | None = None) -> OccupancyOutput:  # fmt: skip
@@ -143,9 +103,9 @@ class OccupancyModel(nn.Module):
                 raise ValueError("OccupancyModel: the query interaction is enabled, so `pretrained` (the exported "
                                  "Gaussian queries of these samples) is required")  # fmt: skip
             pretrained = pretrained.to(images.device, self.head.empty_scalar.dtype)  # exported features are float16
-            interactions = [None] * self.cfg.gaussian_net.num_layers
-            for i in self.placement:
-                module = self.interactions[str(i)]
-                interactions[i] = lambda q, g, m=module: m.forward_pretrained(q, g.means, pretrained)
+            interactions = []
+            for i in range(self.cfg.gaussian_net.num_layers):
+                at = self.interactions.at(i, pretrained)
+                interactions.append(None if at is None else lambda q, g, at=at: at(q, g.means))
         out = self.net(images, intrinsics, cam2lidar, interactions)
         return OccupancyOutput(logits=self.head(out.gaussians), gaussians=out.gaussians)

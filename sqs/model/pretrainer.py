@@ -16,17 +16,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-from torch import Tensor, nn
+from torch import Tensor
 
-from sqs.model.backbone import ResNet
 from sqs.model.deformable import FIXED_KEY_POINTS
 from sqs.model.decoder import GaussianDecoder
-from sqs.model.fpn import FPN, PAPER_STRIDES
+from sqs.model.fpn import PAPER_STRIDES
 from sqs.model.gaussians import AnchorLayout, GaussianAnchors, Gaussians
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)  # RGB, of images in [0, 1]
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from sqs.model.image_encoder import ImageEncoder
 
 
 @dataclass(frozen=True)
@@ -117,21 +113,19 @@ class PretrainOutput:
     queries: Tensor
 
 
-class SQSPretrainer(nn.Module):
+class SQSPretrainer(ImageEncoder):
     """forward(images (B, N, H, W, 3) RGB, uint8 0..255 or float in [0, 1]; intrinsics (B, N, 3, 3) pixels of the
     H x W images; cam2lidar (B, N, 4, 4); interactions: None, or one callable or None per decoder layer, see
     decoder.DecoderLayer) -> PretrainOutput with Gaussians (B, K, ...) in the LiDAR frame.
 
-    Images are normalised with the ImageNet mean and std inside the model. The occupancy model reuses this
-    network whole (images -> Gaussians) with semantic channels in its layout.
+    The image encoder (ImageNet normalisation, ResNet, FPN) is sqs/model/image_encoder.py's. The occupancy model
+    reuses this network whole (images -> Gaussians) with semantic channels in its layout.
     """
 
     def __init__(self, cfg: ModelConfig):
-        super().__init__()
+        super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages,
+                         cfg.backbone_style, cfg.grad_checkpoint)  # fmt: skip
         self.cfg = cfg
-        self.backbone = ResNet(cfg.depth, cfg.backbone_norm, cfg.frozen_stages, cfg.backbone_style,
-                               cfg.grad_checkpoint)  # fmt: skip
-        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_strides)
         self.anchors = GaussianAnchors(cfg.num_gaussians, cfg.embed_dims, cfg.layout)
         self.decoder = GaussianDecoder(
             cfg.num_layers, cfg.embed_dims, cfg.layout, cfg.pc_range, cfg.scale_range, cfg.fpn_strides,
@@ -140,23 +134,6 @@ class SQSPretrainer(nn.Module):
             num_learnable_points=cfg.num_learnable_points, attn_drop=cfg.attn_drop, ffn_dims=cfg.ffn_dims,
             ffn_drop=cfg.ffn_drop, unit_xyz=cfg.unit_xyz,
         )  # fmt: skip
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    def normalise(self, images: Tensor) -> Tensor:
-        """(B, N, H, W, 3) uint8 or [0, 1] float -> (B*N, 3, H, W) ImageNet-normalised, float32."""
-        if images.dim() != 5 or images.shape[-1] != 3:
-            raise ValueError(f"images: expected (B, N, H, W, 3) RGB, got {tuple(images.shape)}")
-        x = images.flatten(0, 1).permute(0, 3, 1, 2).to(self.pixel_mean.dtype)
-        if images.dtype == torch.uint8:
-            x = x / 255.0
-        return (x - self.pixel_mean) / self.pixel_std
-
-    def encode_images(self, images: Tensor) -> list[Tensor]:
-        """(B, N, H, W, 3) -> FPN levels [L x (B, N, D, H_l, W_l)], finest first."""
-        b, n = images.shape[:2]
-        levels = self.fpn(self.backbone(self.normalise(images)))
-        return [x.unflatten(0, (b, n)) for x in levels]
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, interactions=None) -> PretrainOutput:
         b, n, h, w = images.shape[:4]

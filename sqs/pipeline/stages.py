@@ -17,7 +17,7 @@ from functools import partial
 from sqs.pipeline.context import StageContext
 from sqs.train.export import ExportConfig
 from sqs.train.finetune_detection import DetectionFinetuneConfig
-from sqs.train.finetune_occupancy import FinetuneConfig
+from sqs.train.finetune_occupancy import OccupancyFinetuneConfig as FinetuneConfig  # the class's new name
 from sqs.train.pretrain import PretrainConfig
 
 # Where each stage puts its data inside its output folder (beside the executor's manifest.json).
@@ -129,14 +129,15 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig) -> dict:
     import dataclasses
 
     from sqs.pipeline.resources import TrainResources
-    from sqs.train.finetune_occupancy import fit
+    from sqs.train.finetune_occupancy import OCCUPANCY
+    from sqs.train.loop import fit
 
-    cfg = p if p.mode else dataclasses.replace(p, mode=ctx.variant or None)
+    cfg = p if p.mode else dataclasses.replace(p, mode=ctx.variant or "")
     train = ctx.train or TrainResources()
     data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
     exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
     export_dir = partial(_input_folder, ctx.store, ctx.inputs[exports[0]], "") if exports else None
-    summary = fit(cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
+    summary = fit(OCCUPANCY, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
                   failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
     ctx.log.info("finetune_occupancy[%s]: step %s, loss %s, batch IoU %s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("batch_iou"))
@@ -183,18 +184,19 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig) -> dict:
     import dataclasses
 
     from sqs.pipeline.resources import TrainResources
-    from sqs.train.finetune_detection import fit
+    from sqs.train.finetune_detection import DETECTION
+    from sqs.train.loop import fit
 
-    cfg = dataclasses.replace(p, variant=p.variant or ctx.variant or "scratch", split=_split_name(ctx, p.split))
+    cfg = dataclasses.replace(p, mode=p.mode or ctx.variant or "scratch", split=_split_name(ctx, p.split))
     train = ctx.train or TrainResources()
     data = partial(_input_folder, ctx.store, ctx.inputs[ctx.input_of_kind("ingest")], DATASET_DIR)
     exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
     export_dir = partial(_input_folder, ctx.store, ctx.inputs[exports[0]], "") if exports else None
-    summary = fit(cfg, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
-                  storage_path=ctx.work, storage_filesystem=ctx.store.fs, export=export_dir)
-    ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.variant, summary.get("step"),
+    summary = fit(DETECTION, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
+                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
+    ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("samples_per_s"))
-    return dict(summary, variant=cfg.variant)
+    return dict(summary, variant=cfg.mode)
 
 
 @dataclass
@@ -226,7 +228,7 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
     model, config = load_trained(ctx.local(ctx.input_of_kind("finetune_detection")))
     data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
     exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
-    export_dir = ctx.local(exports[0]) if exports and model.cfg.interaction else None
+    export_dir = ctx.local(exports[0]) if exports and model.cfg.interaction.enabled else None
     device = p.device or ("cuda" if torch.cuda.is_available() else "cpu")
     split = _split_name(ctx, p.split)
     results = predict(model, data, split or None, export_dir, p.batch_size, device, p.max_samples)
@@ -240,7 +242,7 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
     write_csv(ctx.out / "per_class.csv", metrics)
     summary = {k: metrics[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP_present")}
     summary.update({f"AP_{name}": c["mAP"] for name, c in metrics["per_class"].items()})
-    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["variant"] or "scratch")
+    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["mode"] or "scratch")
     ctx.log.info("evaluate_detection: NDS %.4f, mAP %.4f over %d samples", metrics["NDS"], metrics["mAP"],
                  len(results))
     return to_jsonable(summary)

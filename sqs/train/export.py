@@ -62,7 +62,7 @@ from sqs.data.shard import TMP_MARK, remove_stale_temporaries
 from sqs.model.interaction import PretrainedQueries, gaussian_params
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
 from sqs.train.pretrain import network_inputs
-from sqs.train.run import as_tuples
+from sqs.train.recipe import as_tuples
 
 log = logging.getLogger("sqs.train.export")
 

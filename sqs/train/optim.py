@@ -50,19 +50,27 @@ class Schedule:
 
 
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.01, backbone_lr_mult: float = 1.0,
-                    betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:  # fmt: skip
-    """AdamW over the trainable parameters of `model` in two groups: "backbone" (the parameters under
-    `model.backbone`, LR x backbone_lr_mult) and "rest". Frozen parameters (requires_grad False) are left out.
+                    betas: tuple[float, float] = (0.9, 0.999),
+                    name_mults: dict[str, float] | None = None) -> torch.optim.AdamW:  # fmt: skip
+    """AdamW over the trainable parameters of `model` in groups: "backbone" (the parameters under
+    `model.backbone`, LR x backbone_lr_mult), one group per `name_mults` key (parameters with ".key." in their
+    name, LR x its value: SparseBEV's paramwise_cfg gives the sampling offsets 0.1) and "rest". Frozen
+    parameters (requires_grad False) are left out; empty groups too.
 
     Weight decay applies to every parameter, norms and biases included, as in GaussianFormer's config.
     """
+    name_mults = name_mults or {}
     backbone = getattr(model, "backbone", None)
     backbone_ids = {id(p) for p in backbone.parameters()} if backbone is not None else set()
-    groups = {"backbone": [], "rest": []}
-    for p in model.parameters():
-        if p.requires_grad:
-            groups["backbone" if id(p) in backbone_ids else "rest"].append(p)
-    mults = {"backbone": backbone_lr_mult, "rest": 1.0}
+    groups = {"backbone": [], **{key: [] for key in name_mults}, "rest": []}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        if id(p) in backbone_ids:
+            groups["backbone"].append(p)
+        else:
+            groups[next((key for key in name_mults if f".{key}." in name), "rest")].append(p)
+    mults = {"backbone": backbone_lr_mult, **name_mults, "rest": 1.0}
     param_groups = [{"params": ps, "name": name, "lr_mult": mults[name], "lr": lr * mults[name]}
                     for name, ps in groups.items() if ps]  # fmt: skip
     return torch.optim.AdamW(param_groups, lr=lr, betas=betas, weight_decay=weight_decay)

@@ -26,45 +26,17 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch import nn
+from torch import Tensor, nn
 from torch.utils.data import Dataset, DistributedSampler
 
 from sqs.data.dataset import ShardDataset
 from sqs.data.preview import write_png
-from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
+from sqs.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint, unwrap
+
+log = logging.getLogger("sqs.train.run")
 
 METRICS = "metrics.jsonl"
 PREVIEWS = "previews"
-
-
-# -- configuration ---------------------------------------------------------------------------------------------
-
-
-def as_tuples(value):
-    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
-    if isinstance(value, dict):
-        return {k: as_tuples(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return tuple(as_tuples(v) for v in value)
-    return value
-
-
-def replace_fields(base, changes: dict, where: str):
-    """`dataclasses.replace(base, **changes)`, refusing a field `base` does not have with an error naming
-    `where` (the config table) and the field."""
-    names = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(changes) - names)
-    if unknown:
-        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
-                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
-    return dataclasses.replace(base, **as_tuples(changes))
-
-
-def fill_from_preset(cfg, preset: dict, keep: tuple[str, ...]) -> None:
-    """Set every field of the dataclass `cfg` that is None, except those in `keep`, to the preset's value."""
-    for f in dataclasses.fields(cfg):
-        if f.name not in keep and getattr(cfg, f.name) is None:
-            setattr(cfg, f.name, preset[f.name])
 
 
 # -- data ------------------------------------------------------------------------------------------------------
@@ -157,16 +129,71 @@ def local(value):
     return value() if callable(value) else value
 
 
-def mean_over_ranks(values: dict[str, float], world_size: int, device: torch.device) -> dict[str, float | None]:
-    """Each value's mean over the ranks that have it (NaN = missing); None where no rank has it. `device` is
+def mean_over_ranks(values: dict[str, float | None], world_size: int,
+                    device: torch.device) -> dict[str, float | None]:  # fmt: skip
+    """Each value's mean over the ranks that have it (None = missing on this rank: a term this batch does not
+    define); None where no rank has it. A NaN or infinity stays one (it is a value, logged as such). `device` is
     where the process group's collectives run (the GPU for NCCL). Every rank must call it."""
-    x = torch.tensor([v for v in values.values()], dtype=torch.float64)
-    have = torch.isfinite(x)
+    have = torch.tensor([v is not None for v in values.values()], dtype=torch.float64)
+    x = torch.tensor([0.0 if v is None else float(v) for v in values.values()], dtype=torch.float64)
     if world_size > 1:
-        both = torch.stack([torch.where(have, x, 0.0), have.double()]).to(device)
+        both = torch.stack([x, have]).to(device)
         dist.all_reduce(both)
-        x, have = (both[0] / both[1].clamp_min(1)).cpu(), both[1].cpu() > 0
-    return {k: (round(float(v), 6) if ok else None) for (k, v), ok in zip(zip(values, x.tolist()), have.tolist())}
+        x, have = (both[0] / both[1].clamp_min(1)).cpu(), both[1].cpu()
+    return {k: (round(float(v), 6) if n > 0 else None) for (k, v), n in zip(zip(values, x.tolist()), have.tolist())}
+
+
+# -- non-finite values -----------------------------------------------------------------------------------------
+
+
+class NonFiniteError(FloatingPointError):
+    """A loss term or the gradient norm of a training step was NaN or infinite, past what skip_nonfinite allows."""
+
+
+class NonFiniteGuard:
+    """Every step's check of its loss terms and gradient norm (after backward, before the optimiser step).
+
+    `check` returns True when every value is finite. Otherwise the step is skipped (the caller makes no
+    optimiser step) while fewer than `allowed` steps have been, and counted in `skipped`; past that it raises
+    NonFiniteError naming the run, the step, the terms and the batch's sample tokens. With several workers the
+    ranks agree (one all-reduce of a flag), so all of them skip or fail the same step.
+    """
+
+    def __init__(self, where: str, allowed: int, world_size: int = 1, device: torch.device | None = None):
+        self.where, self.allowed, self.world_size, self.device = where, allowed, world_size, device
+        self.skipped = 0
+
+    def check(self, step: int, terms: dict, grad_norm: Tensor, tokens: list[str]) -> bool:
+        """step: completed updates before this one (reported 1-based); terms: name -> scalar tensor or None
+        (undefined this batch, not checked)."""
+        named = {k: v for k, v in terms.items() if v is not None}
+        values = torch.stack([v.detach().float().reshape(()) for v in named.values()]
+                             + [grad_norm.detach().float().reshape(()).to(next(iter(named.values())).device)])
+        bad = ~torch.isfinite(values)
+        flag = bad.any().to(torch.int32).reshape(1)
+        if self.world_size > 1:
+            flag = flag.to(self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        if not int(flag.item()):
+            return True
+        names = list(named) + ["grad_norm"]
+        found = {n: v for n, v, b in zip(names, values.tolist(), bad.tolist()) if b}
+        what = ", ".join(f"{n} = {v}" for n, v in found.items()) or "a value on another rank"
+        if self.skipped >= self.allowed:
+            raise NonFiniteError(f"{self.where}: step {step + 1}: non-finite {what}; batch samples {list(tokens)} "
+                                 f"(skip_nonfinite = {self.allowed} steps allowed, {self.skipped} skipped)")
+        self.skipped += 1
+        log.warning("%s: step %d: non-finite %s; batch samples %s; step skipped (%d of %d allowed)", self.where,
+                    step + 1, what, list(tokens), self.skipped, self.allowed)
+        return False
+
+
+def check_finite_weights(state: dict, where: str) -> None:
+    """Raise NonFiniteError naming the first tensor of the state dict `state` that holds a NaN or infinity:
+    such weights are never checkpointed or published."""
+    for name, value in state.items():
+        if torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise NonFiniteError(f"{where}: weight {name} holds non-finite values; not saved")
 
 
 class StepLog:
@@ -245,6 +272,7 @@ def checkpoint(env: WorkerEnv, run_log: RunLog | None, model: nn.Module, optimiz
     `metrics` to Ray Train, rank 0 with the folder."""
     with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
         if env.rank == 0:
+            check_finite_weights(unwrap(model).state_dict(), f"checkpoint at step {step}")
             save_checkpoint(folder, model, optimizer, schedule, step, seed, metrics)
             if run_log:
                 run_log.store(folder)
@@ -308,6 +336,7 @@ def launch(worker: Callable[[dict], dict | None], loop_config: dict, out: str | 
         raise RuntimeError(f"{name}: Ray Train run in {storage_path} finished without a checkpoint")
     with result.checkpoint.as_directory() as folder:
         state = read_checkpoint(folder)
+        check_finite_weights(state["model"], f"{name}: the final checkpoint")
         copy_logs(folder, out)
     with contextlib.suppress(OSError):  # fine-tuning writes no previews: leave no empty folder
         (out / PREVIEWS).rmdir()

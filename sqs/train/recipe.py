@@ -1,0 +1,139 @@
+"""The training recipe: what every training run (pre-training and each fine-tuning) shares.
+
+    @dataclass(frozen=True)
+    class OccupancyFinetuneConfig(Recipe):   # the recipe's fields, then the head's own (model, loss, ...)
+        ...
+
+A run's configuration is its recipe plus what its model needs; the recipe's fields are the same names with the
+same meaning in every stage (`pretrain.lr`, `finetune_occupancy.lr`, `finetune_detection.lr`).
+
+Presets. Each configuration class has named presets, every one a complete value (every field set, nested tables
+included) written out in one place (the PRESETS of its module). A configuration names one (`preset = "demo"`) and
+sets what differs; a field it leaves out (None) is the preset's, so a preset is the one place to read a run's
+values from (`sqs config PIPELINE.toml STAGE` prints them with where each came from). After construction every
+field is concrete, and the resolved value is a fixed point: building it again from `dataclasses.asdict` of
+itself gives it back (the stage's cache key hashes it).
+
+This module imports no torch: the stages' parameter classes are read whenever a pipeline is loaded.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Optimiser, schedule, length, batch, checkpointing, seeds and the labelled share of one training run.
+
+    preset: the named complete configuration the fields left None come from.
+    split: the samples.parquet split trained on ("" = every sample).
+    label_fraction: the share of the split's samples used, in (0, 1], chosen by label_seed and nested across
+        fractions (sqs.train.labels); pre-training uses the share of unlabelled samples the same way.
+    steps: optimiser steps; 0 = epochs x samples / batch_size, rounded up. epochs: used when steps is 0.
+    batch_size: the global batch (samples per step over all workers); must divide by the worker count.
+    lr, warmup_steps, warmup_init_lr, min_lr_ratio: the schedule (sqs.train.optim.Schedule): a linear warm-up
+        from warmup_init_lr (an LR, not a ratio) to lr, then a cosine to min_lr_ratio x lr.
+    weight_decay: AdamW's. clip_grad_norm: max total gradient L2 norm (0 = off).
+    backbone_lr_mult: the image backbone's LR as a fraction of the rest's.
+    backbone_weights: a torchvision or mmdetection ResNet checkpoint the backbone starts from ("" = random init),
+        where the run does not load a pre-trained one.
+    checkpoint_every, log_every: intervals in steps (the last step always does both).
+    seed: model init, data order, flips, dropout. flip_prob: the consistent horizontal flip's probability.
+    loader_workers: DataLoader processes per worker (0 = load in the training process; results do not change).
+    fail_at_step: test hook, 0 = off. The last rank raises InjectedFailure in step `fail_at_step` (after its
+        backward pass) on an attempt that did not start from a checkpoint, so with fail_at_step >
+        checkpoint_every the failure happens once, after the first checkpoint, and the restarted attempt
+        resumes from it and finishes.
+    skip_nonfinite: how many steps with a non-finite loss term or gradient norm the run may skip (no optimiser
+        step; counted as `nonfinite_steps` in the metrics); 0 = the first one fails the run, naming the step,
+        the term and the batch's samples.
+    """
+
+    preset: str = ""
+    split: str | None = None
+    label_fraction: float | None = None
+    label_seed: int | None = None
+    steps: int | None = None
+    epochs: float | None = None
+    batch_size: int | None = None
+    lr: float | None = None
+    warmup_steps: int | None = None
+    warmup_init_lr: float | None = None
+    min_lr_ratio: float | None = None
+    weight_decay: float | None = None
+    clip_grad_norm: float | None = None
+    backbone_lr_mult: float | None = None
+    backbone_weights: str | None = None
+    checkpoint_every: int | None = None
+    log_every: int | None = None
+    seed: int | None = None
+    flip_prob: float | None = None
+    loader_workers: int | None = None
+    fail_at_step: int | None = None
+    skip_nonfinite: int | None = None
+
+    def total_steps(self, num_samples: int) -> int:
+        return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
+
+    def check_recipe(self, where: str) -> None:
+        """The recipe's own range checks; errors name `where` (the config table) and the field."""
+        if not 0.0 < self.label_fraction <= 1.0:
+            raise ValueError(f"{where}.label_fraction: expected a share in (0, 1], got {self.label_fraction}")
+        if self.steps <= 0 and self.epochs <= 0:
+            raise ValueError(f"{where}: set steps or epochs (both are 0)")
+        for name in ("batch_size", "checkpoint_every", "log_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{where}.{name}: expected at least 1, got {getattr(self, name)}")
+        if self.fail_at_step and self.fail_at_step <= self.checkpoint_every:
+            raise ValueError(f"{where}.fail_at_step ({self.fail_at_step}) must come after the first checkpoint "
+                             f"(checkpoint_every = {self.checkpoint_every}), or the restart fails again")
+        if self.skip_nonfinite < 0:
+            raise ValueError(f"{where}.skip_nonfinite: expected 0 or more, got {self.skip_nonfinite}")
+
+
+def as_tuples(value):
+    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
+    if isinstance(value, dict):
+        return {k: as_tuples(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return tuple(as_tuples(v) for v in value)
+    return value
+
+
+def replace_fields(base, changes, where: str):
+    """`dataclasses.replace(base, **changes)` for a dict of changes (an instance of base's class is taken
+    whole), refusing a field `base` does not have with an error naming `where` (the config table) and the field."""
+    if isinstance(changes, type(base)):
+        return changes
+    if not isinstance(changes, dict):
+        raise ValueError(f"{where}: expected a table of {type(base).__name__} fields, got {changes!r}")
+    names = {f.name for f in dataclasses.fields(base)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
+                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
+    return dataclasses.replace(base, **as_tuples(changes))
+
+
+def resolve_preset(cfg, presets: dict, where: str, nested: tuple[str, ...] = ()) -> None:
+    """Fill the frozen dataclass `cfg` from its preset: each field left None takes the preset's value, each
+    field in `nested` (a dataclass-typed table) is the preset's value with `cfg`'s changes on top. A preset
+    (built with every field set) resolves to itself. Errors name `where` and the field."""
+    if cfg.preset not in presets:
+        if all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg)):
+            return  # building a preset itself: complete already
+        raise ValueError(f"{where}.preset: expected one of {sorted(presets)}, got {cfg.preset!r}")
+    base = presets[cfg.preset]
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in nested:
+            value = getattr(base, f.name) if value is None else replace_fields(getattr(base, f.name), value,
+                                                                               f"{where}.{f.name}")
+        elif value is None:
+            value = getattr(base, f.name)
+        elif isinstance(value, list):
+            value = as_tuples(value)
+        object.__setattr__(cfg, f.name, value)
