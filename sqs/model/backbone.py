@@ -5,7 +5,7 @@ The modules are named exactly as in torchvision's `resnet{18,34,50,101}` (`conv1
 classifier (`fc.*`) is dropped (`from_torchvision`). mmdetection's `ResNet` (no deep stem, no average-pool
 downsampling) uses the same names under a `backbone.` prefix, so its checkpoints load through `from_mmdet`.
 
-Options, as in GaussianFormer's and SQS's configs (reference/model.md §2.1):
+Options, as in GaussianFormer's and SQS's configs (docs/reference-model.md §2.1):
 - `norm="frozen"` replaces every BatchNorm by `FrozenBatchNorm2d` (fixed statistics and affine: mmdet's
   `norm_cfg=dict(requires_grad=False)` with `norm_eval=True`); `norm="batch"` trains ordinary BatchNorm.
 - `frozen_stages=k` stops gradients into the stem and `layer1..layerk` and keeps their BatchNorm in eval mode.

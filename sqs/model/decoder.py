@@ -1,6 +1,6 @@
 """The Gaussian transformer decoder: L layers that refine the Gaussian anchors from image features.
 
-GaussianFormer's encoder (`gaussian_encoder.py`, reference/model.md §2.3), which the SQS authors' pre-training
+GaussianFormer's encoder (`gaussian_encoder.py`, docs/reference-model.md §2.3), which the SQS authors' pre-training
 uses unchanged, has this layer order:
 
     first layer:   deformable -> FFN -> norm -> head

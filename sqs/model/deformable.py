@@ -1,7 +1,7 @@
 """Deformable cross-attention from Gaussian queries to multi-camera, multi-level image features.
 
 GaussianFormer's `DeformableFeatureAggregation` with its CUDA op re-stated in plain torch
-(reference/model.md §2.4), step by step:
+(docs/reference-model.md §2.4), step by step:
 1. key points: P = 7 fixed offsets ((0,0,0), ±0.45 along each axis) plus 2 learned ones
    (sigmoid(Linear(query)) - 0.5), in units of the Gaussian's scales, rotated by its rotation and added to its
    mean: p = μ + R (o ⊙ s), metres in the LiDAR frame;

@@ -1,6 +1,6 @@
 """A SparseBEV-style camera 3D detector: images -> ResNet + FPN -> box queries -> refining decoder -> boxes.
 
-SparseBEV (MCG-NJU/SparseBEV, reference/model.md §4) with this project's image encoder and, for SQS, its query
+SparseBEV (MCG-NJU/SparseBEV, docs/reference-model.md §4) with this project's image encoder and, for SQS, its query
 interaction (paper §3.5):
 
     images (B, N, H, W, 3) --ResNet+FPN--> L levels (B, N, D, H_l, W_l)

@@ -1,7 +1,7 @@
 """Gaussian queries: K learnable anchors (raw, "logit" space) paired with zero query features, and their decoding.
 
 An anchor is one row of raw numbers, laid out as in GaussianFormer's lifter with SQS's colour appended
-(reference/model.md §2.2, §3.1):
+(docs/reference-model.md §2.2, §3.1):
 
     [ xyz 3 | scale 3 | quat 4 (w, x, y, z) | opacity 1 | colour | semantics ]
 

@@ -1,6 +1,6 @@
 """Gaussian-to-voxel splatting: semantic Gaussians -> per-voxel class logits over the occupancy grid.
 
-GaussianFormer's head (`gaussian_head.py` + its `local_aggregate` CUDA op, reference/model.md §2.7) in plain,
+GaussianFormer's head (`gaussian_head.py` + its `local_aggregate` CUDA op, docs/reference-model.md §2.7) in plain,
 differentiable torch. For every voxel centre p of the grid and every class c:
 
     logit[p, c] = Σ_g  opacity_g · exp(-½ (p - μ_g)ᵀ Σ_g⁻¹ (p - μ_g)) · sem_g[c]

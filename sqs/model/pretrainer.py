@@ -1,6 +1,6 @@
 """The SQS pre-training network: images -> ResNet + FPN -> Gaussian anchors -> decoder layers -> Gaussians.
 
-The paper's Sections 3.2-3.3 on top of GaussianFormer-25600's encoder (reference/model.md §3.1): multi-camera
+The paper's Sections 3.2-3.3 on top of GaussianFormer-25600's encoder (docs/reference-model.md §3.1): multi-camera
 images go through the image encoder; K learnable anchors with zero query features are refined by L decoder
 layers (sparse 3D self-encoding, deformable cross-attention, FFN, Gaussian head); the last layer's Gaussians are
 rendered into the cameras for the reconstruction loss (sqs/train/loss.py). Everything 3D is in the sample's

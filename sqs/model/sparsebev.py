@@ -1,5 +1,5 @@
 """SparseBEV's decoder layer and its parts (MCG-NJU/SparseBEV `models/sparsebev_transformer.py`,
-`models/sparsebev_sampling.py`; reference/model.md §4), in plain torch.
+`models/sparsebev_sampling.py`; docs/reference-model.md §4), in plain torch.
 
 One layer refines B x Q box queries, each a feature (D) and a box in the query code (sqs/model/box_coder.py:
 centre normalised to [0, 1] over pc_range, log w/l/h, sin/cos yaw, velocity):

@@ -2,7 +2,7 @@
 
     L = 10 · CE_w(logits, labels) + 1 · Lovász-softmax(softmax(logits), labels)
 
-(GaussianFormer's `OccupancyLoss`, reference/model.md §2.8.) `logits` are the head's raw aggregated sums
+(GaussianFormer's `OccupancyLoss`, docs/reference-model.md §2.8.) `logits` are the head's raw aggregated sums
 (sqs/model/occupancy_head.py), fed to both terms unscaled.
 
 Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/occupancy.py), and the

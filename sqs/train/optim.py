@@ -1,6 +1,6 @@
 """Optimiser, learning-rate schedule and gradient clipping of SQS pre-training.
 
-What GaussianFormer's training loop (which the SQS fork's pretrain.py reuses) does, reference/model.md §2.11:
+What GaussianFormer's training loop (which the SQS fork's pretrain.py reuses) does, docs/reference-model.md §2.11:
 AdamW with weight decay 0.01 on every parameter; peak LR 2e-4; the image backbone at 0.1 x the LR; a linear
 warm-up over 500 steps from 1e-6; cosine decay to 0.1 x the peak by the last step, stepped every iteration;
 gradients clipped to a total L2 norm of 35.

@@ -289,7 +289,9 @@ def ray_worker_env(config: dict, find_unused_parameters: bool = False) -> Iterat
     import ray.train
     import ray.train.torch
 
-    with contextlib.suppress(Exception):  # "Reporting training result" ignores LoggingConfig (ray.md §2.6)
+    # "Reporting training result" ignores LoggingConfig: ray-project/ray's
+    # python/ray/train/v2/_internal/execution/context.py logs through logging.getLogger(__file__).
+    with contextlib.suppress(Exception):
         import ray.train.v2._internal.execution.context as train_context
 
         logging.getLogger(train_context.__file__).setLevel(logging.WARNING)
