@@ -8,7 +8,7 @@ Scene: Gaussians (and task queries) as a decoder sees them mid-training: half un
 [-50, -50, -5, 50, 50, 3] m, half on a ground layer (z = -1.5 ± 0.3 m), scales 0.08-0.64 m (GaussianFormer's
 range), random rotations, opacities in (0, 1), 16 class scores.
 
-Splatting rows: "ours" is sqs.model.occupancy_head.splat_semantics (no grad, and forward + backward of a random
+Splatting rows: "ours" is sqs.model.gaussian_to_voxel.splat_semantics (no grad, and forward + backward of a random
 linear loss); "per_gaussian_loop" is the direct reading of GaussianFormer's rule, one Python iteration per
 Gaussian over its own voxel box, the same sums (max abs difference reported); "dense_all_pairs" evaluates every
 Gaussian at every voxel (no boxes). Both baselines run on a slice of the Gaussians and are scaled linearly to
@@ -30,8 +30,8 @@ import time
 import torch
 
 from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.model.gaussian_to_voxel import inverse_covariance, splat_semantics, voxel_radius
 from sqs.model.interaction import knn
-from sqs.model.occupancy_head import inverse_covariance, splat_semantics, voxel_radius
 
 
 def scene(n: int, seed: int = 0):

@@ -34,7 +34,8 @@ os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
 
 import torch  # noqa: E402
 
-from sqs.train.pretrain import PretrainConfig, fit, network_inputs  # noqa: E402
+from sqs.data.resize import network_inputs  # noqa: E402
+from sqs.train.pretrain import PretrainConfig, fit  # noqa: E402
 
 
 def emit(**fields) -> None:
@@ -109,7 +110,7 @@ def bench_allreduce(repeats: int, folder: Path) -> dict:
 def bench_split(data: Path, repeats: int, threads: int) -> dict:
     from sqs.data.dataset import ShardDataset
     from sqs.model.pretrainer import SQSPretrainer
-    from sqs.train.loss import reconstruction_loss
+    from sqs.train.reconstruction_loss import reconstruction_loss
     from sqs.train.optim import build_optimizer
 
     torch.set_num_threads(threads)

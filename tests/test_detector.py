@@ -263,9 +263,10 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
 
     from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras
     from sqs.eval.nuscenes_json import check_results
+    from sqs.infer.export import ExportConfig, export
+    from sqs.infer.predict_detection import predict
     from sqs.model.pretrainer import ModelConfig, SQSPretrainer
-    from sqs.train.export import ExportConfig, export
-    from sqs.train.finetune_detection import DETECTION, DetectionFinetuneConfig, load_trained, predict
+    from sqs.train.finetune_detection import DETECTION, DetectionFinetuneConfig, load_trained
     from sqs.train.loop import fit
 
     pre = tmp_path / "pretrain"

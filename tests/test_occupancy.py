@@ -17,12 +17,12 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.ingest import SAMPLES_SCHEMA
 from sqs.data.occupancy import GRID
 from sqs.data.shard import write_shard
-from sqs.eval.occupancy import OccupancyMetric
+from sqs.eval.occupancy_metric import OccupancyMetric
+from sqs.model.gaussian_to_voxel import GaussianToVoxel, inverse_covariance, splat_semantics
 from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
 from sqs.model.interaction_config import InteractionConfig
-from sqs.model.occupancy import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
-from sqs.model.occupancy_head import OccupancyHead, inverse_covariance, splat_semantics
+from sqs.model.occupancy_model import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer import PRESETS, SQSPretrainer
 from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
                                       occupancy_loss)  # fmt: skip
@@ -86,7 +86,7 @@ def test_splatting_gradients_are_exact():
 def test_the_head_adds_a_learnable_empty_gaussian_to_channel_zero():
     torch.manual_seed(2)
     grid, pc_min = (8, 8, 4), (-2.0, -2.0, -1.0)
-    head = OccupancyHead(pc_min, 0.5, grid)
+    head = GaussianToVoxel(pc_min, 0.5, grid)
     means, scales, quats, opacities, semantics = random_gaussians(5, (4.0, 4.0, 2.0), pc_min, 0.6, torch.float32, 16)
     g = Gaussians(means[None], quats[None], scales[None], opacities[None], None, semantics[None])
     logits = head(g)
@@ -298,7 +298,7 @@ PRE_NET = replace(PRESETS["demo"], depth=18, embed_dims=32, ffn_dims=64, num_gau
 @pytest.fixture(scope="module")
 def exported(ray_session, tmp_path_factory):
     """(dataset folder, pretrain folder, export folder, export summary) with a random 'pre-trained' model."""
-    from sqs.train.export import ExportConfig, export
+    from sqs.infer.export import ExportConfig, export
 
     root = tmp_path_factory.mktemp("occupancy")
     data = write_dataset(root / "dataset")
@@ -321,7 +321,7 @@ def exported(ray_session, tmp_path_factory):
 
 def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
     from sqs.data.dataset import flip_sample
-    from sqs.train.export import ExportedQueries, read_config
+    from sqs.infer.exported_queries import ExportedQueries, read_config
 
     data, pre, out, summary = exported
     assert summary["samples"] == 4 and summary["shards"] == 2 and summary["views"] == 2
@@ -375,7 +375,8 @@ def test_each_mode_takes_what_it_should_from_pre_training(exported):
     for mode, loads, interacts in (("scratch", False, False), ("backbone", True, False), ("queries", False, True),
                                    ("sqs", True, True)):  # fmt: skip
         torch.manual_seed(7)
-        model, _ = OCCUPANCY.build(OccupancyFinetuneConfig(mode=mode, model=TINY_NET), out if mode != "scratch" else None)
+        cfg = OccupancyFinetuneConfig(mode=mode, model=TINY_NET)
+        model, _ = OCCUPANCY.build(cfg, out if mode != "scratch" else None)
         weight = model.net.backbone.state_dict()[key.split(".", 1)[1]]
         assert torch.equal(weight, pretrained[key]) == loads, mode
         assert bool(model.placement) == interacts, mode
@@ -397,7 +398,8 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
     import shutil
 
     from sqs.train.checkpoint import read_checkpoint
-    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig, evaluate, read_finetuned
+    from sqs.infer.evaluate_occupancy import evaluate
+    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig, read_finetuned
     from sqs.train.loop import train, write_output
     from sqs.train.run import WorkerEnv
 

@@ -6,11 +6,12 @@ from dataclasses import replace
 import pytest
 import torch
 
+from sqs.data.resize import scale_intrinsics
 from sqs.model.gaussians import AnchorLayout, GaussianAnchors, Gaussians, decode_anchor
 from sqs.model.pretrainer import PRESETS, ModelConfig, SQSPretrainer
 from sqs.model.splat import render
-from sqs.train.loss import (LossConfig, depth_abs_rel, downsample_depth, psnr, reconstruction_loss, render_views,
-                            scale_intrinsics)  # fmt: skip
+from sqs.train.reconstruction_loss import (LossConfig, depth_abs_rel, downsample_depth, psnr, reconstruction_loss,
+                                           render_views)  # fmt: skip
 
 OPTICAL_TO_LIDAR = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 PC_RANGE = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)

@@ -2,7 +2,7 @@
 
 SQS fine-tunes a downstream sparse model beside the frozen pre-trained one. For every sample the frozen model
 gives K Gaussians (anchor g_k: mean, scale, rotation, opacity, colour) with their query features q_k; those with
-opacity < α_thresh are dropped (sqs/train/export.py does that once, offline). Then, for a task query q_t at
+opacity < α_thresh are dropped (sqs/infer/export.py does that once, offline). Then, for a task query q_t at
 position μ_t:
 
     q_t <- LocalAttn(q_t + MLP(μ_t), q_k + MLP(g_k)),   k ranging over the k Gaussians nearest to μ_t (3D, metres)
@@ -21,7 +21,7 @@ The paper leaves open, and this module makes explicit (defaults and why):
                      them; the new block adds none by default.
     residual + LN    a post-norm residual, like every other block of the Gaussian decoder.
 α_thresh and where the module sits in a decoder belong to the export and to the host model
-(sqs/train/export.py, sqs/model/occupancy.py).
+(sqs/infer/export.py, sqs/model/occupancy_model.py).
 
 MLP(μ_t) and MLP(g_k) are GaussianFormer's embedding block ([Linear, ReLU, LN] x 2, deformable.linear_relu_ln).
 μ_t is normalised to [0, 1] over `pc_range` first; g_k is the row built by `gaussian_params` (mean normalised

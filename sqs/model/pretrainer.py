@@ -3,8 +3,8 @@
 The paper's Sections 3.2-3.3 on top of GaussianFormer-25600's encoder (docs/reference-model.md §3.1): multi-camera
 images go through the image encoder; K learnable anchors with zero query features are refined by L decoder
 layers (sparse 3D self-encoding, deformable cross-attention, FFN, Gaussian head); the last layer's Gaussians are
-rendered into the cameras for the reconstruction loss (sqs/train/loss.py). Everything 3D is in the sample's
-LiDAR frame.
+rendered into the cameras for the reconstruction loss (sqs/train/reconstruction_loss.py). Everything 3D is in the
+sample's LiDAR frame.
 
 Configuration is plain data (`ModelConfig`); `PRESETS` holds the two named ones:
 - "paper": ResNet-101, K = 25,600, D = 128, 2 layers, FPN strides 4/8/16/32, 864 x 1600 input;
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 from torch import Tensor
 
-from sqs.model.deformable import FIXED_KEY_POINTS
 from sqs.model.decoder import GaussianDecoder
+from sqs.model.deformable import FIXED_KEY_POINTS
 from sqs.model.fpn import PAPER_STRIDES
 from sqs.model.gaussians import AnchorLayout, GaussianAnchors, Gaussians
 from sqs.model.image_encoder import ImageEncoder
@@ -42,7 +42,7 @@ class ModelConfig:
         num_gaussians: K.
         sh_degree: None for RGB colours, else 0..3 SH (the SQS fork configures 4; its rasteriser uses <= 3).
         has_color, num_semantics: colour channels on or off, and class scores per Gaussian; pre-training uses
-            colour and no semantics, the occupancy model (sqs/model/occupancy.py) the reverse.
+            colour and no semantics, the occupancy model (sqs/model/occupancy_model.py) the reverse.
         pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres, LiDAR frame: where the means live.
         scale_range: (s_min, s_max) metres for the Gaussians' scales (GaussianFormer: 0.08-0.64).
     Decoder:

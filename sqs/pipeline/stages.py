@@ -14,8 +14,8 @@ in when this module is imported.
 from dataclasses import dataclass
 from functools import partial
 
+from sqs.infer.export import ExportConfig
 from sqs.pipeline.context import StageContext
-from sqs.train.export import ExportConfig
 from sqs.train.finetune_detection import DetectionFinetuneConfig
 from sqs.train.finetune_occupancy import OccupancyFinetuneConfig as FinetuneConfig  # the class's new name
 from sqs.train.pretrain import PretrainConfig
@@ -111,7 +111,7 @@ def export(ctx: StageContext, p: ExportConfig) -> dict:
     One Ray task per shard (one CPU, or `num_gpus`); run the stage's own task with `resources = { num_cpus = 0 }`
     as for ingest. Stores already written are kept, so a rerun after a failure resumes shard by shard.
     """
-    from sqs.train.export import export as export_queries
+    from sqs.infer.export import export as export_queries
 
     data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
     return export_queries(ctx.local(ctx.input_of_kind("pretrain")), data, ctx.out, p, progress=ctx.log.info)
@@ -157,7 +157,7 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams) -> dict:
     `out/per_class.csv`. Needs the export input when the model uses the query interaction."""
     import math
 
-    from sqs.train.finetune_occupancy import evaluate
+    from sqs.infer.evaluate_occupancy import evaluate
 
     data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR
     exports = [name for name, m in ctx.inputs.items() if m["kind"] == "export"]
@@ -223,7 +223,8 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams) -> dict:
 
     from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras, to_jsonable, write_csv
     from sqs.eval.nuscenes_json import write_results
-    from sqs.train.finetune_detection import load_trained, predict
+    from sqs.infer.predict_detection import predict
+    from sqs.train.finetune_detection import load_trained
 
     model, config = load_trained(ctx.local(ctx.input_of_kind("finetune_detection")))
     data = ctx.local(ctx.input_of_kind("ingest")) / DATASET_DIR

@@ -15,9 +15,9 @@ focal + L1 loss on every decoder step (sqs/train/detection_loss.py). The `paper`
 and multipliers: peak 2e-4, backbone x 0.1, the sampling offsets x 0.1 (`offset_lr_mult`), weight decay 0.01,
 500 warm-up steps from 1/3 of the peak, cosine to 1e-3 of the peak, clip 35.
 
-Ground truth for training follows SparseBEV's filters (`make_targets`: detection classes, >= 1 LiDAR point, centre
+Inference: sqs/infer/predict_detection.py. Ground truth for training follows SparseBEV's filters (`make_targets`: detection classes, >= 1 LiDAR point, centre
 inside the BEV range). A flipped sample (the dataset's consistent mirror) reads the export's flipped view, what the
-frozen model infers from the mirrored images (sqs/train/export.py; an export without it mirrors the plain view's
+frozen model infers from the mirrored images (sqs/infer/export.py; an export without it mirrors the plain view's
 geometry and keeps its features).
 """
 
@@ -27,16 +27,15 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
+from sqs.infer.exported_queries import BACKBONE, ExportedQueries
 from sqs.model import detector as detectors
 from sqs.model.detector import DetectorConfig, SparseBEVDetector
 from sqs.model.interaction_config import InteractionConfig
 from sqs.train.detection_loss import DetectionLoss, make_targets
-from sqs.train.export import BACKBONE, ExportedQueries
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
@@ -215,31 +214,3 @@ def load_trained(folder: str | Path, map_location="cpu") -> tuple[SparseBEVDetec
     """A fitted detector from a finetune_detection output folder (model.pt + config.json), in eval mode; and
     its config.json."""
     return read_output(DETECTION, folder, map_location)
-
-
-@torch.no_grad()
-def predict(model: SparseBEVDetector, data_root: str | Path, split: str | None = None,
-            export_dir: str | Path | None = None, batch_size: int = 1, device="cpu",
-            max_samples: int = 0) -> dict[str, list[dict]]:  # fmt: skip
-    """Detections of every sample of `split` (None: all; `max_samples` > 0: its first n) as nuScenes result boxes,
-    global frame, keyed by sample token in dataset order (sqs/eval/nuscenes_json.py); with the interaction, the
-    exported queries of `export_dir` (plain view). Unflipped, in eval mode."""
-    from sqs.eval.nuscenes_json import sample_results
-
-    dataset = ShardDataset(data_root, split=split)
-    queries = ExportedQueries(export_dir) if model.cfg.interaction.enabled else None
-    if model.cfg.interaction.enabled and export_dir is None:
-        raise ValueError("predict: the detector uses the query interaction; pass the export folder")
-    count = min(len(dataset), max_samples) if max_samples > 0 else len(dataset)
-    samples = DetectionSamples(dataset, list(range(count)), model.cfg.pc_range, queries)
-    loader = DataLoader(samples, batch_size=batch_size, shuffle=False, collate_fn=samples.collate)
-    model.to(device).eval()
-    results = {}
-    for batch in loader:
-        batch = DETECTION.to_device(batch, device)
-        out = model(batch["images"], batch["intrinsics"], batch["cam2lidar"], pretrained=batch.get("pretrained"))
-        for token, det, l2e, e2g in zip(batch["tokens"], model.predict(out), batch["lidar2ego"], batch["ego2global"]):
-            d = {k: v.cpu().numpy() for k, v in det.items()}
-            results[token] = sample_results(token, d["centers"], d["sizes"], d["yaws"], d["velocities"], d["scores"],
-                                            d["labels"], np.asarray(l2e), np.asarray(e2g))  # fmt: skip
-    return results

@@ -5,10 +5,11 @@
 Modes (sqs/train/modes.py; the rows of the paper's Table 3): scratch (GaussianFormer alone), backbone, queries,
 sqs. "Starts as in scratch" is `backbone_weights` (a torchvision / mmdetection ResNet checkpoint, e.g. the FCOS3D
 R101 GaussianFormer starts from) or random init when it is empty, for every mode that does not load the
-pre-trained one. A step resizes the images to `input_size`, runs the occupancy model (sqs/model/occupancy.py) and its loss
-(sqs/train/occupancy_loss.py: CE + Lovász); each logged step also gives the batch's IoU and mIoU of present
-classes. The `paper` preset is GaussianFormer's training recipe (docs/reference-model.md §2.11): AdamW 2e-4,
-weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to 0.1 x, clip 35, 20 epochs, random flip.
+pre-trained one. A step resizes the images to `input_size`, runs the occupancy model
+(sqs/model/occupancy_model.py) and its loss (sqs/train/occupancy_loss.py: CE + Lovász); each logged step also
+gives the batch's IoU and mIoU of present classes. The `paper` preset is GaussianFormer's training recipe
+(docs/reference-model.md §2.11): AdamW 2e-4, weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to
+0.1 x, clip 35, 20 epochs, random flip. Evaluation: sqs/infer/evaluate_occupancy.py.
 """
 
 from __future__ import annotations
@@ -21,15 +22,15 @@ import torch
 from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
-from sqs.eval.occupancy import OccupancyMetric
+from sqs.data.resize import network_inputs
+from sqs.eval.occupancy_metric import OccupancyMetric
+from sqs.infer.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.interaction_config import InteractionConfig
-from sqs.model.occupancy import NUM_SEMANTIC_CLASSES, OccupancyConfig, OccupancyModel
+from sqs.model.occupancy_model import NUM_SEMANTIC_CLASSES, OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer import ModelConfig
-from sqs.train.export import BACKBONE, ExportedQueries
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import OccupancyLossConfig, occupancy_loss
-from sqs.train.pretrain import network_inputs
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
 from sqs.train.run import load_backbone
 
@@ -89,8 +90,8 @@ PRESETS.update({
         preset="demo", split="train", label_fraction=1.0, label_seed=0, steps=300, epochs=0.0, batch_size=1,
         lr=5e-3, warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
         backbone_lr_mult=1.0, backbone_weights="", checkpoint_every=100, log_every=1, seed=0, flip_prob=0.5,
-        loader_workers=0, fail_at_step=0, skip_nonfinite=0, model=_DEMO_NET, interaction=InteractionConfig(gaussian_dims=64,
-                                                                                           param_dims=14),
+        loader_workers=0, fail_at_step=0, skip_nonfinite=0, model=_DEMO_NET,
+        interaction=InteractionConfig(gaussian_dims=64, param_dims=14),
         loss=OccupancyLossConfig(), input_size=(128, 352),
     ),
 })  # fmt: skip
@@ -199,27 +200,3 @@ def read_finetuned(folder: str | Path) -> tuple[OccupancyModel, OccupancyFinetun
     """A finetune_occupancy output folder -> (the model with its weights, in eval mode; its configuration)."""
     model, config = read_output(OCCUPANCY, folder)
     return model, OccupancyFinetuneConfig(**config["finetune"])
-
-
-@torch.no_grad()
-def evaluate(finetune_dir: str | Path, data_root: str | Path, export_root: str | Path | None = None,
-             split: str | None = "val", device: str | torch.device | None = None,
-             max_samples: int = 0) -> OccupancyMetric:  # fmt: skip
-    """Run a fine-tuned model over `split` (no flip, the training input size) and accumulate the metric.
-    `max_samples` > 0 evaluates only the first ones (a quick look)."""
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    model, cfg = read_finetuned(finetune_dir)
-    model.to(device).eval()
-    uses_queries = bool(model.placement)
-    if uses_queries and export_root is None:
-        raise ValueError(f"{finetune_dir}: the model uses the query interaction; evaluation needs the export input")
-    dataset = ShardDataset(data_root, split=split or None)
-    positions = list(range(len(dataset)))[: max_samples or None]
-    samples = OccupancySamples(dataset, positions, ExportedQueries(export_root) if uses_queries else None)
-    metric = OccupancyMetric()
-    for i in range(len(samples)):
-        batch = OCCUPANCY.to_device(samples.collate([samples[i]]), device)
-        images, intrinsics = network_inputs(batch["images"], batch["intrinsics"], cfg.input_size)
-        out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"))
-        metric.update(out.logits.argmax(-1), batch["occupancy"])
-    return metric

@@ -3,7 +3,7 @@
     L = 10 · CE_w(logits, labels) + 1 · Lovász-softmax(softmax(logits), labels)
 
 (GaussianFormer's `OccupancyLoss`, docs/reference-model.md §2.8.) `logits` are the head's raw aggregated sums
-(sqs/model/occupancy_head.py), fed to both terms unscaled.
+(sqs/model/gaussian_to_voxel.py), fed to both terms unscaled.
 
 Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/occupancy.py), and the
 head's channel c is label c. GaussianFormer renumbers them (0 noise, 1-16 classes, 17 empty); its rules, in

@@ -6,7 +6,8 @@
 The loop is sqs/train/loop.py's (the one every fine-tuning head runs too): every worker builds the same model
 (same seed), DDP wraps it, each rank reads its strided slice of a (seed, epoch) permutation, `batch_size` is the
 global batch. A step here is: resize the images to `input_size`, forward, the reconstruction loss at the loss's
-render size (RGB and depth L1, sqs/train/loss.py), backward, clip, AdamW under the warm-up + cosine schedule.
+render size (RGB and depth L1, sqs/train/reconstruction_loss.py), backward, clip, AdamW under the warm-up +
+cosine schedule.
 Each logged step also gives the render's PSNR and the depth AbsRel; every `preview_every` steps rank 0 writes
 `previews/step_NNNNNN.png` (input | render | LiDAR depth | rendered depth).
 
@@ -27,16 +28,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import Tensor
 from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
 from sqs.data.preview import colorize_depth
+from sqs.data.resize import network_inputs
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
 from sqs.train import loop
-from sqs.train import loss as losses
-from sqs.train.loss import LossConfig, LossOutput, depth_abs_rel, psnr, reconstruction_loss
 from sqs.train.recipe import Recipe, resolve_preset
+from sqs.train.reconstruction_loss import LossConfig, LossOutput, depth_abs_rel, psnr, reconstruction_loss
 from sqs.train.run import WorkerEnv, launch, load_backbone
 
 PREVIEW_MIN_WIDTH = 176  # pixels per preview tile, at least
@@ -116,15 +116,6 @@ def collate(items: list[dict]) -> dict:
     return batch
 
 
-def network_inputs(images: Tensor, intrinsics: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
-    """(B,N,H,W,3) uint8 images and their (B,N,3,3) intrinsics at `size` (H', W'): as stored when the sizes
-    match, else antialiased bilinear resizes in [0, 1] with the intrinsics scaled to them."""
-    hw = tuple(images.shape[2:4])
-    if hw == tuple(size):
-        return images, intrinsics
-    return losses.resize_images(images, size), losses.scale_intrinsics(intrinsics, hw, size)
-
-
 # -- the head of the training loop ---------------------------------------------------------------------------
 
 
@@ -148,7 +139,7 @@ class ReconstructionSamples(Dataset):
 
 class Reconstruction(loop.Head):
     """Pre-training as a head of the training loop (sqs/train/loop.py): the SQS network, rendered into the
-    cameras and compared with the images and the LiDAR depth (sqs/train/loss.py)."""
+    cameras and compared with the images and the LiDAR depth (sqs/train/reconstruction_loss.py)."""
 
     name = "pretrain"
 

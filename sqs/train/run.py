@@ -13,7 +13,6 @@ the file holds each step once, from the attempt that counts.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import shutil

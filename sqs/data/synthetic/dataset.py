@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sqs.data.synthetic import occupancy, rig as rigs
+from sqs.data.synthetic import occupancy_labels, rig as rigs
 from sqs.data.synthetic.classes import attribute_name, visibility_token
 from sqs.data.synthetic.road import drivable_mask
 from sqs.data.synthetic.scene import SyntheticScene
@@ -211,7 +211,7 @@ class SceneWriter:
 
         lidar2global = scene.sensor2global(k, rigs.LIDAR)
         shapes, materials, _ = scene.shapes(k)
-        voxels = occupancy.voxelise(shapes[1:], [m.label for m in materials[1:]], scene.road, lidar2global)
+        voxels = occupancy_labels.voxelise(shapes[1:], [m.label for m in materials[1:]], scene.road, lidar2global)
         occupancy_file = self.root / OCCUPANCY_DIR / (Path(filename).name + ".npy")
         occupancy_file.parent.mkdir(parents=True, exist_ok=True)
         np.save(occupancy_file, voxels)

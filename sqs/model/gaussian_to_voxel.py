@@ -160,7 +160,7 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
     return _Splat.apply(means, cov_inv, opacities, semantics, centre, radius, lo, voxel_size, grid, pairs_per_chunk)
 
 
-class OccupancyHead(nn.Module):
+class GaussianToVoxel(nn.Module):
     """Gaussians with semantics -> voxel logits (B, X, Y, Z, 1 + S), channel 0 = empty (see the module docstring).
 
     Args:
@@ -187,7 +187,7 @@ class OccupancyHead(nn.Module):
 
     def forward(self, gaussians: Gaussians) -> Tensor:
         if gaussians.semantics is None:
-            raise ValueError("OccupancyHead: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
+            raise ValueError("GaussianToVoxel: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
         logits = []
         for b in range(gaussians.means.shape[0]):
             sem = splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],

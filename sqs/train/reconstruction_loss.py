@@ -25,9 +25,9 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
+from sqs.data.resize import resize_images, scale_intrinsics
 from sqs.model.gaussians import Gaussians
 from sqs.model.splat import RenderOutput, render
 
@@ -75,17 +75,6 @@ class LossOutput:
     target_depth: Tensor
 
 
-def resize_images(images: Tensor, size: Sequence[int]) -> Tensor:
-    """(B, N, H, W, 3) uint8 (0..255) or float ([0, 1]) -> (B, N, h, w, 3) float32 in [0, 1]."""
-    b, n, h_in, w_in = images.shape[:4]
-    x = images.flatten(0, 1).permute(0, 3, 1, 2).float()
-    if images.dtype == torch.uint8:
-        x = x / 255.0
-    if (h_in, w_in) != tuple(size):
-        x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
-    return x.permute(0, 2, 3, 1).unflatten(0, (b, n))
-
-
 def downsample_depth(depth: Tensor, size: Sequence[int], depth_range: Sequence[float] = (0.0, float("inf"))) -> Tensor:
     """Sparse depth maps (..., H, W) metres, 0 = none -> (..., h, w): the nearest valid depth per output pixel.
 
@@ -105,13 +94,6 @@ def downsample_depth(depth: Tensor, size: Sequence[int], depth_range: Sequence[f
     out.scatter_reduce_(-1, target.expand_as(values), values, reduce="amin")
     out = torch.where(torch.isinf(out), torch.zeros_like(out), out)
     return out.unflatten(-1, (h, w))
-
-
-def scale_intrinsics(intrinsics: Tensor, from_hw: Sequence[int], to_hw: Sequence[int]) -> Tensor:
-    """(..., 3, 3) pixels of a from_hw image -> the same cameras in pixels of a to_hw image (K[0] *= w'/w,
-    K[1] *= h'/h)."""
-    scale = intrinsics.new_tensor([to_hw[1] / from_hw[1], to_hw[0] / from_hw[0], 1.0])
-    return intrinsics * scale[:, None]
 
 
 def render_views(gaussians: Gaussians, intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int],

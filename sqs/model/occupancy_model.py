@@ -8,10 +8,10 @@ classes and the same construction), with a different anchor layout: each Gaussia
 (softplus) instead of a colour, as GaussianFormer-25600's anchors do. The occupancy model has its own anchors
 and decoder weights; what it can take from pre-training is
 - the backbone + FPN weights (`load_backbone`, the `backbone` and `sqs` variants), and
-- the frozen model's exported Gaussian queries (sqs/train/export.py), which the query interaction
+- the frozen model's exported Gaussian queries (sqs/infer/export.py), which the query interaction
   (sqs/model/interaction.py) lets each task query read from its k nearest pre-trained Gaussians (the `queries`
   and `sqs` variants).
-The head (occupancy_head.py) splats the last layer's Gaussians into voxel logits, channel c = SurroundOcc label c
+The head (gaussian_to_voxel.py) splats the last layer's Gaussians into voxel logits, channel c = SurroundOcc label c
 (0 empty). Only the last layer is supervised, as in GaussianFormer-25600.
 
 Where the interaction runs (`InteractionConfig.layers`, default: every decoder layer): inside each chosen layer,
@@ -28,10 +28,10 @@ from dataclasses import dataclass, field, replace
 from torch import Tensor, nn
 
 from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.model.gaussian_to_voxel import EMPTY_SCALAR_INIT, GaussianToVoxel
 from sqs.model.gaussians import Gaussians
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
 from sqs.model.interaction_config import InteractionConfig
-from sqs.model.occupancy_head import EMPTY_SCALAR_INIT, OccupancyHead
 from sqs.model.pretrainer import PRESETS, ModelConfig, SQSPretrainer
 
 NUM_SEMANTIC_CLASSES = 16  # SurroundOcc's classes 1..16; channel 0 (empty) comes from the head's empty Gaussian
@@ -40,8 +40,9 @@ NUM_SEMANTIC_CLASSES = 16  # SurroundOcc's classes 1..16; channel 0 (empty) come
 @dataclass(frozen=True)
 class OccupancyConfig:
     """net: the Gaussian network (a pretrainer.ModelConfig; its colour fields are ignored: occupancy Gaussians
-    carry semantics instead); interaction: the plug-in (one module per chosen decoder layer); empty_scalar_init: the head's empty-Gaussian weight (10);
-    pairs_per_chunk: the splatting's memory bound. The grid is SurroundOcc's, fixed."""
+    carry semantics instead); interaction: the plug-in (one module per chosen decoder layer); empty_scalar_init:
+    the splatting's empty-Gaussian weight (10); pairs_per_chunk: the splatting's memory bound. The grid is
+    SurroundOcc's, fixed."""
 
     net: ModelConfig = field(default_factory=lambda: replace(PRESETS["paper"], num_layers=4))
     interaction: InteractionConfig = InteractionConfig()
@@ -83,7 +84,7 @@ class OccupancyModel(nn.Module):
         self.net = SQSPretrainer(net)
         self.interactions = QueryInteractions(cfg.interaction, net.embed_dims, net.num_layers)
         self.placement = self.interactions.placement
-        self.head = OccupancyHead(POINT_CLOUD_RANGE[:3], VOXEL_SIZE, GRID, cfg.empty_scalar_init, cfg.pairs_per_chunk)
+        self.head = GaussianToVoxel(POINT_CLOUD_RANGE[:3], VOXEL_SIZE, GRID, cfg.empty_scalar_init, cfg.pairs_per_chunk)
 
     @property
     def backbone(self) -> nn.Module:

@@ -8,7 +8,8 @@ it is frozen, so this stage runs it once per sample and stores the results.
 Output folder:
     queries/<shard name>.zarr   one zarr v3 group per ingest shard, same name, same rows (row r = the shard's row r)
     backbone.pt                 the backbone + FPN weights (`backbone.*`, `fpn.*` keys, plain tensors)
-    config.json                 the pre-trained ModelConfig, input size, α_thresh, views, widths (see `read_config`)
+    config.json                 the pre-trained ModelConfig, input size, α_thresh, views, widths (see
+                                sqs/infer/exported_queries.py `read_config`, which reads them back)
 
 Arrays of one store (S samples, V views, K = the pre-trained model's Gaussian count, D its query width):
     count      int32   (S, V)           Gaussians kept (opacity >= α_thresh)
@@ -58,19 +59,14 @@ import zarr
 from zarr.codecs import ZstdCodec
 
 from sqs.data.dataset import ShardDataset
+from sqs.data.resize import network_inputs
 from sqs.data.shard import TMP_MARK, remove_stale_temporaries
-from sqs.model.interaction import PretrainedQueries, gaussian_params
+from sqs.infer.exported_queries import BACKBONE, CONFIG, FORMAT_VERSION, QUERIES_DIR, VIEWS
 from sqs.model.pretrainer import ModelConfig, SQSPretrainer
-from sqs.train.pretrain import network_inputs
 from sqs.train.recipe import as_tuples
 
-log = logging.getLogger("sqs.train.export")
+log = logging.getLogger("sqs.infer.export")
 
-FORMAT_VERSION = 1
-QUERIES_DIR = "queries"
-BACKBONE = "backbone.pt"
-CONFIG = "config.json"
-VIEWS = ("plain", "flipped")
 
 
 @dataclass
@@ -135,7 +131,6 @@ def _samples_by_shard(dataset_dir: Path) -> dict[str, list[int]]:
     return out
 
 
-PARAM_FIELDS = ("means", "scales", "quats", "opacities", "colors")  # what a g_k row is built from
 
 
 def _store_arrays(views: int, k: int, num_colors: int, dims: int) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -265,77 +260,3 @@ def _existing_summary(path: Path) -> dict:
     counts = zarr.open_group(str(path), mode="r")["count"][...].astype(np.float64)
     return {"samples": counts.shape[0], "kept_mean": float(counts.mean()), "kept_min": int(counts.min()),
             "kept_max": int(counts.max())}  # fmt: skip
-
-
-def read_config(export_dir: str | Path) -> dict:
-    """An export folder's config.json: model (ModelConfig fields), input_size, alpha_thresh, views,
-    feature_dims, param_dims, max_gaussians, pc_range, shards."""
-    path = Path(export_dir) / CONFIG
-    if not path.is_file():
-        raise FileNotFoundError(f"{export_dir}: no {CONFIG}; expected an export stage's output folder")
-    return json.loads(path.read_text())
-
-
-def mirror_y(means: np.ndarray, quats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Gaussians of the mirrored world (y -> -y): R' = F R F with F = diag(1, -1, 1), i.e. q' = (w, -x, y, -z)."""
-    return means * np.array([1, -1, 1], np.float32), quats * np.array([1, -1, 1, -1], np.float32)
-
-
-class ExportedQueries:
-    """Reads an export folder: `sample(shard, row, flipped)` -> one sample's kept Gaussians; `batch([...])` ->
-    PretrainedQueries padded to the batch's largest count. Stores open lazily, once per process."""
-
-    def __init__(self, export_dir: str | Path):
-        self.root = Path(export_dir)
-        self.config = read_config(self.root)
-        self.pc_range = tuple(self.config["pc_range"])
-        self.flip_views = "flipped" in self.config["views"]
-        self._groups: dict = {}
-        self._pid = os.getpid()
-
-    def _group(self, shard: str):
-        if self._pid != os.getpid():  # opened stores must not cross a fork into DataLoader workers
-            self._groups, self._pid = {}, os.getpid()
-        if shard not in self._groups:
-            path = self.root / QUERIES_DIR / shard
-            if not path.exists():
-                raise KeyError(f"{self.root}: no exported queries for shard {shard} (was the export run on this "
-                               f"dataset?)")  # fmt: skip
-            self._groups[shard] = zarr.open_group(str(path), mode="r")
-        return self._groups[shard]
-
-    def __getstate__(self):  # opened stores stay in their process (DataLoader workers, Ray)
-        return {**self.__dict__, "_groups": {}}
-
-    def sample(self, shard: str, row: int, flipped: bool = False, token: str | None = None) -> dict:
-        """{"means" (n, 3), "scales", "quats", "opacities" (n,), "colors" (n, C), "feats" (n, D), "index"}, numpy;
-        `token`, when given, is checked against the store's (the alignment with the shard)."""
-        g = self._group(shard)
-        if token is not None and g.attrs["tokens"][row] != token:
-            raise ValueError(f"{self.root}/{QUERIES_DIR}/{shard} row {row}: token {g.attrs['tokens'][row]}, the "
-                             f"dataset has {token}: the export is of another dataset")  # fmt: skip
-        view = 1 if flipped and self.flip_views else 0
-        n = int(g["count"][row, view])
-        out = {name: g[name][row, view, :n] for name in ("means", "scales", "quats", "opacities", "colors", "feats",
-                                                          "index")}  # fmt: skip
-        if flipped and not self.flip_views:
-            out["means"], out["quats"] = mirror_y(out["means"], out["quats"])
-        return out
-
-    def batch(self, samples: list[dict]) -> PretrainedQueries:
-        """PretrainedQueries (B, G = the largest count, at least 1) from `sample` results; float32 features."""
-        g = max(1, max(len(s["opacities"]) for s in samples))
-        b, d = len(samples), self.config["feature_dims"]
-        feats, params = torch.zeros(b, g, d), torch.zeros(b, g, self.config["param_dims"])
-        means, mask = torch.zeros(b, g, 3), torch.zeros(b, g, dtype=torch.bool)
-        for i, s in enumerate(samples):
-            n = len(s["opacities"])
-            if n == 0:
-                continue
-            t = {k: torch.from_numpy(np.asarray(s[k], np.float32)) for k in PARAM_FIELDS + ("feats",)}
-            m = t["means"]
-            feats[i, :n] = t["feats"]
-            params[i, :n] = gaussian_params(m, t["scales"], t["quats"], t["opacities"], t["colors"], self.pc_range)
-            means[i, :n], mask[i, :n] = m, True
-        return PretrainedQueries(feats=feats, params=params, means=means, mask=mask)
-
