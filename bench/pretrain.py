@@ -110,8 +110,8 @@ def bench_allreduce(repeats: int, folder: Path) -> dict:
 def bench_split(data: Path, repeats: int, threads: int) -> dict:
     from sqs.data.dataset import ShardDataset
     from sqs.model.pretrainer import SQSPretrainer
-    from sqs.train.reconstruction_loss import reconstruction_loss
     from sqs.train.optim import build_optimizer
+    from sqs.train.reconstruction_loss import reconstruction_loss
 
     torch.set_num_threads(threads)
     cfg = PretrainConfig(preset="demo")
@@ -153,7 +153,7 @@ def bench_split(data: Path, repeats: int, threads: int) -> dict:
     medians = {f"{k}_s": round(statistics.median(r[k] for r in rows), 4) for k in rows[0]}
     return {"bench": "pretrain_step_split", "preset": "demo", "threads": threads, "repeats": repeats,
             "input": list(cfg.input_size), "render": list(loss_cfg.render_size), "cameras": int(b["images"].shape[1]),
-            "gaussians": cfg.model["num_gaussians"], **medians}  # fmt: skip
+            "gaussians": cfg.model.num_gaussians, **medians}  # fmt: skip
 
 
 def main() -> None:

@@ -133,3 +133,40 @@ def test_weights_that_are_not_finite_are_never_checkpointed(tmp_path):
         checkpoint(WorkerEnv(report=lambda m, f: reported.append(f)), None, model,
                    torch.optim.AdamW(model.parameters()), None, 1, 0, {})  # fmt: skip
     assert reported == []
+
+
+def test_training_writes_tensorboard_events_beside_its_metrics(sample, tmp_path):
+    pytest.importorskip("tensorboard")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    loop.train(MeanDepth(), dataclasses.replace(RECIPE, steps=3), sample, None, tmp_path)
+    assert len(list(tmp_path.glob("events.out.tfevents.*"))) == 1  # in the folder of metrics.jsonl
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    losses = events.Scalars("loss")
+    assert [e.step for e in losses] == [1, 2, 3]
+    assert [e.value for e in losses] == pytest.approx([line["loss"] for line in lines(tmp_path)], rel=1e-6)
+    assert {"lr", "grad_norm", "nonfinite_steps"} <= set(events.Tags()["scalars"])
+
+
+def test_without_tensorboard_one_line_says_so_and_training_goes_on(sample, tmp_path, monkeypatch, caplog):
+    import builtins
+    import logging
+
+    from sqs.train import run
+
+    real_import = builtins.__import__
+
+    def without_tensorboard(name, *args, **kwargs):
+        if name.startswith("torch.utils.tensorboard"):
+            raise ImportError(f"No module named {name!r}")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", without_tensorboard)
+    monkeypatch.setattr(run, "_SAID_NO_TENSORBOARD", False)
+    with caplog.at_level(logging.INFO, logger="sqs.train.run"):
+        loop.train(MeanDepth(), dataclasses.replace(RECIPE, steps=2), sample, None, tmp_path / "a")
+        loop.train(MeanDepth(), dataclasses.replace(RECIPE, steps=2), sample, None, tmp_path / "b")
+    said = [r.getMessage() for r in caplog.records if "tensorboard" in r.getMessage()]
+    assert len(said) == 1 and "not installed" in said[0]
+    assert len(lines(tmp_path / "b")) == 2 and not list((tmp_path / "b").glob("events.out.tfevents.*"))

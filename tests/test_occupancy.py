@@ -397,8 +397,8 @@ def test_label_fractions_are_seeded_and_nested():
 def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp_path):
     import shutil
 
-    from sqs.train.checkpoint import read_checkpoint
     from sqs.infer.evaluate_occupancy import evaluate
+    from sqs.train.checkpoint import read_checkpoint
     from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig, read_finetuned
     from sqs.train.loop import train, write_output
     from sqs.train.run import WorkerEnv

@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
 from sqs.infer.exported_queries import BACKBONE, ExportedQueries
@@ -40,6 +39,7 @@ from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
 from sqs.train.run import load_backbone
+from sqs.train.samples import TrainingSamples
 
 DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch without denoising queries
 
@@ -102,43 +102,19 @@ PRESETS.update({
 # -- data ------------------------------------------------------------------------------------------------------
 
 
-class DetectionSamples(Dataset):
-    """Items of a ShardDataset subset with their training targets and, for the interaction, exported queries.
+class DetectionSamples(TrainingSamples):
+    """Training samples (sqs/train/samples.py) with their training targets (`make_targets`, in the detector's
+    `pc_range`) kept as lists, with the frames needed for global-frame results."""
 
-    Each item: the ShardDataset item plus "targets" (`make_targets`) and, when `queries` (an ExportedQueries) is
-    given, "pretrained": that sample's kept Gaussians, in the flipped view when the sample is flipped.
-    """
+    keep = ("targets", "lidar2ego", "ego2global")
 
-    def __init__(self, dataset: ShardDataset, indices: list[int], pc_range, queries: ExportedQueries | None = None):
-        self.dataset, self.indices, self.pc_range, self.queries = dataset, list(indices), tuple(pc_range), queries
+    def __init__(self, dataset: ShardDataset, positions: list[int], pc_range, exported=None):
+        super().__init__(dataset, positions, exported)
+        self.pc_range = tuple(pc_range)
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.dataset.set_epoch(epoch)
-
-    def __getitem__(self, position: int) -> dict:
-        index = self.indices[position]
-        item, row = self.dataset[index], self.dataset.rows[index]
+    def add(self, item: dict, row: dict) -> None:
         points = torch.as_tensor(row["box_num_lidar_pts"], dtype=torch.long)
         item["targets"] = make_targets(item["boxes"], self.pc_range, points)
-        if self.queries is not None:
-            item["pretrained"] = self.queries.sample(row["shard"], row["row"], bool(item["flipped"]), item["token"])
-        return item
-
-    def collate(self, items: list[dict]) -> dict:
-        """Stack images (B,N,H,W,3) uint8, intrinsics (B,N,3,3), cam2lidar (B,N,4,4); keep lists of targets,
-        tokens, lidar2ego, ego2global; pad the exported queries into one PretrainedQueries."""
-        batch = {"images": torch.stack([it["images"] for it in items])}
-        for k in ("intrinsics", "cam2lidar"):
-            batch[k] = torch.stack([it[k] for it in items]).float()
-        for k in ("targets", "lidar2ego", "ego2global"):
-            batch[k] = [it[k] for it in items]
-        batch["tokens"] = [it["token"] for it in items]
-        if self.queries is not None:
-            batch["pretrained"] = self.queries.batch([it["pretrained"] for it in items])
-        return batch
 
 
 class Detection(Head):

@@ -19,7 +19,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
@@ -33,6 +32,7 @@ from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import OccupancyLossConfig, occupancy_loss
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
 from sqs.train.run import load_backbone
+from sqs.train.samples import TrainingSamples
 
 # The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
 LAYOUT = {"has_color": False, "num_semantics": NUM_SEMANTIC_CLASSES, "sh_degree": None}
@@ -97,41 +97,14 @@ PRESETS.update({
 })  # fmt: skip
 
 
-class OccupancySamples(Dataset):
-    """Samples of a split (a subset of its positions) with their exported queries.
+class OccupancySamples(TrainingSamples):
+    """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too."""
 
-    Items: images (N,H,W,3) uint8, intrinsics, cam2lidar, occupancy (X,Y,Z) uint8, token, flipped, and
-    "queries" (the export's kept Gaussians of the same view) when `exported` is given.
-    """
+    stack = ("images", "intrinsics", "cam2lidar", "occupancy")
 
-    def __init__(self, dataset: ShardDataset, positions: list[int], exported: ExportedQueries | None = None):
-        self.dataset, self.positions, self.exported = dataset, positions, exported
-
-    def __len__(self) -> int:
-        return len(self.positions)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.dataset.set_epoch(epoch)
-
-    def __getitem__(self, i: int) -> dict:
-        position = self.positions[i]
-        item = self.dataset[position]
+    def add(self, item: dict, row: dict) -> None:
         if "occupancy" not in item:
             raise KeyError(f"{self.dataset.root}: sample {item['token']} has no occupancy labels")
-        if self.exported is not None:
-            row = self.dataset.rows[position]
-            item["queries"] = self.exported.sample(row["shard"], row["row"], item["flipped"], item["token"])
-        return item
-
-    def collate(self, items: list[dict]) -> dict:
-        """images (B,N,H,W,3), intrinsics, cam2lidar (float32), occupancy (B,X,Y,Z), tokens; "pretrained"
-        (PretrainedQueries padded to the batch) with an export."""
-        batch = {k: torch.stack([it[k] for it in items]) for k in ("images", "intrinsics", "cam2lidar", "occupancy")}
-        batch["intrinsics"], batch["cam2lidar"] = batch["intrinsics"].float(), batch["cam2lidar"].float()
-        batch["tokens"] = [it["token"] for it in items]
-        if self.exported is not None:
-            batch["pretrained"] = self.exported.batch([it["queries"] for it in items])
-        return batch
 
 
 class Occupancy(Head):

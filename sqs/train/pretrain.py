@@ -28,7 +28,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
 from sqs.data.preview import colorize_depth
@@ -38,6 +37,7 @@ from sqs.train import loop
 from sqs.train.recipe import Recipe, resolve_preset
 from sqs.train.reconstruction_loss import LossConfig, LossOutput, depth_abs_rel, psnr, reconstruction_loss
 from sqs.train.run import WorkerEnv, launch, load_backbone
+from sqs.train.samples import TrainingSamples
 
 PREVIEW_MIN_WIDTH = 176  # pixels per preview tile, at least
 
@@ -105,36 +105,15 @@ PRESETS.update({
 })  # fmt: skip
 
 
-# -- data ------------------------------------------------------------------------------------------------------
+# -- the head of the training loop -----------------------------------------------------------------------------
 
 
-def collate(items: list[dict]) -> dict:
-    """Stack what training uses: images (B,N,H,W,3) uint8, depth (B,N,H,W) metres, intrinsics (B,N,3,3),
-    cam2lidar (B,N,4,4); tokens: list of B sample tokens."""
-    batch = {k: torch.stack([it[k] for it in items]) for k in ("images", "depth", "intrinsics", "cam2lidar")}
-    batch["tokens"] = [it["token"] for it in items]
-    return batch
+class ReconstructionSamples(TrainingSamples):
+    """Training samples (sqs/train/samples.py) with their LiDAR depth maps stacked too; the camera matrices
+    stay in their stored precision."""
 
-
-# -- the head of the training loop ---------------------------------------------------------------------------
-
-
-class ReconstructionSamples(Dataset):
-    """The samples of `dataset` at `positions`, as the loop reads them (`collate` stacks a batch)."""
-
-    def __init__(self, dataset: ShardDataset, positions: list[int]):
-        self.dataset, self.positions = dataset, positions
-
-    def __len__(self) -> int:
-        return len(self.positions)
-
-    def set_epoch(self, epoch: int) -> None:
-        self.dataset.set_epoch(epoch)
-
-    def __getitem__(self, i: int) -> dict:
-        return self.dataset[self.positions[i]]
-
-    collate = staticmethod(collate)
+    stack = ("images", "depth", "intrinsics", "cam2lidar")
+    as_float = ()
 
 
 class Reconstruction(loop.Head):

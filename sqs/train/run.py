@@ -219,15 +219,26 @@ class StepLog:
 
 
 class RunLog:
-    """Rank 0's `metrics.jsonl` and `previews/` in a local folder, and their copies in checkpoint folders."""
+    """Rank 0's `metrics.jsonl` and `previews/` in a local folder, and their copies in checkpoint folders; the
+    same numbers as TensorBoard event files beside metrics.jsonl when tensorboard is installed (the
+    `tensorboard` extra), so `tensorboard --logdir <run root>` shows every training stage and branch of a run.
+
+    metrics.jsonl is the record (a restart puts the checkpoint's copy back); the event files only grow, so after
+    a restart they also hold the failed attempt's steps past the checkpoint."""
 
     def __init__(self, folder: str | Path):
         self.folder = Path(folder)
         (self.folder / PREVIEWS).mkdir(parents=True, exist_ok=True)
+        self.board = summary_writer(self.folder)
 
     def write(self, line: dict) -> None:
         with open(self.folder / METRICS, "a") as f:
             f.write(json.dumps(line) + "\n")
+        if self.board is not None:
+            for name, value in line.items():
+                if name != "step" and isinstance(value, (int, float)) and not isinstance(value, bool):
+                    self.board.add_scalar(name, value, line["step"])
+            self.board.flush()
 
     def preview(self, step: int, image: np.ndarray) -> None:
         """previews/step_NNNNNN.png from an (H, W, 3) uint8 RGB image."""
@@ -242,6 +253,24 @@ class RunLog:
     def restore(self, checkpoint: str | Path) -> None:
         """Put a checkpoint's metrics.jsonl (replacing lines written after it) and previews back."""
         copy_logs(checkpoint, self.folder)
+
+
+_SAID_NO_TENSORBOARD = False
+
+
+def summary_writer(folder: Path):
+    """torch.utils.tensorboard's SummaryWriter into `folder`, or None (saying so once per process) when the
+    tensorboard package is not installed."""
+    global _SAID_NO_TENSORBOARD
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        if not _SAID_NO_TENSORBOARD:
+            log.info("tensorboard is not installed (pip install 'sqs[tensorboard]'): metrics.jsonl only, no "
+                     "TensorBoard event files")  # fmt: skip
+            _SAID_NO_TENSORBOARD = True
+        return None
+    return SummaryWriter(log_dir=str(folder))
 
 
 def copy_logs(source: str | Path, dest: str | Path) -> None:
