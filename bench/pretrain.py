@@ -35,7 +35,8 @@ os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
 import torch  # noqa: E402
 
 from sqs.data.resize import network_inputs  # noqa: E402
-from sqs.train.pretrain import PretrainConfig, fit  # noqa: E402
+from sqs.train.pretrain import fit  # noqa: E402
+from sqs.train.pretrain_config import PretrainConfig  # noqa: E402
 
 
 def emit(**fields) -> None:

@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 
 from sqs.model.box_coder import decode_boxes, encode_boxes, grid_query_code, to_metric_code, to_query_code
-from sqs.model.detector import PRESETS, SparseBEVDetector
+from sqs.model.detector import SparseBEVDetector
+from sqs.model.detector_config import PRESETS
 from sqs.model.interaction import PretrainedQueries
 from sqs.model.sparsebev import ScaleAdaptiveSelfAttention, sample_one_view, sample_points
 from sqs.train.detection_loss import DetectionLoss, make_targets
@@ -263,10 +264,13 @@ def test_fit_the_sqs_variant_and_evaluate(synthetic_shards, tmp_path):
 
     from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras
     from sqs.eval.nuscenes_json import check_results
-    from sqs.infer.export import ExportConfig, export
+    from sqs.infer.export import export
+    from sqs.infer.export_config import ExportConfig
     from sqs.infer.predict_detection import predict
-    from sqs.model.pretrainer import ModelConfig, SQSPretrainer
-    from sqs.train.finetune_detection import DETECTION, DetectionFinetuneConfig, load_trained
+    from sqs.model.pretrainer import SQSPretrainer
+    from sqs.model.pretrainer_config import ModelConfig
+    from sqs.train.finetune_detection import DETECTION, load_trained
+    from sqs.train.finetune_detection_config import DetectionFinetuneConfig
     from sqs.train.loop import fit
 
     pre = tmp_path / "pretrain"

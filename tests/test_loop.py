@@ -12,8 +12,9 @@ from torch import nn
 
 from sqs.data.dataset import ShardDataset
 from sqs.train import loop
-from sqs.train.pretrain import PRESETS as PRETRAIN_PRESETS
 from sqs.train.pretrain import ReconstructionSamples, train
+from sqs.train.pretrain_config import PRESETS as PRETRAIN_PRESETS
+from sqs.train.pretrain_config import PretrainConfig
 from sqs.train.recipe import Recipe
 from sqs.train.run import METRICS, NonFiniteError, WorkerEnv, checkpoint
 
@@ -109,9 +110,8 @@ def test_skip_nonfinite_skips_and_counts_the_step_and_logs_nan_as_nan(sample, tm
 def test_pretraining_fails_on_a_nan_loss_by_name(sample, tmp_path, monkeypatch):
     from sqs.train import pretrain
 
-    cfg = pretrain.PretrainConfig(preset="demo", steps=3, batch_size=1, input_size=(64, 176), warmup_steps=1,
-                                  model={"num_gaussians": 50, "embed_dims": 32, "ffn_dims": 64},
-                                  loss={"render_size": (16, 44)})  # fmt: skip
+    cfg = PretrainConfig(preset="demo", steps=3, batch_size=1, input_size=(64, 176), warmup_steps=1,
+                         model={"num_gaussians": 50, "embed_dims": 32, "ffn_dims": 64}, loss={"render_size": (16, 44)})
     real, calls = pretrain.reconstruction_loss, []
 
     def poisoned(*args, **kwargs):

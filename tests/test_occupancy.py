@@ -23,7 +23,8 @@ from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
-from sqs.model.pretrainer import PRESETS, SQSPretrainer
+from sqs.model.pretrainer import SQSPretrainer
+from sqs.model.pretrainer_config import PRESETS
 from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
                                       occupancy_loss)  # fmt: skip
 
@@ -298,7 +299,8 @@ PRE_NET = replace(PRESETS["demo"], depth=18, embed_dims=32, ffn_dims=64, num_gau
 @pytest.fixture(scope="module")
 def exported(ray_session, tmp_path_factory):
     """(dataset folder, pretrain folder, export folder, export summary) with a random 'pre-trained' model."""
-    from sqs.infer.export import ExportConfig, export
+    from sqs.infer.export import export
+    from sqs.infer.export_config import ExportConfig
 
     root = tmp_path_factory.mktemp("occupancy")
     data = write_dataset(root / "dataset")
@@ -367,7 +369,8 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
 
 
 def test_each_mode_takes_what_it_should_from_pre_training(exported):
-    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig
+    from sqs.train.finetune_occupancy import OCCUPANCY
+    from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 
     _, _, out, _ = exported
     pretrained = torch.load(out / "backbone.pt", weights_only=True)
@@ -399,7 +402,8 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
 
     from sqs.infer.evaluate_occupancy import evaluate
     from sqs.train.checkpoint import read_checkpoint
-    from sqs.train.finetune_occupancy import OCCUPANCY, OccupancyFinetuneConfig, read_finetuned
+    from sqs.train.finetune_occupancy import OCCUPANCY, read_finetuned
+    from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
     from sqs.train.loop import train, write_output
     from sqs.train.run import WorkerEnv
 

@@ -8,10 +8,11 @@ import torch
 
 from sqs.data.resize import scale_intrinsics
 from sqs.model.gaussians import AnchorLayout, GaussianAnchors, Gaussians, decode_anchor
-from sqs.model.pretrainer import PRESETS, ModelConfig, SQSPretrainer
+from sqs.model.pretrainer import SQSPretrainer
+from sqs.model.pretrainer_config import PRESETS, ModelConfig
 from sqs.model.splat import render
-from sqs.train.reconstruction_loss import (LossConfig, depth_abs_rel, downsample_depth, psnr, reconstruction_loss,
-                                           render_views)  # fmt: skip
+from sqs.train.reconstruction_loss import depth_abs_rel, downsample_depth, psnr, reconstruction_loss, render_views
+from sqs.train.reconstruction_loss_config import LossConfig
 
 OPTICAL_TO_LIDAR = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 PC_RANGE = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)

@@ -23,99 +23,25 @@ attention mask keeps the matching queries from seeing them and the groups from s
 (sqs/train/detection_loss.py) asks each to recover its box.
 
 Everything 3D is in the sample's LiDAR frame; boxes are SparseBEV's 10-number code (sqs/model/box_coder.py).
-Configuration is plain data (`DetectorConfig`); `PRESETS` holds the named ones. Departures from SparseBEV:
-single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no GridMask or colour
-augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm where SparseBEV
-trains the BatchNorm affine parameters with fixed statistics.
+Configuration is plain data (`DetectorConfig`, sqs/model/detector_config.py, with `PRESETS`, the named ones).
+Departures from SparseBEV: single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no
+GridMask or colour augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm
+where SparseBEV trains the BatchNorm affine parameters with fixed statistics.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from sqs.model.box_coder import CODE_SIZE, decode_boxes, grid_query_code, to_metric_code, to_query_code
 from sqs.model.deformable import lidar_to_image
-from sqs.model.fpn import PAPER_STRIDES
+from sqs.model.detector_config import DetectorConfig
 from sqs.model.image_encoder import ImageEncoder
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
-from sqs.model.interaction_config import InteractionConfig
 from sqs.model.sparsebev import SparseBEVLayer
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
-    (`configs/r50_nuimg_704x256.py`).
-
-    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels).
-    Queries and decoder:
-        embed_dims D (256); num_queries Q (900, a square: a 30 x 30 BEV grid); num_layers (6) and share_layers
-        (one set of weights for every step); num_heads and attn_dropout of SASA (8, 0.1); num_groups G and
-        num_points P of the adaptive sampling (4, 4); mixing_out_points (128); ffn_dims, ffn_dropout (512, 0.1).
-    Boxes: num_classes (10, DETECTION_CLASSES); pc_range, metres, LiDAR frame (the centre range of the queries:
-        ±51.2 m, z -5..3); post_center_range: detections outside it are dropped (±61.2 m, z -10..10);
-        max_detections (300 highest (query, class) scores) and score_threshold (0.05) at inference.
-    Denoising: denoising_groups (10; 0 turns it off), dn_box_noise (0.5), dn_label_noise (0.5).
-    Query interaction (SQS): interaction, an InteractionConfig (sqs/model/interaction_config.py; off by default,
-        one module shared by every decoder step, as the steps share their weights).
-    Input: image_size (H, W), the ingest size the preset expects; any size works.
-    """
-
-    depth: int = 50
-    backbone_norm: str = "frozen"
-    frozen_stages: int = 1
-    fpn_strides: tuple[int, ...] = PAPER_STRIDES
-    embed_dims: int = 256
-    num_queries: int = 900
-    num_layers: int = 6
-    share_layers: bool = True
-    num_heads: int = 8
-    attn_dropout: float = 0.1
-    num_groups: int = 4
-    num_points: int = 4
-    mixing_out_points: int = 128
-    ffn_dims: int = 512
-    ffn_dropout: float = 0.1
-    num_classes: int = 10
-    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
-    post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
-    max_detections: int = 300
-    score_threshold: float = 0.05
-    denoising_groups: int = 10
-    dn_box_noise: float = 0.5
-    dn_label_noise: float = 0.5
-    interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
-    image_size: tuple[int, int] = (256, 704)
-
-    def __post_init__(self):
-        grid = round(self.num_queries**0.5)
-        if self.num_queries < 1 or grid * grid != self.num_queries:
-            raise ValueError(f"num_queries: the queries start on a square BEV grid, expected a square number "
-                             f"(e.g. 900 = 30 x 30, 196, 225), got {self.num_queries}")  # fmt: skip
-        for name, divisor in (("num_heads", self.num_heads), ("num_groups", self.num_groups)):
-            if self.embed_dims % divisor:
-                raise ValueError(f"embed_dims ({self.embed_dims}) must divide by {name} ({divisor})")
-
-
-PRESETS: dict[str, DetectorConfig] = {
-    "paper": DetectorConfig(),
-    # SparseBEV R101 1408 x 512 (the paper's second row) with its 5 FPN levels; the fifth comes from this FPN's
-    # stride-2 extra conv where mmdet's FPN (no extra convs) max-pools the stride-32 output.
-    "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), image_size=(512, 1408)),
-    # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps.
-    "demo": DetectorConfig(depth=18, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
-                           ffn_dims=256, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
-                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
-    # Tests and the smoke pipeline: tiny everything.
-    "tiny": DetectorConfig(depth=18, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
-                           ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
-                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
-                           denoising_groups=2, image_size=(64, 176),
-                           interaction=InteractionConfig(k=8, num_heads=4, shared=True, param_dims=14)),
-}  # fmt: skip
 
 
 @dataclass

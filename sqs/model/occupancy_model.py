@@ -32,7 +32,8 @@ from sqs.model.gaussian_to_voxel import EMPTY_SCALAR_INIT, GaussianToVoxel
 from sqs.model.gaussians import Gaussians
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
 from sqs.model.interaction_config import InteractionConfig
-from sqs.model.pretrainer import PRESETS, ModelConfig, SQSPretrainer
+from sqs.model.pretrainer import SQSPretrainer
+from sqs.model.pretrainer_config import PRESETS, ModelConfig
 
 NUM_SEMANTIC_CLASSES = 16  # SurroundOcc's classes 1..16; channel 0 (empty) comes from the head's empty Gaussian
 

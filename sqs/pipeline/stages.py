@@ -14,11 +14,11 @@ in when this module is imported.
 from dataclasses import dataclass
 from functools import partial
 
-from sqs.infer.export import ExportConfig
+from sqs.infer.export_config import ExportConfig
 from sqs.pipeline.context import StageContext
-from sqs.train.finetune_detection import DetectionFinetuneConfig
-from sqs.train.finetune_occupancy import OccupancyFinetuneConfig as FinetuneConfig  # the class's new name
-from sqs.train.pretrain import PretrainConfig
+from sqs.train.finetune_detection_config import DetectionFinetuneConfig
+from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig as FinetuneConfig  # the class's new name
+from sqs.train.pretrain_config import PretrainConfig
 
 # Where each stage puts its data inside its output folder (beside the executor's manifest.json).
 SYNTH_DIR = "nuscenes"  # a nuScenes-layout dataset

@@ -19,8 +19,9 @@ is this loop's, the same for every head:
 - rank 0's metrics.jsonl (and TensorBoard events), previews/, and Ray Train checkpoints with resume
   (sqs.train.run); the `fail_at_step` test hook.
 
-`fit` (for the fine-tuning heads; pre-training's own fit writes its config.json) writes model.pt (the state dict, checked finite), config.json ({"finetune": the resolved configuration,
-"model": the model's configuration, "world_size", "use_gpu"}), metrics.jsonl and labelled_samples.json.
+`fit` (for the fine-tuning heads; pre-training's own fit writes its config.json) writes model.pt (the state dict,
+checked finite), config.json ({"finetune": the resolved configuration, "model": the model's configuration,
+"world_size", "use_gpu"}), metrics.jsonl and labelled_samples.json.
 """
 
 from __future__ import annotations

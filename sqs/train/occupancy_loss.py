@@ -21,11 +21,11 @@ our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of clas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from sqs.train.occupancy_loss_config import OccupancyLossConfig
 
 EMPTY = 0
 NOISE = 255
@@ -39,15 +39,6 @@ def class_weights() -> Tensor:
     w = torch.tensor(GAUSSIANFORMER_CLASS_WEIGHTS, dtype=torch.float64)
     w = len(w) * w / w.sum()
     return torch.cat([w[17:], w[1:17]]).float()
-
-
-@dataclass(frozen=True)
-class OccupancyLossConfig:
-    """ce_weight, lovasz_weight: GaussianFormer's 10 and 1; class_weighted: use `class_weights()` in CE."""
-
-    ce_weight: float = 10.0
-    lovasz_weight: float = 1.0
-    class_weighted: bool = True
 
 
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:

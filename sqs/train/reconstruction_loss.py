@@ -30,35 +30,8 @@ from torch import Tensor
 from sqs.data.resize import resize_images, scale_intrinsics
 from sqs.model.gaussians import Gaussians
 from sqs.model.splat import RenderOutput, render
+from sqs.train.reconstruction_loss_config import LossConfig
 
-OBJECTIVES = ("rgb", "depth", "both")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
-    depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
-    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
-
-    objective: str = "both"
-    rgb_weight: float = 1.0
-    depth_weight: float = 0.05
-    render_size: tuple[int, int] = (432, 800)
-    depth_range: tuple[float, float] = (1.0, 50.0)
-    near: float = 0.1
-    far: float = 64.0
-    backend: str = "auto"
-
-    def __post_init__(self):
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {self.objective!r}")
-
-
-# Render sizes of the two model presets (sqs.model.pretrainer.PRESETS): half of 864 x 1600, a quarter of 256 x 704.
-PRESETS: dict[str, LossConfig] = {
-    "paper": LossConfig(render_size=(432, 800)),
-    "demo": LossConfig(render_size=(64, 176)),
-}
 
 
 @dataclass

@@ -1,0 +1,16 @@
+"""The occupancy loss's configuration (OccupancyLossConfig); no torch here. The loss is
+sqs/train/occupancy_loss.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class OccupancyLossConfig:
+    """ce_weight, lovasz_weight: GaussianFormer's 10 and 1; class_weighted: use `class_weights()` in CE."""
+
+    ce_weight: float = 10.0
+    lovasz_weight: float = 1.0
+    class_weighted: bool = True

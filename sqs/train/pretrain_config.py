@@ -1,0 +1,74 @@
+"""Pre-training's configuration (PretrainConfig, a Recipe) and its named presets, each a complete value; no
+torch here (a stage's parameters are read whenever a pipeline is loaded). The run is sqs/train/pretrain.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sqs.model.pretrainer_config import ModelConfig
+from sqs.train.recipe import Recipe, resolve_preset
+from sqs.train.reconstruction_loss_config import LossConfig
+
+
+@dataclass(frozen=True)
+class PretrainConfig(Recipe):
+    """A Recipe (sqs/train/recipe.py: optimiser, schedule, length, batch, checkpoints, seeds, the share of the
+    samples used) and pre-training's own fields; a field left None is the preset's (PRESETS, "demo" or "paper").
+    The worker count comes from the pipeline's `train` table.
+
+    model: the network (a ModelConfig; a table sets some fields over the preset's, e.g. {num_gaussians = 500}).
+    loss: the reconstruction loss (a LossConfig: objective, weights, render_size, ...), likewise.
+    input_size: (H, W) pixels the images are resized to before the network (intrinsics scaled with them);
+        the loss's targets still come from the stored images.
+    preview_every: steps between render previews (the last step always writes one); preview_cameras: cameras
+        of the first sample shown per preview.
+    """
+
+    preset: str = "demo"
+    model: ModelConfig | None = None
+    loss: LossConfig | None = None
+    input_size: tuple[int, int] | None = None
+    preview_every: int | None = None
+    preview_cameras: int | None = None
+
+    def __post_init__(self):
+        resolve_preset(self, PRESETS, "pretrain", nested=("model", "loss"))
+        self.check_recipe("pretrain")
+        if self.preview_every < 1:
+            raise ValueError(f"pretrain.preview_every: expected at least 1, got {self.preview_every}")
+
+    def model_config(self) -> ModelConfig:
+        return self.model
+
+    def loss_config(self) -> LossConfig:
+        return self.loss
+
+
+PRESETS: dict[str, PretrainConfig] = {}  # filled below, each a complete value
+PRESETS.update({
+    # The paper's schedule (docs/reference-model.md §2.11, §3.3): ResNet-101, K = 25,600, 864 x 1600 rendered at
+    # 432 x 800, 20 epochs at a global batch of 8, AdamW 2e-4 with the backbone at 0.1x, 500 warm-up steps.
+    "paper": PretrainConfig(
+        preset="paper", model=ModelConfig(), loss=LossConfig(render_size=(432, 800)), backbone_weights="",
+        input_size=(864, 1600), split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0,
+        batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
+        clip_grad_norm=35.0, backbone_lr_mult=0.1, checkpoint_every=2000, preview_every=1000, preview_cameras=3,
+        log_every=10, seed=0, flip_prob=0.5, loader_workers=2, fail_at_step=0, skip_nonfinite=0,
+    ),
+    # Minutes on 2 CPU cores: the demo model (ResNet-18, D = 64) with 2,000 Gaussians on 128 x 352 inputs
+    # (the 256 x 704 shards halved), rendered at 64 x 176; 200 steps of 2 samples, one per worker. Measured
+    # (bench/pretrain.py, 1 thread per worker): about 2.5 s per step on 2 workers, so about 8 minutes; the full
+    # 256 x 704 input with 3,000 Gaussians took about 5 s per sample-step. The backbone starts from random
+    # weights, so it trains at the full LR; the short run gets a short warm-up and a higher peak.
+    "demo": PretrainConfig(
+        preset="demo", model=ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64,
+                                         num_gaussians=2000, sh_degree=None, scale_range=(0.1, 2.0), ffn_dims=256,
+                                         image_size=(128, 352)),
+        loss=LossConfig(render_size=(64, 176)), backbone_weights="", input_size=(128, 352), split="train",
+        label_fraction=1.0, label_seed=0, steps=200, epochs=0.0, batch_size=2, lr=1e-3, warmup_steps=30,
+        warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=1.0,
+        checkpoint_every=50, preview_every=25, preview_cameras=3, log_every=1, seed=0, flip_prob=0.5,
+        loader_workers=0, fail_at_step=0, skip_nonfinite=0,
+    ),
+})  # fmt: skip

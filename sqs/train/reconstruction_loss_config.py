@@ -1,0 +1,30 @@
+"""The reconstruction loss's configuration (LossConfig); no torch here (pre-training's presets,
+sqs/train/pretrain_config.py, hold their render sizes). The loss is
+sqs/train/reconstruction_loss.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+OBJECTIVES = ("rgb", "depth", "both")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
+    depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
+    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
+
+    objective: str = "both"
+    rgb_weight: float = 1.0
+    depth_weight: float = 0.05
+    render_size: tuple[int, int] = (432, 800)
+    depth_range: tuple[float, float] = (1.0, 50.0)
+    near: float = 0.1
+    far: float = 64.0
+    backend: str = "auto"
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {self.objective!r}")
