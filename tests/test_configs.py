@@ -24,3 +24,19 @@ def test_config_defaults_equal_the_constants_they_name():
     assert ModelConfig().fixed_points == FIXED_KEY_POINTS and ModelConfig().fpn_strides == PAPER_STRIDES
     assert DetectorConfig().fpn_strides == PAPER_STRIDES and LAYOUT["num_semantics"] == NUM_SEMANTIC_CLASSES
     assert InteractionConfig().param_dims == param_dims(16)
+
+
+def test_a_loader_that_builds_nested_tables_itself_starts_from_the_named_preset():
+    import dataclasses
+
+    from sqs.train.finetune_occupancy_config import PRESETS, OccupancyFinetuneConfig
+    from sqs.train.recipe import Recipe, preset_base
+
+    table = {"preset": "paper", "steps": 2, "model": {"num_gaussians": 100}}
+    base = preset_base(OccupancyFinetuneConfig, table)
+    assert base is PRESETS["paper"] and preset_base(OccupancyFinetuneConfig, {}) is PRESETS["demo"]
+    assert preset_base(OccupancyFinetuneConfig, {"preset": "huge"}) is None and preset_base(Recipe, {}) is None
+    # The table applied field by field on top of the preset gives what the constructor resolves.
+    loaded = dataclasses.replace(base, steps=2, model=dataclasses.replace(base.model, num_gaussians=100))
+    assert loaded == OccupancyFinetuneConfig(**table)
+    assert OccupancyFinetuneConfig(**dataclasses.asdict(loaded)) == loaded  # the resolved value is a fixed point

@@ -31,7 +31,7 @@ class DetectionFinetuneConfig(Recipe):
     offset_lr_mult: float | None = None
 
     def __post_init__(self):
-        resolve_preset(self, PRESETS, "finetune_detection", nested=("model",))
+        resolve_preset(self, "finetune_detection", nested=("model",))
         if isinstance(self.model.interaction, dict):  # a nested table of the model's table
             interaction = InteractionConfig(**as_tuples(self.model.interaction))
             object.__setattr__(self, "model", dataclasses.replace(self.model, interaction=interaction))
@@ -48,6 +48,7 @@ class DetectionFinetuneConfig(Recipe):
 
 
 PRESETS: dict[str, DetectionFinetuneConfig] = {}  # filled below, each a complete value
+DetectionFinetuneConfig.presets = PRESETS
 _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.01, clip_grad_norm=35.0,
                backbone_weights="", offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0)
 PRESETS.update({

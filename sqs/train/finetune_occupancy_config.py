@@ -37,7 +37,7 @@ class OccupancyFinetuneConfig(Recipe):
     input_size: tuple[int, int] | None = None
 
     def __post_init__(self):
-        resolve_preset(self, PRESETS, "finetune_occupancy", nested=("model", "interaction", "loss"))
+        resolve_preset(self, "finetune_occupancy", nested=("model", "interaction", "loss"))
         check_mode(self.mode, "finetune_occupancy")
         wrong = [k for k, v in LAYOUT.items() if getattr(self.model, k) != v]
         if wrong:
@@ -46,6 +46,7 @@ class OccupancyFinetuneConfig(Recipe):
 
 
 PRESETS: dict[str, OccupancyFinetuneConfig] = {}  # filled below, each a complete value
+OccupancyFinetuneConfig.presets = PRESETS
 _DEMO_NET = ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64, num_gaussians=1000,
                         sh_degree=None, has_color=False, num_semantics=16, scale_range=(0.08, 1.0),
                         ffn_dims=256, image_size=(256, 704))  # fmt: skip

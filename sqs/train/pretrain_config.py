@@ -33,7 +33,7 @@ class PretrainConfig(Recipe):
     preview_cameras: int | None = None
 
     def __post_init__(self):
-        resolve_preset(self, PRESETS, "pretrain", nested=("model", "loss"))
+        resolve_preset(self, "pretrain", nested=("model", "loss"))
         self.check_recipe("pretrain")
         if self.preview_every < 1:
             raise ValueError(f"pretrain.preview_every: expected at least 1, got {self.preview_every}")
@@ -46,6 +46,7 @@ class PretrainConfig(Recipe):
 
 
 PRESETS: dict[str, PretrainConfig] = {}  # filled below, each a complete value
+PretrainConfig.presets = PRESETS
 PRESETS.update({
     # The paper's schedule (docs/reference-model.md §2.11, §3.3): ResNet-101, K = 25,600, 864 x 1600 rendered at
     # 432 x 800, 20 epochs at a global batch of 8, AdamW 2e-4 with the backbone at 0.1x, 500 warm-up steps.

@@ -7,10 +7,12 @@
 A run's configuration is its recipe plus what its model needs; the recipe's fields are the same names with the
 same meaning in every stage (`pretrain.lr`, `finetune_occupancy.lr`, `finetune_detection.lr`).
 
-Presets. Each configuration class has named presets, every one a complete value (every field set, nested tables
-included) written out in one place (the PRESETS of its module). A configuration names one (`preset = "demo"`) and
-sets what differs; a field it leaves out (None) is the preset's, so a preset is the one place to read a run's
-values from (`sqs config PIPELINE.toml STAGE` prints them with where each came from). After construction every
+Presets. Each configuration class has named presets (its `presets`, the PRESETS of its module), every one a
+complete value (every field set, nested tables included) written out in one place. A configuration names one
+(`preset = "demo"`) and sets what differs; a field it leaves out (None) is the preset's, so a preset is the one
+place to read a run's values from (`sqs config PIPELINE.toml STAGE` prints them with where each came from). A
+pipeline loader that builds nested dataclass tables itself starts from `preset_base(cls, table)`, so that
+`model = { num_gaussians = 600 }` changes that field of the preset's model and keeps the rest. After construction every
 field is concrete, and the resolved value is a fixed point: building it again from `dataclasses.asdict` of
 itself gives it back (the stage's cache key hashes it).
 
@@ -22,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,8 @@ class Recipe:
         step; counted as `nonfinite_steps` in the metrics); 0 = the first one fails the run, naming the step,
         the term and the batch's samples.
     """
+
+    presets: ClassVar[dict] = {}  # each configuration class's own: name -> complete value
 
     preset: str = ""
     split: str | None = None
@@ -118,10 +123,12 @@ def replace_fields(base, changes, where: str):
     return dataclasses.replace(base, **as_tuples(changes))
 
 
-def resolve_preset(cfg, presets: dict, where: str, nested: tuple[str, ...] = ()) -> None:
-    """Fill the frozen dataclass `cfg` from its preset: each field left None takes the preset's value, each
-    field in `nested` (a dataclass-typed table) is the preset's value with `cfg`'s changes on top. A preset
-    (built with every field set) resolves to itself. Errors name `where` and the field."""
+def resolve_preset(cfg, where: str, nested: tuple[str, ...] = ()) -> None:
+    """Fill the frozen dataclass `cfg` from its preset (`type(cfg).presets[cfg.preset]`): each field left None
+    takes the preset's value, each field in `nested` (a dataclass-typed table) given as a dict of changes is the
+    preset's value with them on top. A preset (built with every field set) resolves to itself. Errors name
+    `where` and the field."""
+    presets = type(cfg).presets
     if cfg.preset not in presets:
         if all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg)):
             return  # building a preset itself: complete already
@@ -137,3 +144,15 @@ def resolve_preset(cfg, presets: dict, where: str, nested: tuple[str, ...] = ())
         elif isinstance(value, list):
             value = as_tuples(value)
         object.__setattr__(cfg, f.name, value)
+
+
+def preset_base(cls, table: dict):
+    """For a pipeline loader: the complete value a stage's table of the configuration class `cls` starts from,
+    i.e. its named preset (the table's `preset`, else the class's default), on which the table's fields and
+    nested tables are applied field by field; None for a class without presets or an unknown name (the class
+    then refuses the name itself)."""
+    presets = getattr(cls, "presets", None)
+    if not presets:
+        return None
+    default = next((f.default for f in dataclasses.fields(cls) if f.name == "preset"), "")
+    return presets.get(table.get("preset", default))
