@@ -40,6 +40,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
+from sqs.infer.exported_queries import read_config
 from sqs.train.checkpoint import step_seed
 from sqs.train.labels import label_subset, write_label_subset
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
@@ -116,8 +117,8 @@ class InjectedFailure(RuntimeError):
 
 
 def read_export_config(export_dir: str | Path | None) -> dict | None:
-    """The export's config.json (sqs/infer/export.py), or None without an export folder."""
-    return json.loads((Path(export_dir) / "config.json").read_text()) if export_dir else None
+    """The export's config.json (sqs/infer/exported_queries.py `read_config`), or None without an export folder."""
+    return read_config(export_dir) if export_dir else None
 
 
 def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Path | None = None,
