@@ -34,7 +34,9 @@ os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
 
 import torch  # noqa: E402
 
-from sqs.train.pretrain import PretrainConfig, fit, network_inputs  # noqa: E402
+from sqs.data.resize import network_inputs  # noqa: E402
+from sqs.train.pretrain import fit  # noqa: E402
+from sqs.train.pretrain_config import PretrainConfig  # noqa: E402
 
 
 def emit(**fields) -> None:
@@ -109,8 +111,8 @@ def bench_allreduce(repeats: int, folder: Path) -> dict:
 def bench_split(data: Path, repeats: int, threads: int) -> dict:
     from sqs.data.dataset import ShardDataset
     from sqs.model.pretrainer import SQSPretrainer
-    from sqs.train.loss import reconstruction_loss
     from sqs.train.optim import build_optimizer
+    from sqs.train.reconstruction_loss import reconstruction_loss
 
     torch.set_num_threads(threads)
     cfg = PretrainConfig(preset="demo")
@@ -152,7 +154,7 @@ def bench_split(data: Path, repeats: int, threads: int) -> dict:
     medians = {f"{k}_s": round(statistics.median(r[k] for r in rows), 4) for k in rows[0]}
     return {"bench": "pretrain_step_split", "preset": "demo", "threads": threads, "repeats": repeats,
             "input": list(cfg.input_size), "render": list(loss_cfg.render_size), "cameras": int(b["images"].shape[1]),
-            "gaussians": cfg.model["num_gaussians"], **medians}  # fmt: skip
+            "gaussians": cfg.model.num_gaussians, **medians}  # fmt: skip
 
 
 def main() -> None:

@@ -17,12 +17,14 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.ingest import SAMPLES_SCHEMA
 from sqs.data.occupancy import GRID
 from sqs.data.shard import write_shard
-from sqs.eval.occupancy import OccupancyMetric
+from sqs.eval.occupancy_metric import OccupancyMetric
+from sqs.model.gaussian_to_voxel import GaussianToVoxel, inverse_covariance, splat_semantics
 from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
-from sqs.model.occupancy import OCCUPANCY_PRESETS, InteractionConfig, OccupancyConfig, OccupancyModel
-from sqs.model.occupancy_head import OccupancyHead, inverse_covariance, splat_semantics
-from sqs.model.pretrainer import PRESETS, SQSPretrainer
+from sqs.model.interaction_config import InteractionConfig
+from sqs.model.occupancy_model import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
+from sqs.model.pretrainer import SQSPretrainer
+from sqs.model.pretrainer_config import PRESETS
 from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
                                       occupancy_loss)  # fmt: skip
 
@@ -85,7 +87,7 @@ def test_splatting_gradients_are_exact():
 def test_the_head_adds_a_learnable_empty_gaussian_to_channel_zero():
     torch.manual_seed(2)
     grid, pc_min = (8, 8, 4), (-2.0, -2.0, -1.0)
-    head = OccupancyHead(pc_min, 0.5, grid)
+    head = GaussianToVoxel(pc_min, 0.5, grid)
     means, scales, quats, opacities, semantics = random_gaussians(5, (4.0, 4.0, 2.0), pc_min, 0.6, torch.float32, 16)
     g = Gaussians(means[None], quats[None], scales[None], opacities[None], None, semantics[None])
     logits = head(g)
@@ -297,7 +299,8 @@ PRE_NET = replace(PRESETS["demo"], depth=18, embed_dims=32, ffn_dims=64, num_gau
 @pytest.fixture(scope="module")
 def exported(ray_session, tmp_path_factory):
     """(dataset folder, pretrain folder, export folder, export summary) with a random 'pre-trained' model."""
-    from sqs.train.export import ExportConfig, export
+    from sqs.infer.export import export
+    from sqs.infer.export_config import ExportConfig
 
     root = tmp_path_factory.mktemp("occupancy")
     data = write_dataset(root / "dataset")
@@ -320,7 +323,7 @@ def exported(ray_session, tmp_path_factory):
 
 def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
     from sqs.data.dataset import flip_sample
-    from sqs.train.export import ExportedQueries, read_config
+    from sqs.infer.exported_queries import ExportedQueries, read_config
 
     data, pre, out, summary = exported
     assert summary["samples"] == 4 and summary["shards"] == 2 and summary["views"] == 2
@@ -366,7 +369,8 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
 
 
 def test_each_mode_takes_what_it_should_from_pre_training(exported):
-    from sqs.train.finetune_occupancy import FinetuneConfig, build_model
+    from sqs.train.finetune_occupancy import OCCUPANCY
+    from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 
     _, _, out, _ = exported
     pretrained = torch.load(out / "backbone.pt", weights_only=True)
@@ -374,12 +378,13 @@ def test_each_mode_takes_what_it_should_from_pre_training(exported):
     for mode, loads, interacts in (("scratch", False, False), ("backbone", True, False), ("queries", False, True),
                                    ("sqs", True, True)):  # fmt: skip
         torch.manual_seed(7)
-        model = build_model(FinetuneConfig(mode=mode, model=TINY_NET), out if mode != "scratch" else None)
+        cfg = OccupancyFinetuneConfig(mode=mode, model=TINY_NET)
+        model, _ = OCCUPANCY.build(cfg, out if mode != "scratch" else None)
         weight = model.net.backbone.state_dict()[key.split(".", 1)[1]]
         assert torch.equal(weight, pretrained[key]) == loads, mode
         assert bool(model.placement) == interacts, mode
     with pytest.raises(ValueError, match="needs an export input"):
-        build_model(FinetuneConfig(mode="queries", model=TINY_NET), None)
+        OCCUPANCY.build(OccupancyFinetuneConfig(mode="queries", model=TINY_NET), None)
 
 
 def test_label_fractions_are_seeded_and_nested():
@@ -395,19 +400,22 @@ def test_label_fractions_are_seeded_and_nested():
 def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp_path):
     import shutil
 
+    from sqs.infer.evaluate_occupancy import evaluate
     from sqs.train.checkpoint import read_checkpoint
-    from sqs.train.finetune_occupancy import FinetuneConfig, evaluate, read_finetuned, train, write_output
+    from sqs.train.finetune_occupancy import OCCUPANCY, read_finetuned
+    from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
+    from sqs.train.loop import train, write_output
     from sqs.train.run import WorkerEnv
 
     data, _, out, _ = exported
     # Frozen backbone (the FPN, decoder and head train) and no dropout: the loss of the one labelled sample must
     # then fall step after step.
     net = dict(TINY_NET, frozen_stages=4, ffn_drop=0.0, attn_drop=0.0)
-    cfg = FinetuneConfig(preset="demo", mode="sqs", model=net, interaction={"k": 4, "num_heads": 4},
+    cfg = OccupancyFinetuneConfig(preset="demo", mode="sqs", model=net, interaction={"k": 4, "num_heads": 4},
                          input_size=(H, W), label_fraction=0.3, steps=12, lr=2e-2, warmup_steps=1, flip_prob=0.0,
                          checkpoint_every=12, log_every=1)  # fmt: skip
     keep = lambda metrics, folder: folder and shutil.copytree(folder, tmp_path / "checkpoint")  # noqa: E731
-    summary = train(cfg, data, out, tmp_path / "log", WorkerEnv(report=keep))
+    summary = train(OCCUPANCY, cfg, data, out, tmp_path / "log", WorkerEnv(report=keep))
     losses = [json.loads(line)["loss"] for line in (tmp_path / "log" / "metrics.jsonl").read_text().splitlines()]
     assert len(losses) == 12 and summary["labelled"] == 1  # one labelled sample, seen at every step
     assert losses[-1] < 0.985 * losses[0] and sum(b < a for a, b in zip(losses, losses[1:])) >= 9, losses
@@ -415,7 +423,7 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
     assert subset["of"] == 3 and len(subset["tokens"]) == 1
 
     (tmp_path / "result").mkdir()
-    write_output(tmp_path / "result", read_checkpoint(tmp_path / "checkpoint")["model"], cfg, out)
+    write_output(OCCUPANCY, tmp_path / "result", read_checkpoint(tmp_path / "checkpoint")["model"], cfg, out)
     model, again = read_finetuned(tmp_path / "result")
     assert again == cfg and model.placement == (0, 1)  # the interaction in both decoder layers
     trained = ShardDataset(data).rows

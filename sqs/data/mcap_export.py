@@ -50,7 +50,7 @@ DETECTIONS_TOPIC = "/markers/detections"
 GAUSSIANS_TOPIC = "/gaussians"
 GAUSSIAN_POINTS_TOPIC = "/gaussians/points"
 SCENE_GAP_NS = 1_000_000_000
-DATASET_DIR = "dataset"  # where an ingest stage keeps its data (sqs.pipeline.stages.DATASET_DIR)
+DATASET_DIR = "dataset"  # where an ingest stage keeps its data (sqs.pipeline.outputs.Dataset.DIR)
 
 
 def camera_topic(camera: str, suffix: str) -> str:

@@ -1,6 +1,6 @@
 """A SparseBEV-style camera 3D detector: images -> ResNet + FPN -> box queries -> refining decoder -> boxes.
 
-SparseBEV (MCG-NJU/SparseBEV, reference/model.md §4) with this project's image encoder and, for SQS, its query
+SparseBEV (MCG-NJU/SparseBEV, docs/reference-model.md §4) with this project's image encoder and, for SQS, its query
 interaction (paper §3.5):
 
     images (B, N, H, W, 3) --ResNet+FPN--> L levels (B, N, D, H_l, W_l)
@@ -11,7 +11,7 @@ interaction (paper §3.5):
         next layer starts from the *detached* refined box (SparseBEV); by default one layer's weights serve
         every step (SparseBEV: "params are shared across all decoder layers")
     with SQS: QueryInteraction (sqs/model/interaction.py) inside the layer, after self-attention, on the steps
-        in `interaction_layers` (default: every step): each box query attends to the k exported Gaussian queries
+        in `interaction.layers` (default: every step): each box query attends to the k exported Gaussian queries
         nearest its current centre. The paper does not say where; there the pre-trained geometry reaches the query
         before it chooses where to sample the images, and every step sees the refined centre's neighbourhood.
         Like the layer, one interaction module serves every step.
@@ -23,106 +23,25 @@ attention mask keeps the matching queries from seeing them and the groups from s
 (sqs/train/detection_loss.py) asks each to recover its box.
 
 Everything 3D is in the sample's LiDAR frame; boxes are SparseBEV's 10-number code (sqs/model/box_coder.py).
-Configuration is plain data (`DetectorConfig`); `PRESETS` holds the named ones. Departures from SparseBEV:
-single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no GridMask or colour
-augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm where SparseBEV
-trains the BatchNorm affine parameters with fixed statistics.
+Configuration is plain data (`DetectorConfig`, sqs/model/detector_config.py, with `PRESETS`, the named ones).
+Departures from SparseBEV: single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no
+GridMask or colour augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm
+where SparseBEV trains the BatchNorm affine parameters with fixed statistics.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import torch
 from torch import Tensor, nn
 
-from sqs.model.backbone import ResNet
 from sqs.model.box_coder import CODE_SIZE, decode_boxes, grid_query_code, to_metric_code, to_query_code
 from sqs.model.deformable import lidar_to_image
-from sqs.model.fpn import FPN, PAPER_STRIDES
-from sqs.model.interaction import PretrainedQueries, QueryInteraction, check_placement
-from sqs.model.pretrainer import IMAGENET_MEAN, IMAGENET_STD
+from sqs.model.detector_config import DetectorConfig
+from sqs.model.image_encoder import ImageEncoder
+from sqs.model.interaction import PretrainedQueries, QueryInteractions
 from sqs.model.sparsebev import SparseBEVLayer
-
-
-@dataclass(frozen=True)
-class DetectorConfig:
-    """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
-    (`configs/r50_nuimg_704x256.py`).
-
-    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels).
-    Queries and decoder:
-        embed_dims D (256); num_queries Q (900, a square: a 30 x 30 BEV grid); num_layers (6) and share_layers
-        (one set of weights for every step); num_heads and attn_dropout of SASA (8, 0.1); num_groups G and
-        num_points P of the adaptive sampling (4, 4); mixing_out_points (128); ffn_dims, ffn_dropout (512, 0.1).
-    Boxes: num_classes (10, DETECTION_CLASSES); pc_range, metres, LiDAR frame (the centre range of the queries:
-        ±51.2 m, z -5..3); post_center_range: detections outside it are dropped (±61.2 m, z -10..10);
-        max_detections (300 highest (query, class) scores) and score_threshold (0.05) at inference.
-    Denoising: denoising_groups (10; 0 turns it off), dn_box_noise (0.5), dn_label_noise (0.5).
-    Query interaction (SQS): interaction (off), gaussian_dims (D_g of the exported queries), gaussian_param_dims
-        (width of their g_k rows), gaussian_pc_range (the range the export normalised the means with),
-        interaction_k (16), interaction_heads (8), interaction_layers (the decoder steps that run it; empty = all).
-    Input: image_size (H, W), the ingest size the preset expects; any size works.
-    """
-
-    depth: int = 50
-    backbone_norm: str = "frozen"
-    frozen_stages: int = 1
-    fpn_strides: tuple[int, ...] = PAPER_STRIDES
-    embed_dims: int = 256
-    num_queries: int = 900
-    num_layers: int = 6
-    share_layers: bool = True
-    num_heads: int = 8
-    attn_dropout: float = 0.1
-    num_groups: int = 4
-    num_points: int = 4
-    mixing_out_points: int = 128
-    ffn_dims: int = 512
-    ffn_dropout: float = 0.1
-    num_classes: int = 10
-    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
-    post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
-    max_detections: int = 300
-    score_threshold: float = 0.05
-    denoising_groups: int = 10
-    dn_box_noise: float = 0.5
-    dn_label_noise: float = 0.5
-    interaction: bool = False
-    gaussian_dims: int = 128
-    gaussian_param_dims: int = 14
-    gaussian_pc_range: tuple[float, ...] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    interaction_k: int = 16
-    interaction_heads: int = 8
-    interaction_layers: tuple[int, ...] = ()
-    image_size: tuple[int, int] = (256, 704)
-
-    def __post_init__(self):
-        grid = round(self.num_queries**0.5)
-        if self.num_queries < 1 or grid * grid != self.num_queries:
-            raise ValueError(f"num_queries: the queries start on a square BEV grid, expected a square number "
-                             f"(e.g. 900 = 30 x 30, 196, 225), got {self.num_queries}")  # fmt: skip
-        for name, divisor in (("num_heads", self.num_heads), ("num_groups", self.num_groups)):
-            if self.embed_dims % divisor:
-                raise ValueError(f"embed_dims ({self.embed_dims}) must divide by {name} ({divisor})")
-
-
-PRESETS: dict[str, DetectorConfig] = {
-    "paper": DetectorConfig(),
-    # SparseBEV R101 1408 x 512 (the paper's second row) with its 5 FPN levels; the fifth comes from this FPN's
-    # stride-2 extra conv where mmdet's FPN (no extra convs) max-pools the stride-32 output.
-    "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), image_size=(512, 1408)),
-    # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps.
-    "demo": DetectorConfig(depth=18, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
-                           ffn_dims=256, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
-                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
-    # Tests and the smoke pipeline: tiny everything.
-    "tiny": DetectorConfig(depth=18, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
-                           ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
-                           post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
-                           denoising_groups=2, interaction_k=8, interaction_heads=4, image_size=(64, 176)),
-}  # fmt: skip
 
 
 @dataclass
@@ -148,19 +67,18 @@ class DetectorOutput:
     denoising: Denoising | None = None
 
 
-class SparseBEVDetector(nn.Module):
+class SparseBEVDetector(ImageEncoder):
     """forward(images (B, N, H, W, 3) RGB uint8 or [0, 1] float, intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
     targets: B dicts {"labels" (K,), "boxes" (K, 10) metric code} (for denoising, training only) or None,
-    pretrained: PretrainedQueries (required when cfg.interaction)) -> DetectorOutput.
+    pretrained: PretrainedQueries (required when cfg.interaction.enabled)) -> DetectorOutput.
 
-    `predict(output)` turns the last step into boxes per sample; `encode_images` and `decode` split forward in two.
+    `predict(output)` turns the last step into boxes per sample; `encode_images` (the image encoder's,
+    sqs/model/image_encoder.py) and `decode` split forward in two.
     """
 
     def __init__(self, cfg: DetectorConfig):
-        super().__init__()
+        super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages)
         self.cfg = cfg
-        self.backbone = ResNet(cfg.depth, cfg.backbone_norm, cfg.frozen_stages)
-        self.fpn = FPN(self.backbone.out_channels, cfg.embed_dims, cfg.fpn_strides)
         self.init_boxes = nn.Parameter(grid_query_code(cfg.num_queries))  # (Q, 10) query code, learnable
         self.label_enc = nn.Embedding(cfg.num_classes + 1, cfg.embed_dims - 1)  # last row: "no class" content
         steps = 1 if cfg.share_layers else cfg.num_layers
@@ -170,30 +88,10 @@ class SparseBEVDetector(nn.Module):
                            cfg.ffn_dropout, CODE_SIZE)  # fmt: skip
             for _ in range(steps)
         )
-        self.interaction = None
-        self.interaction_steps: tuple[int, ...] = ()
-        if cfg.interaction:
-            self.interaction = QueryInteraction(cfg.embed_dims, cfg.gaussian_dims, cfg.gaussian_param_dims,
-                                                cfg.interaction_k, cfg.interaction_heads,
-                                                pc_range=cfg.gaussian_pc_range)  # fmt: skip
-            steps = cfg.interaction_layers or tuple(range(cfg.num_layers))
-            self.interaction_steps = check_placement(steps, cfg.num_layers)
-        self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.interactions = QueryInteractions(cfg.interaction, cfg.embed_dims, cfg.num_layers)
 
     def layer(self, step: int) -> SparseBEVLayer:
         return self.layers[0 if self.cfg.share_layers else step]
-
-    def encode_images(self, images: Tensor) -> list[Tensor]:
-        """(B, N, H, W, 3) RGB -> FPN levels [L x (B, N, D, H_l, W_l)], finest first (ImageNet normalisation)."""
-        if images.dim() != 5 or images.shape[-1] != 3:
-            raise ValueError(f"images: expected (B, N, H, W, 3) RGB, got {tuple(images.shape)}")
-        b, n = images.shape[:2]
-        x = images.flatten(0, 1).permute(0, 3, 1, 2).to(self.pixel_mean.dtype)
-        if images.dtype == torch.uint8:
-            x = x / 255.0
-        levels = self.fpn(self.backbone((x - self.pixel_mean) / self.pixel_std))
-        return [level.unflatten(0, (b, n)) for level in levels]
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, targets=None,
                 pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
@@ -207,9 +105,9 @@ class SparseBEVDetector(nn.Module):
                pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
         """The decoder on given FPN levels; see forward."""
         cfg = self.cfg
-        if cfg.interaction and pretrained is None:
+        if cfg.interaction.enabled and pretrained is None:
             raise ValueError("this detector was built with the query interaction: pass the exported queries "
-                             "(`pretrained`), or build it with interaction=False")  # fmt: skip
+                             "(`pretrained`), or build it with interaction.enabled False")  # fmt: skip
         b = feature_maps[0].shape[0]
         dtype = feature_maps[0].dtype
         lidar2img = lidar_to_image(intrinsics.to(dtype), cam2lidar.to(dtype))
@@ -221,12 +119,11 @@ class SparseBEVDetector(nn.Module):
         if dn is not None:
             dn_boxes, dn_queries, blocked, denoising = dn
             boxes, queries = torch.cat([dn_boxes, boxes], 1), torch.cat([dn_queries, queries], 1)
-        interact = None
-        if self.interaction is not None:
-            interact = partial(self.interaction.forward_pretrained, pretrained=pretrained.to(boxes.device, dtype))
+        if pretrained is not None:
+            pretrained = pretrained.to(boxes.device, dtype)
         logits_all, boxes_all = [], []
         for step in range(cfg.num_layers):
-            here = interact if step in self.interaction_steps else None
+            here = self.interactions.at(step, pretrained)
             queries, logits, refined = self.layer(step)(queries, boxes, feature_maps, lidar2img, image_hw, blocked,
                                                         here)  # fmt: skip
             logits_all.append(logits)

@@ -3,7 +3,8 @@
 TOML has no null and no tuple: a field typed `X | None` is left out to mean None, and a field typed
 `tuple[...]` accepts a TOML array. A field typed as a dataclass takes a table, checked field by field in turn
 and applied on top of the field's current value (so `model = { num_gaussians = 1000 }` changes one field of the
-preset's model and keeps the rest). Numbers, booleans, strings, arrays and tables are checked against the
+preset's model and keeps the rest); a class with named complete values in its `presets` starts from the one
+its `preset` key names (sqs/train/recipe.py). Numbers, booleans, strings, arrays and tables are checked against the
 annotation; a field may also carry a range with `typing.Annotated`:
 
     shard_size: Annotated[int, POSITIVE] = 32
@@ -65,11 +66,25 @@ PROBABILITY = Range(ge=0, le=1)
 INCREASING = Increasing()
 
 
+def preset_base(cls, table: dict):
+    """The complete value a table of dataclass `cls` is applied on top of: the preset it names (its `preset`
+    key, else the class's default `preset`) from `cls.presets`, a class attribute of complete values; None for a
+    class without presets or a name it does not have (the class then refuses the name itself)."""
+    presets = getattr(cls, "presets", None)
+    if not presets:
+        return None
+    default = next((f.default for f in dataclasses.fields(cls) if f.name == "preset"), "")
+    return presets.get(table.get("preset", default))
+
+
 def from_table(cls, table: dict, where: str, base=None):
-    """An instance of dataclass `cls`: `base` (default: `cls()`'s defaults) with `table`'s keys applied, after
-    checking that every key is a field and every value has the field's type and range."""
+    """An instance of dataclass `cls`: `base` (default: the preset the table names, see `preset_base`, else the
+    class's defaults) with `table`'s keys applied, after checking that every key is a field and every value has
+    the field's type and range."""
     if not isinstance(table, dict):
         raise PipelineError(f"{where}: expected a table, got {table!r}")
+    if base is None:
+        base = preset_base(cls, table)
     hints = typing.get_type_hints(cls, include_extras=True)
     names = [f.name for f in dataclasses.fields(cls)]
     values = {}

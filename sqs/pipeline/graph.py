@@ -254,7 +254,9 @@ def _expand(stage: str, table: dict, by_stage: dict, stages, where: str) -> list
 
 def _resolve_params(fn, params: dict, where: str) -> dict:
     cls = params_type(fn)
-    return dict(params) if cls is None else dataclasses.asdict(from_table(cls, params, where))
+    if cls is None:
+        return dict(params)
+    return dataclasses.asdict(from_table(cls, params, where))
 
 
 def _branches(refs: list, own: dict, by_stage: dict, where: str) -> list:

@@ -9,17 +9,12 @@ name when there is one, else to the one parameter whose class reads its producer
 parameter. Anything left over is an error naming the pipeline file and the stage: an input no parameter takes
 (extra), a parameter without a default that gets none (missing), an input of a kind its parameter does not
 read (wrongly kinded).
-
-Annotations are evaluated here, one stage at a time, as lookups on the stage's module: a module may provide
-an annotation class lazily through a module-level `__getattr__` (PEP 562) so that reading a pipeline imports
-only the modules of the stages it uses (sqs/pipeline/stages.py does this for the training configurations).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
-import sys
 import types
 import typing
 from dataclasses import dataclass
@@ -44,25 +39,10 @@ class InputParam:
         return f"**{self.name}: {kinds}" if self.gathers else f"{self.name}: {kinds}" + ("" if self.required else "?")
 
 
-class _ModuleNames(dict):
-    """Annotation names looked up on the module (so that its `__getattr__` may import them when asked)."""
-
-    def __init__(self, module):
-        super().__init__()
-        self.module = module
-
-    def __missing__(self, name):
-        try:
-            return getattr(self.module, name)
-        except AttributeError:
-            raise KeyError(name) from None
-
-
 def stage_hints(fn) -> dict:
     """The evaluated annotations of a stage function."""
-    module = sys.modules.get(fn.__module__)
     try:
-        return typing.get_type_hints(fn, localns=_ModuleNames(module) if module else None)
+        return typing.get_type_hints(fn)
     except NameError as e:
         raise PipelineError(f"stage function {fn.__name__}: annotation {e.name!r} names nothing") from None
 

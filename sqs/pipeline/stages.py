@@ -8,49 +8,23 @@ owns its producer's folder layout (sqs/pipeline/outputs.py), checked against the
 Adding a stage is one function here and one entry in STAGES, then a table in a pipeline file.
 
 Heavy imports stay inside the functions, so that reading a pipeline (and `sqs --help`, `sqs status`) stays
-fast and does not import torch. The training stages' parameter classes live beside their loops in sqs/train/;
-annotations here are text (`from __future__ import annotations`) and the module-level `__getattr__` below
-imports a class's module only when a pipeline that uses the stage is read (signature.stage_hints). Reading such
-a pipeline is then torch-free exactly when those modules import no torch at top level.
+fast and does not import torch. The training stages' parameter classes live in torch-free `*_config` modules
+beside their loops (sqs/train/, sqs/infer/); tests/test_configs.py holds them to that.
 """
 
 from __future__ import annotations
 
-import typing
 from dataclasses import dataclass
 from typing import Annotated
 
+from sqs.infer.export_config import ExportConfig
 from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE
 from sqs.pipeline.context import StageContext
 from sqs.pipeline.outputs import (Dataset, DetectionModel, Evaluation, Export, OccupancyModel, Pretrained,
                                   SynthOutput)
-
-if typing.TYPE_CHECKING:
-    from sqs.train.export import ExportConfig
-    from sqs.train.finetune_detection import DetectionFinetuneConfig
-    from sqs.train.finetune_occupancy import FinetuneConfig
-    from sqs.train.pretrain import PretrainConfig
-
-
-def __getattr__(name: str):
-    """The training stages' parameter classes, imported when first asked for (PEP 562)."""
-    if name == "PretrainConfig":
-        from sqs.train.pretrain import PretrainConfig
-
-        return PretrainConfig
-    if name == "ExportConfig":
-        from sqs.train.export import ExportConfig
-
-        return ExportConfig
-    if name == "FinetuneConfig":
-        from sqs.train.finetune_occupancy import FinetuneConfig
-
-        return FinetuneConfig
-    if name == "DetectionFinetuneConfig":
-        from sqs.train.finetune_detection import DetectionFinetuneConfig
-
-        return DetectionFinetuneConfig
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+from sqs.train.finetune_detection_config import DetectionFinetuneConfig
+from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig as FinetuneConfig
+from sqs.train.pretrain_config import PretrainConfig
 
 
 @dataclass
@@ -137,13 +111,13 @@ def pretrain(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
 
 def export(ctx: StageContext, p: ExportConfig, ingest: Dataset, pretrain: Pretrained) -> dict:
     """The frozen pre-trained model's Gaussian queries for every sample of the ingest stage's shards, one zarr
-    store per shard under `out/queries/`, plus `out/backbone.pt` and `out/config.json` (sqs.train.export).
+    store per shard under `out/queries/`, plus `out/backbone.pt` and `out/config.json` (sqs.infer.export).
 
     One Ray task per shard (one CPU, or `num_gpus`); run the stage's own task with `resources = { num_cpus = 0 }`
     as for ingest. The stores are written into the key's work folder, where those already written are kept, so
     a rerun after a failure or a kill resumes shard by shard; everything moves into the output at the end.
     """
-    from sqs.train.export import export as export_queries
+    from sqs.infer.export import export as export_queries
 
     summary = export_queries(pretrain.dir(), ingest.root(), ctx.local_work(), p, progress=ctx.log.info)
     ctx.publish_work()
@@ -164,13 +138,14 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig, ingest: Dataset, ex
     import dataclasses
 
     from sqs.pipeline.resources import TrainResources
-    from sqs.train.finetune_occupancy import fit
+    from sqs.train.finetune_occupancy import OCCUPANCY
+    from sqs.train.loop import fit
 
-    cfg = p if p.mode else dataclasses.replace(p, mode=ctx.variant or None)
+    cfg = p if p.mode else dataclasses.replace(p, mode=ctx.variant or "")
     train = ctx.train or TrainResources()
     data = ingest.folder  # called on each worker's machine
     export_dir = export.folder if export is not None else None
-    summary = fit(cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
+    summary = fit(OCCUPANCY, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
                   failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
     ctx.log.info("finetune_occupancy[%s]: step %s, loss %s, batch IoU %s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("batch_iou"))
@@ -186,12 +161,12 @@ class EvaluateOccupancyParams:
 
 def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Dataset,
                        finetune_occupancy: OccupancyModel, export: Export | None = None) -> dict:
-    """Geometric IoU and mIoU (SurroundOcc / GaussianFormer definitions, sqs.eval.occupancy) of the upstream
+    """Geometric IoU and mIoU (SurroundOcc / GaussianFormer definitions, sqs.eval.occupancy_metric) of the upstream
     finetune_occupancy model on `split`: the numbers go into the manifest, the per-class table into
     `out/per_class.csv`. Needs the export input when the model uses the query interaction."""
     import math
 
-    from sqs.train.finetune_occupancy import evaluate
+    from sqs.infer.evaluate_occupancy import evaluate
 
     data = ingest.root()
     metric = evaluate(finetune_occupancy.dir(), data,
@@ -210,7 +185,7 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Da
     """SparseBEV-style detection fine-tuning with Ray Train (sqs.train.finetune_detection), into `out/`:
     model.pt, config.json, metrics.jsonl, labelled_samples.json.
 
-    The variant (scratch | backbone | queries | sqs) is the `variant` parameter, or else the branch's label, so
+    The mode (scratch | backbone | queries | sqs) is the `mode` parameter, or else the branch's label, so
     `variants = ["scratch", "sqs"]` gives the paper's Table 2 rows as parallel branches. Inputs: the ingest stage,
     and the export stage for every variant but scratch (the pre-trained backbone, the Gaussian queries). `split` is
     a dataset card role ("train") or a split name. Checkpoints live in `ctx.work`, so a rerun resumes.
@@ -218,17 +193,18 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Da
     import dataclasses
 
     from sqs.pipeline.resources import TrainResources
-    from sqs.train.finetune_detection import fit
+    from sqs.train.finetune_detection import DETECTION
+    from sqs.train.loop import fit
 
-    cfg = dataclasses.replace(p, variant=p.variant or ctx.variant or "scratch", split=_split_name(ctx, p.split))
+    cfg = dataclasses.replace(p, mode=p.mode or ctx.variant or "scratch", split=_split_name(ctx, p.split))
     train = ctx.train or TrainResources()
     data = ingest.folder  # called on each worker's machine
     export_dir = export.folder if export is not None else None
-    summary = fit(cfg, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
-                  storage_path=ctx.work, storage_filesystem=ctx.store.fs, export=export_dir)
-    ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.variant, summary.get("step"),
+    summary = fit(DETECTION, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
+                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
+    ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("samples_per_s"))
-    return dict(summary, variant=cfg.variant)
+    return dict(summary, variant=cfg.mode)
 
 
 @dataclass
@@ -257,11 +233,12 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Da
 
     from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras, to_jsonable, write_csv
     from sqs.eval.nuscenes_json import write_results
-    from sqs.train.finetune_detection import load_trained, predict
+    from sqs.infer.predict_detection import predict
+    from sqs.train.finetune_detection import load_trained
 
     model, config = load_trained(finetune_detection.dir())
     data = ingest.root()
-    export_dir = export.dir() if export is not None and model.cfg.interaction else None
+    export_dir = export.dir() if export is not None and model.cfg.interaction.enabled else None
     device = p.device or ("cuda" if torch.cuda.is_available() else "cpu")
     split = _split_name(ctx, p.split)
     results = predict(model, data, split or None, export_dir, p.batch_size, device, p.max_samples)
@@ -275,7 +252,7 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Da
     write_csv(ctx.out / "per_class.csv", metrics)
     summary = {k: metrics[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP_present")}
     summary.update({f"AP_{name}": c["mAP"] for name, c in metrics["per_class"].items()})
-    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["variant"] or "scratch")
+    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["mode"] or "scratch")
     ctx.log.info("evaluate_detection: NDS %.4f, mAP %.4f over %d samples", metrics["NDS"], metrics["mAP"],
                  len(results))
     return to_jsonable(summary)

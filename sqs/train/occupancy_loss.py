@@ -2,8 +2,8 @@
 
     L = 10 · CE_w(logits, labels) + 1 · Lovász-softmax(softmax(logits), labels)
 
-(GaussianFormer's `OccupancyLoss`, reference/model.md §2.8.) `logits` are the head's raw aggregated sums
-(sqs/model/occupancy_head.py), fed to both terms unscaled.
+(GaussianFormer's `OccupancyLoss`, docs/reference-model.md §2.8.) `logits` are the head's raw aggregated sums
+(sqs/model/gaussian_to_voxel.py), fed to both terms unscaled.
 
 Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/occupancy.py), and the
 head's channel c is label c. GaussianFormer renumbers them (0 noise, 1-16 classes, 17 empty); its rules, in
@@ -21,11 +21,11 @@ our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of clas
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from sqs.train.occupancy_loss_config import OccupancyLossConfig
 
 EMPTY = 0
 NOISE = 255
@@ -39,15 +39,6 @@ def class_weights() -> Tensor:
     w = torch.tensor(GAUSSIANFORMER_CLASS_WEIGHTS, dtype=torch.float64)
     w = len(w) * w / w.sum()
     return torch.cat([w[17:], w[1:17]]).float()
-
-
-@dataclass(frozen=True)
-class OccupancyLossConfig:
-    """ce_weight, lovasz_weight: GaussianFormer's 10 and 1; class_weighted: use `class_weights()` in CE."""
-
-    ce_weight: float = 10.0
-    lovasz_weight: float = 1.0
-    class_weighted: bool = True
 
 
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:

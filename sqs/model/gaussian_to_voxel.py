@@ -1,6 +1,6 @@
 """Gaussian-to-voxel splatting: semantic Gaussians -> per-voxel class logits over the occupancy grid.
 
-GaussianFormer's head (`gaussian_head.py` + its `local_aggregate` CUDA op, reference/model.md §2.7) in plain,
+GaussianFormer's head (`gaussian_head.py` + its `local_aggregate` CUDA op, docs/reference-model.md §2.7) in plain,
 differentiable torch. For every voxel centre p of the grid and every class c:
 
     logit[p, c] = Σ_g  opacity_g · exp(-½ (p - μ_g)ᵀ Σ_g⁻¹ (p - μ_g)) · sem_g[c]
@@ -160,7 +160,7 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
     return _Splat.apply(means, cov_inv, opacities, semantics, centre, radius, lo, voxel_size, grid, pairs_per_chunk)
 
 
-class OccupancyHead(nn.Module):
+class GaussianToVoxel(nn.Module):
     """Gaussians with semantics -> voxel logits (B, X, Y, Z, 1 + S), channel 0 = empty (see the module docstring).
 
     Args:
@@ -187,7 +187,7 @@ class OccupancyHead(nn.Module):
 
     def forward(self, gaussians: Gaussians) -> Tensor:
         if gaussians.semantics is None:
-            raise ValueError("OccupancyHead: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
+            raise ValueError("GaussianToVoxel: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
         logits = []
         for b in range(gaussians.means.shape[0]):
             sem = splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],

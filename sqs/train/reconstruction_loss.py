@@ -25,40 +25,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
+from sqs.data.resize import resize_images, scale_intrinsics
 from sqs.model.gaussians import Gaussians
 from sqs.model.splat import RenderOutput, render
+from sqs.train.reconstruction_loss_config import LossConfig
 
-OBJECTIVES = ("rgb", "depth", "both")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
-    depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
-    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
-
-    objective: str = "both"
-    rgb_weight: float = 1.0
-    depth_weight: float = 0.05
-    render_size: tuple[int, int] = (432, 800)
-    depth_range: tuple[float, float] = (1.0, 50.0)
-    near: float = 0.1
-    far: float = 64.0
-    backend: str = "auto"
-
-    def __post_init__(self):
-        if self.objective not in OBJECTIVES:
-            raise ValueError(f"objective: expected one of {OBJECTIVES}, got {self.objective!r}")
-
-
-# Render sizes of the two model presets (sqs.model.pretrainer.PRESETS): half of 864 x 1600, a quarter of 256 x 704.
-PRESETS: dict[str, LossConfig] = {
-    "paper": LossConfig(render_size=(432, 800)),
-    "demo": LossConfig(render_size=(64, 176)),
-}
 
 
 @dataclass
@@ -73,17 +46,6 @@ class LossOutput:
     render: RenderOutput
     target_rgb: Tensor
     target_depth: Tensor
-
-
-def resize_images(images: Tensor, size: Sequence[int]) -> Tensor:
-    """(B, N, H, W, 3) uint8 (0..255) or float ([0, 1]) -> (B, N, h, w, 3) float32 in [0, 1]."""
-    b, n, h_in, w_in = images.shape[:4]
-    x = images.flatten(0, 1).permute(0, 3, 1, 2).float()
-    if images.dtype == torch.uint8:
-        x = x / 255.0
-    if (h_in, w_in) != tuple(size):
-        x = F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False, antialias=True).clamp(0, 1)
-    return x.permute(0, 2, 3, 1).unflatten(0, (b, n))
 
 
 def downsample_depth(depth: Tensor, size: Sequence[int], depth_range: Sequence[float] = (0.0, float("inf"))) -> Tensor:
@@ -105,13 +67,6 @@ def downsample_depth(depth: Tensor, size: Sequence[int], depth_range: Sequence[f
     out.scatter_reduce_(-1, target.expand_as(values), values, reduce="amin")
     out = torch.where(torch.isinf(out), torch.zeros_like(out), out)
     return out.unflatten(-1, (h, w))
-
-
-def scale_intrinsics(intrinsics: Tensor, from_hw: Sequence[int], to_hw: Sequence[int]) -> Tensor:
-    """(..., 3, 3) pixels of a from_hw image -> the same cameras in pixels of a to_hw image (K[0] *= w'/w,
-    K[1] *= h'/h)."""
-    scale = intrinsics.new_tensor([to_hw[1] / from_hw[1], to_hw[0] / from_hw[0], 1.0])
-    return intrinsics * scale[:, None]
 
 
 def render_views(gaussians: Gaussians, intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int],
