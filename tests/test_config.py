@@ -66,6 +66,30 @@ def test_bad_overrides_fail_at_load_naming_the_file_and_key(override, key):
         graph.load(SMOKE, [override])
 
 
+@pytest.mark.parametrize("override, key, expected", [
+    ('pretrain.model.num_gaussians="many"', "stages.pretrain.model.num_gaussians", "expected an integer, got 'many'"),
+    ("pretrain.model.embed_dims=33.5", "stages.pretrain.model.embed_dims", "expected an integer, got 33.5"),
+    ("pretrain.lr=-1", "stages.pretrain.lr", "-1.0 is out of range"),
+    ("pretrain.loss.depth_range=[5,1]", "stages.pretrain.loss.depth_range", "strictly increasing"),
+    ('pretrain.model.backbone_style="tf"', "stages.pretrain.model.backbone_style", "expected one of 'pytorch', 'caffe'"),
+    ("finetune_occupancy.label_fraction=1.5", "stages.finetune_occupancy.variant.scratch.label_fraction", "<= 1"),
+    ("finetune_occupancy.interaction.k=0", "stages.finetune_occupancy.variant.scratch.interaction.k", "out of range"),
+    ("finetune_detection.model.pc_range=[1,1,1,0,2,2]", "stages.finetune_detection.variant.scratch.model.pc_range",
+     "each minimum below its maximum"),
+    ("export.alpha_thresh=2", "stages.export.alpha_thresh", "<= 1"),
+])
+def test_the_training_stages_nested_tables_are_checked_at_load(override, key, expected):
+    with pytest.raises(PipelineError) as e:
+        graph.load(REPO / "pipelines" / "demo.toml", [override])
+    assert f"demo.toml: {key}: " in str(e.value) and expected in str(e.value)
+
+
+def test_a_nested_override_keeps_the_presets_other_fields():
+    g = graph.load(REPO / "pipelines" / "demo.toml", ["pretrain.model.num_layers=3"])
+    model = g.nodes["pretrain"].params["model"]
+    assert model["num_layers"] == 3 and model["num_gaussians"] == 1000 and model["depth"] == 18
+
+
 @pytest.mark.parametrize("verb", ["run", "stage", "status"])
 def test_every_verb_that_reads_a_pipeline_exits_2_on_a_bad_value_before_anything_runs(verb, capsys, tmp_path):
     argv = {"run": ["run", str(SMOKE)], "stage": ["stage", "ingest", "-p", str(SMOKE)],

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from sqs.pipeline.config import NON_NEGATIVE, POSITIVE, PROBABILITY
 
 
 @dataclass
@@ -19,11 +22,11 @@ class ExportConfig:
     num_gpus: GPUs per shard task (0 = CPU, one core per task).
     """
 
-    alpha_thresh: float = 0.05
+    alpha_thresh: Annotated[float, PROBABILITY] = 0.05
     flip_views: bool = True
-    input_size: tuple[int, int] | None = None
-    workers: int = 0
-    num_gpus: float = 0.0
+    input_size: Annotated[tuple[int, int], POSITIVE] | None = None
+    workers: Annotated[int, NON_NEGATIVE] = 0
+    num_gpus: Annotated[float, NON_NEGATIVE] = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.alpha_thresh < 1.0:

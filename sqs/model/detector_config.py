@@ -5,8 +5,10 @@ sqs/model/detector.py.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Annotated
 
 from sqs.model.interaction_config import InteractionConfig
+from sqs.pipeline.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 
 
 @dataclass(frozen=True)
@@ -28,31 +30,31 @@ class DetectorConfig:
     Input: image_size (H, W), the ingest size the preset expects; any size works.
     """
 
-    depth: int = 50
-    backbone_norm: str = "frozen"
-    frozen_stages: int = 1
-    fpn_strides: tuple[int, ...] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
-    embed_dims: int = 256
-    num_queries: int = 900
-    num_layers: int = 6
+    depth: Annotated[int, POSITIVE] = 50
+    backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
+    frozen_stages: Annotated[int, NON_NEGATIVE] = 1
+    fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
+    embed_dims: Annotated[int, POSITIVE] = 256
+    num_queries: Annotated[int, POSITIVE] = 900
+    num_layers: Annotated[int, POSITIVE] = 6
     share_layers: bool = True
-    num_heads: int = 8
-    attn_dropout: float = 0.1
-    num_groups: int = 4
-    num_points: int = 4
-    mixing_out_points: int = 128
-    ffn_dims: int = 512
-    ffn_dropout: float = 0.1
-    num_classes: int = 10
-    pc_range: tuple[float, ...] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
-    post_center_range: tuple[float, ...] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
-    max_detections: int = 300
-    score_threshold: float = 0.05
-    denoising_groups: int = 10
-    dn_box_noise: float = 0.5
-    dn_label_noise: float = 0.5
+    num_heads: Annotated[int, POSITIVE] = 8
+    attn_dropout: Annotated[float, PROBABILITY] = 0.1
+    num_groups: Annotated[int, POSITIVE] = 4
+    num_points: Annotated[int, POSITIVE] = 4
+    mixing_out_points: Annotated[int, POSITIVE] = 128
+    ffn_dims: Annotated[int, POSITIVE] = 512
+    ffn_dropout: Annotated[float, PROBABILITY] = 0.1
+    num_classes: Annotated[int, POSITIVE] = 10
+    pc_range: Annotated[tuple[float, ...], BOX] = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+    post_center_range: Annotated[tuple[float, ...], BOX] = (-61.2, -61.2, -10.0, 61.2, 61.2, 10.0)
+    max_detections: Annotated[int, POSITIVE] = 300
+    score_threshold: Annotated[float, PROBABILITY] = 0.05
+    denoising_groups: Annotated[int, NON_NEGATIVE] = 10
+    dn_box_noise: Annotated[float, NON_NEGATIVE] = 0.5
+    dn_label_noise: Annotated[float, PROBABILITY] = 0.5
     interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
-    image_size: tuple[int, int] = (256, 704)
+    image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)
 
     def __post_init__(self):
         grid = round(self.num_queries**0.5)

@@ -7,6 +7,9 @@ these, so each is a parameter with the default and the reason given there.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from sqs.pipeline.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY
 
 DEFAULT_PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)  # SurroundOcc / GaussianFormer, metres
 
@@ -24,12 +27,12 @@ class InteractionConfig:
     """
 
     enabled: bool = False
-    k: int = 16
-    num_heads: int = 8
-    dropout: float = 0.0
-    layers: tuple[int, ...] = ()
+    k: Annotated[int, POSITIVE] = 16
+    num_heads: Annotated[int, POSITIVE] = 8
+    dropout: Annotated[float, PROBABILITY] = 0.0
+    layers: Annotated[tuple[int, ...], NON_NEGATIVE] = ()
     shared: bool = False
-    knn_chunk: int = 256
-    gaussian_dims: int = 128
-    param_dims: int = 11 + 3 * 16  # sqs.model.interaction.param_dims(16): SH degree 3 colours
-    pc_range: tuple[float, ...] = DEFAULT_PC_RANGE
+    knn_chunk: Annotated[int, POSITIVE] = 256
+    gaussian_dims: Annotated[int, POSITIVE] = 128
+    param_dims: Annotated[int, POSITIVE] = 11 + 3 * 16  # sqs.model.interaction.param_dims(16): SH degree 3 colours
+    pc_range: Annotated[tuple[float, ...], BOX] = DEFAULT_PC_RANGE

@@ -5,6 +5,9 @@ parameters are read whenever a pipeline is loaded). The network is sqs/model/pre
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from sqs.pipeline.config import BOX, INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 
 
 @dataclass(frozen=True)
@@ -39,34 +42,34 @@ class ModelConfig:
         image_size: (H, W) the preset expects, i.e. the ingest size; the network accepts any size.
     """
 
-    depth: int = 101
-    backbone_norm: str = "frozen"
-    frozen_stages: int = 1
-    backbone_style: str = "pytorch"
+    depth: Annotated[int, POSITIVE] = 101
+    backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
+    frozen_stages: Annotated[int, NON_NEGATIVE] = 1
+    backbone_style: Annotated[str, OneOf(("pytorch", "caffe"))] = "pytorch"
     grad_checkpoint: bool = False
-    fpn_strides: tuple[int, ...] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
-    embed_dims: int = 128
-    num_gaussians: int = 25_600
-    sh_degree: int | None = 3
+    fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
+    embed_dims: Annotated[int, POSITIVE] = 128
+    num_gaussians: Annotated[int, POSITIVE] = 25_600
+    sh_degree: Annotated[int, NON_NEGATIVE] | None = 3
     has_color: bool = True
-    num_semantics: int = 0
-    pc_range: tuple[float, ...] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-    scale_range: tuple[float, float] = (0.08, 0.64)
-    num_layers: int = 2
+    num_semantics: Annotated[int, NON_NEGATIVE] = 0
+    pc_range: Annotated[tuple[float, ...], BOX] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+    scale_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (0.08, 0.64)
+    num_layers: Annotated[int, POSITIVE] = 2
     self_encoding_first_layer: bool = False
-    voxel_size: float = 0.5
-    conv_kernel: int = 5
-    sparse_pool: str = "first"
-    num_groups: int = 4
+    voxel_size: Annotated[float, POSITIVE] = 0.5
+    conv_kernel: Annotated[int, POSITIVE] = 5
+    sparse_pool: Annotated[str, OneOf(("first", "mean"))] = "first"
+    num_groups: Annotated[int, POSITIVE] = 4
     fixed_points: tuple[tuple[float, float, float], ...] = (  # sqs.model.deformable.FIXED_KEY_POINTS
         (0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, -0.45, 0.0), (0.0, 0.0, 0.45),
         (0.0, 0.0, -0.45))  # fmt: skip
-    num_learnable_points: int = 2
-    attn_drop: float = 0.15
-    ffn_dims: int = 512
-    ffn_drop: float = 0.1
-    unit_xyz: tuple[float, float, float] = (4.0, 4.0, 1.0)
-    image_size: tuple[int, int] = (864, 1600)
+    num_learnable_points: Annotated[int, NON_NEGATIVE] = 2
+    attn_drop: Annotated[float, PROBABILITY] = 0.15
+    ffn_dims: Annotated[int, POSITIVE] = 512
+    ffn_drop: Annotated[float, PROBABILITY] = 0.1
+    unit_xyz: Annotated[tuple[float, float, float], POSITIVE] = (4.0, 4.0, 1.0)
+    image_size: Annotated[tuple[int, int], POSITIVE] = (864, 1600)
 
     @property
     def layout(self):

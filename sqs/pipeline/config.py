@@ -10,6 +10,8 @@ annotation; a field may also carry a range with `typing.Annotated`:
     shard_size: Annotated[int, POSITIVE] = 32
     depth_range: Annotated[tuple[float, float], INCREASING] = (1.0, 50.0)
     label_fraction: Annotated[float, FRACTION] = 1.0
+    pc_range: Annotated[tuple[float, ...], BOX] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+    backbone_style: Annotated[str, OneOf(("pytorch", "caffe"))] = "pytorch"
 
 Every error names the place (`pipelines/demo.toml: stages.pretrain.model.embed_dims`), the value and what was
 expected, so a bad `--set` fails at load time with exit 2 instead of inside a Ray worker an hour later.
@@ -59,11 +61,35 @@ class Increasing:
             raise PipelineError(f"{where}: {value!r} must be strictly increasing")
 
 
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box as (x0, y0, z0, x1, y1, z1): each minimum below its maximum."""
+
+    def check(self, value, where: str) -> None:
+        half = len(value) // 2
+        if len(value) != 6 or any(value[i] >= value[i + half] for i in range(half)):
+            raise PipelineError(f"{where}: {value!r} must be (x0, y0, z0, x1, y1, z1) with each minimum below "
+                                "its maximum")
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """A string from a fixed set."""
+
+    values: tuple[str, ...]
+
+    def check(self, value, where: str) -> None:
+        if value not in self.values:
+            raise PipelineError(f"{where}: expected one of {', '.join(map(repr, self.values))}, got {value!r}")
+
+
+CHECKS = (Range, Increasing, Box, OneOf)
 POSITIVE = Range(gt=0)
 NON_NEGATIVE = Range(ge=0)
 FRACTION = Range(gt=0, le=1)  # a share of something: (0, 1]
 PROBABILITY = Range(ge=0, le=1)
 INCREASING = Increasing()
+BOX = Box()
 
 
 def preset_base(cls, table: dict):
@@ -106,7 +132,7 @@ def coerce(value, annotation, where: str, current=None):
     if origin is typing.Annotated:
         value = coerce(value, args[0], where, current)
         for check in args[1:]:
-            if isinstance(check, (Range, Increasing)):
+            if isinstance(check, CHECKS):
                 check.check(value, where)
         return value
     if annotation is typing.Any:

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Annotated
 
 from sqs.model import detector_config as detectors
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
+from sqs.pipeline.config import NON_NEGATIVE
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
 
@@ -28,7 +30,7 @@ class DetectionFinetuneConfig(Recipe):
     preset: str = "demo"
     mode: str = ""
     model: DetectorConfig | None = None
-    offset_lr_mult: float | None = None
+    offset_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
 
     def __post_init__(self):
         resolve_preset(self, "finetune_detection", nested=("model",))

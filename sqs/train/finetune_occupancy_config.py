@@ -5,9 +5,11 @@ complete value; no torch here. The head is sqs/train/finetune_occupancy.py.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.pretrainer_config import ModelConfig
+from sqs.pipeline.config import POSITIVE
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
 from sqs.train.recipe import Recipe, resolve_preset
@@ -34,7 +36,7 @@ class OccupancyFinetuneConfig(Recipe):
     model: ModelConfig | None = None
     interaction: InteractionConfig | None = None
     loss: OccupancyLossConfig | None = None
-    input_size: tuple[int, int] | None = None
+    input_size: Annotated[tuple[int, int], POSITIVE] | None = None
 
     def __post_init__(self):
         resolve_preset(self, "finetune_occupancy", nested=("model", "interaction", "loss"))

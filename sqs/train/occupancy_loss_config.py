@@ -5,12 +5,15 @@ sqs/train/occupancy_loss.py.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from sqs.pipeline.config import NON_NEGATIVE
 
 
 @dataclass(frozen=True)
 class OccupancyLossConfig:
     """ce_weight, lovasz_weight: GaussianFormer's 10 and 1; class_weighted: use `class_weights()` in CE."""
 
-    ce_weight: float = 10.0
-    lovasz_weight: float = 1.0
+    ce_weight: Annotated[float, NON_NEGATIVE] = 10.0
+    lovasz_weight: Annotated[float, NON_NEGATIVE] = 1.0
     class_weighted: bool = True

@@ -5,8 +5,10 @@ torch here (a stage's parameters are read whenever a pipeline is loaded). The ru
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 from sqs.model.pretrainer_config import ModelConfig
+from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
 from sqs.train.recipe import Recipe, resolve_preset
 from sqs.train.reconstruction_loss_config import LossConfig
 
@@ -28,9 +30,9 @@ class PretrainConfig(Recipe):
     preset: str = "demo"
     model: ModelConfig | None = None
     loss: LossConfig | None = None
-    input_size: tuple[int, int] | None = None
-    preview_every: int | None = None
-    preview_cameras: int | None = None
+    input_size: Annotated[tuple[int, int], POSITIVE] | None = None
+    preview_every: Annotated[int, POSITIVE] | None = None
+    preview_cameras: Annotated[int, NON_NEGATIVE] | None = None
 
     def __post_init__(self):
         resolve_preset(self, "pretrain", nested=("model", "loss"))

@@ -25,6 +25,9 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
+from typing import Annotated
+
+from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY
 
 
 @dataclass(frozen=True)
@@ -59,26 +62,26 @@ class Recipe:
 
     preset: str = ""
     split: str | None = None
-    label_fraction: float | None = None
-    label_seed: int | None = None
-    steps: int | None = None
-    epochs: float | None = None
-    batch_size: int | None = None
-    lr: float | None = None
-    warmup_steps: int | None = None
-    warmup_init_lr: float | None = None
-    min_lr_ratio: float | None = None
-    weight_decay: float | None = None
-    clip_grad_norm: float | None = None
-    backbone_lr_mult: float | None = None
+    label_fraction: Annotated[float, FRACTION] | None = None
+    label_seed: Annotated[int, NON_NEGATIVE] | None = None
+    steps: Annotated[int, NON_NEGATIVE] | None = None
+    epochs: Annotated[float, NON_NEGATIVE] | None = None
+    batch_size: Annotated[int, POSITIVE] | None = None
+    lr: Annotated[float, POSITIVE] | None = None
+    warmup_steps: Annotated[int, NON_NEGATIVE] | None = None
+    warmup_init_lr: Annotated[float, NON_NEGATIVE] | None = None
+    min_lr_ratio: Annotated[float, PROBABILITY] | None = None
+    weight_decay: Annotated[float, NON_NEGATIVE] | None = None
+    clip_grad_norm: Annotated[float, NON_NEGATIVE] | None = None
+    backbone_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
     backbone_weights: str | None = None
-    checkpoint_every: int | None = None
-    log_every: int | None = None
-    seed: int | None = None
-    flip_prob: float | None = None
-    loader_workers: int | None = None
-    fail_at_step: int | None = None
-    skip_nonfinite: int | None = None
+    checkpoint_every: Annotated[int, POSITIVE] | None = None
+    log_every: Annotated[int, POSITIVE] | None = None
+    seed: Annotated[int, NON_NEGATIVE] | None = None
+    flip_prob: Annotated[float, PROBABILITY] | None = None
+    loader_workers: Annotated[int, NON_NEGATIVE] | None = None
+    fail_at_step: Annotated[int, NON_NEGATIVE] | None = None
+    skip_nonfinite: Annotated[int, NON_NEGATIVE] | None = None
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)

@@ -6,6 +6,9 @@ sqs/train/reconstruction_loss.py.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE
 
 OBJECTIVES = ("rgb", "depth", "both")
 
@@ -17,12 +20,12 @@ class LossConfig:
     backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
 
     objective: str = "both"
-    rgb_weight: float = 1.0
-    depth_weight: float = 0.05
-    render_size: tuple[int, int] = (432, 800)
-    depth_range: tuple[float, float] = (1.0, 50.0)
-    near: float = 0.1
-    far: float = 64.0
+    rgb_weight: Annotated[float, NON_NEGATIVE] = 1.0
+    depth_weight: Annotated[float, NON_NEGATIVE] = 0.05
+    render_size: Annotated[tuple[int, int], POSITIVE] = (432, 800)
+    depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)
+    near: Annotated[float, POSITIVE] = 0.1
+    far: Annotated[float, POSITIVE] = 64.0
     backend: str = "auto"
 
     def __post_init__(self):
