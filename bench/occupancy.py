@@ -29,7 +29,7 @@ import time
 
 import torch
 
-from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.gaussian_to_voxel import inverse_covariance, splat_semantics, voxel_radius
 from sqs.model.interaction import knn
 

@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     pipeline_options(p, positional=True)
     p.add_argument("--format", choices=["mermaid", "dot"], default="mermaid")
     p.set_defaults(func=cmd_graph)
+
     p = verbs.add_parser("config", help="a stage's resolved parameters and where each came from",
                          description="Print every parameter of a stage (each branch of it) as the stage will run "
                                      "with it, and its source: the class default, the named preset, the "

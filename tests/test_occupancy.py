@@ -15,7 +15,7 @@ import zarr
 
 from sqs.data.dataset import ShardDataset
 from sqs.data.ingest import SAMPLES_SCHEMA
-from sqs.data.occupancy import GRID
+from sqs.data.surroundocc import GRID
 from sqs.data.shard import write_shard
 from sqs.eval.occupancy_metric import OccupancyMetric
 from sqs.model.gaussian_to_voxel import GaussianToVoxel, inverse_covariance, splat_semantics

@@ -31,7 +31,7 @@ REDUCED = [
     "finetune_detection.train.cpus_per_worker=0.5",
     "evaluate_detection.resources.num_cpus=0.5",
 ]  # fmt: skip
-SECTIONS = ["## Stages", "## Pre-training", "### Render previews", "## Results", "## Per-class occupancy IoU",
+SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results", "## Per-class occupancy IoU",
             "## Data efficiency"]
 
 
@@ -63,12 +63,34 @@ def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_sessi
     per_class = md.split("## Per-class occupancy IoU")[1].split("## Data efficiency")[0]
     assert "| car |" in per_class and "`evaluate_occupancy[sqs]`" in per_class
     assert "Absent: this pipeline ran only 100 % of the labels" in md
+    # The stage graph: every node upstream of the report, computed in this run, with the graph's edges.
+    assert (root / FIGURES / "stages.png").stat().st_size > 1000
+    chart = md.split("```mermaid")[1].split("```")[0]
+    upstream = [n for n in graph.nodes if n != "report"]
+    assert all(f'["{n}<br/>computed"]' in chart for n in upstream)
+    assert chart.count(" --> ") == sum(len(graph.nodes[n].inputs) for n in upstream)
     manifest = result.manifests["report"]
     assert manifest["metrics"]["occupancy_branches"] == 2 and manifest["metrics"]["detection_branches"] == 2
 
     # A second run is all cache hits, the report included.
     again = run_pipeline(graph, store, stream=open(os.devnull, "w"))
     assert set(again.states.values()) == {"cached"}
+
+
+def test_lineage_links_outputs_by_key_and_says_what_this_run_computed():
+    from sqs.pipeline.flowchart import lineage
+
+    manifests = {
+        "ingest": {"stage": "ingest", "key": "k1", "run": "old", "inputs": {}},
+        "pretrain": {"stage": "pretrain", "key": "k2", "run": "r", "inputs": {"ingest": "k1"}},
+        "evaluate[sqs]": {"stage": "evaluate", "key": "k3", "run": "r", "inputs": {"pretrain": "k2", "ingest": "k1"}},
+    }
+    events = [{"run": "r", "event": "run_started"}, {"run": "r", "event": "cached", "node": "ingest"},
+              {"run": "r", "event": "finished", "node": "pretrain"}]
+    got = lineage(manifests, events)
+    assert got["nodes"] == {"ingest": "cached", "pretrain": "computed", "evaluate[sqs]": "computed"}
+    assert sorted(got["edges"]) == [("ingest", "evaluate[sqs]"), ("ingest", "pretrain"), ("pretrain", "evaluate[sqs]")]
+    assert 'n2["evaluate[sqs]<br/>computed"]' in got["mermaid"] and "n0 --> n1" in got["mermaid"]
 
 
 def _row(mode, fraction, miou, seed=0):

@@ -23,7 +23,7 @@ from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletio
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from sqs.data.geometry import matrix_to_quat
-from sqs.data.occupancy import POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.data.surroundocc import POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.data.sample import DETECTION_CLASSES
 
 # --- the converter's layout (foxglove/nuscenes2mcap after its "lowercase" commit) -------------------------------
@@ -57,7 +57,7 @@ BOX_COLOURS = np.array([
 ])
 OTHER_BOX_COLOUR = np.array([0.6, 0.6, 0.6])
 
-# RGB in [0, 1] per SurroundOcc label 0..16 (sqs.data.occupancy.CLASSES); 0 (empty) is never drawn.
+# RGB in [0, 1] per SurroundOcc label 0..16 (sqs.data.surroundocc.CLASSES); 0 (empty) is never drawn.
 OCCUPANCY_COLOURS = np.array([
     [0, 0, 0], [255, 120, 50], [255, 192, 203], [255, 255, 0], [0, 150, 245], [0, 255, 255], [200, 180, 0],
     [255, 0, 0], [255, 240, 150], [135, 60, 0], [160, 32, 240], [255, 0, 255], [139, 137, 137], [75, 0, 75],

@@ -36,7 +36,7 @@ from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.depth import project_depths
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
-from sqs.data.occupancy import GRID, NOISE, load_occupancy
+from sqs.data.surroundocc import GRID, NOISE, load_occupancy
 from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
 from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sqs.data.occupancy import CLASSES, NOISE
+from sqs.data.surroundocc import CLASSES, NOISE
 
 SEMANTIC = tuple(range(1, 17))
 

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqs.eval import report_plots
-from sqs.pipeline.events import read_events
 
 # Figures live in `_report/` beside report.md, both in the stage output and in the run root's copy. Stage names
 # must start with a letter (sqs.pipeline.graph.NAME), so no stage's output folder can be called that.
@@ -51,18 +50,24 @@ class Row:
         return (self.mode, self.objective, self.fraction)
 
 
-def write_report(inputs: dict, store, run_id: str, out: Path, title: str = "", previews: int = 3) -> dict:
-    """Write the report into `out` from the report stage's input manifests; return its summary metrics."""
+def write_report(inputs: dict, store, run_id: str, out: Path, title: str = "", previews: int = 3,
+                 events: list = (), lineage: dict | None = None) -> dict:
+    """Write the report into `out` from the report stage's input manifests; return its summary metrics.
+
+    `events` is the run's event log so far and `lineage` the graph the inputs were built from (nodes, edges and
+    its Mermaid text, sqs.pipeline.diagram.lineage): the pipeline's side hands them in.
+    """
     out = Path(out)
     (out / FIGURES).mkdir(parents=True, exist_ok=True)
     manifests = ancestry(inputs, store)
-    events = _events(store, run_id)
+    events = list(events)
     occupancy = _rows(manifests, store, "evaluate_occupancy", "finetune_occupancy")
     detection = _rows(manifests, store, "evaluate_detection", "finetune_detection")
     pretrains = [m for m in manifests.values() if m["kind"] == "pretrain"]
 
     blocks = [("h1", title or f"Report of run {run_id}"),
               ("p", f"Written {time.strftime('%Y-%m-%d %H:%M:%S')} by the report stage of run `{run_id}`.")]
+    blocks += graph_section(lineage, out)
     blocks += stages_section(manifests, events, run_id)
     blocks += pretrain_section(pretrains, store, out, previews)
     blocks += results_section(occupancy, detection)
@@ -109,19 +114,6 @@ def ancestry(inputs: dict, store) -> dict:
     return found
 
 
-def _events(store, run_id: str) -> list:
-    """This run's events so far: the driver writes them into the root when it is local. With a remote root they
-    are uploaded when the run ends, so a report written mid-run falls back on the manifests alone."""
-    local = store.local_run_dir(run_id) / "events.jsonl"
-    if local.is_file():
-        return read_events(local)
-    try:
-        with store.fs.open_input_stream(store.run_path(run_id, "events.jsonl")) as f:
-            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
-    except (FileNotFoundError, OSError):
-        return []
-
-
 def _upstream(manifest: dict, manifests: dict, kind: str) -> dict | None:
     """The nearest ancestor of `manifest` of `kind` (breadth first along the manifests' inputs)."""
     by_key = {(m["stage"], m["key"]): m for m in manifests.values()}
@@ -160,6 +152,15 @@ def _rows(manifests: dict, store, eval_kind: str, finetune_kind: str) -> list[Ro
 
 
 # -- sections ----------------------------------------------------------------------------------------------------
+
+
+def graph_section(lineage: dict | None, out: Path) -> list:
+    """The stages the results were built from, as a picture and as Mermaid text (which Markdown viewers draw)."""
+    if not lineage or not lineage.get("nodes"):
+        return []
+    path = report_plots.stage_graph(lineage["nodes"], lineage["edges"], out / FIGURES / "stages.png")
+    return [("h2", "Stage graph"), ("img", str(path), "The stages behind these results, inputs on the left"),
+            ("mermaid", lineage["mermaid"])]
 
 
 def stages_section(manifests: dict, events: list, run_id: str) -> list:
@@ -401,6 +402,9 @@ def to_markdown(blocks: list) -> str:
             lines.append("")
         elif kind == "img":
             lines += [f"![{block[2]}]({FIGURES}/{Path(block[1]).name})", "", f"*{block[2]}*", ""]
+        elif kind == "mermaid":
+            lines += ["<details><summary>as Mermaid</summary>", "", "```mermaid", block[1].rstrip(), "```", "",
+                      "</details>", ""]
     return "\n".join(lines)
 
 
@@ -425,6 +429,8 @@ def to_html(blocks: list, out: Path, title: str) -> str:
             data = base64.b64encode(Path(block[1]).read_bytes()).decode()
             parts.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(block[2])}'>"
                          f"<figcaption>{html.escape(block[2])}</figcaption></figure>")
+        elif kind == "mermaid":
+            parts.append(f"<details><summary>as Mermaid</summary><pre>{html.escape(block[1])}</pre></details>")
     parts.append("</body></html>")
     return "\n".join(parts)
 

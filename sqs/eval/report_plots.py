@@ -1,4 +1,5 @@
-"""The report's figures as PNG files: pre-training curves and the data-efficiency curve (matplotlib, Agg).
+"""The report's figures as PNG files: the stage graph, pre-training curves and the data-efficiency curve
+(matplotlib, Agg).
 
 Each function takes plain numbers (already read from the stage outputs) and writes one PNG; none reads a
 manifest, so the figures can be drawn from anything that has the same numbers.
@@ -56,6 +57,44 @@ def data_efficiency(curves: dict, path: Path) -> Path:
         ax.set_ylabel(f"{title} (%)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+# node state -> box colour of the stage graph (computed in the run, or a cache hit)
+STATE_COLOURS = {"computed": "#b8e0c2", "cached": "#e8f4ea"}
+
+
+def stage_graph(nodes: dict, edges: list, path: Path) -> Path:
+    """`nodes`: node id -> state, in dependency order; `edges`: (upstream, downstream) pairs. Left to right by
+    depth (the longest chain of inputs before a node), each column ordered by where its inputs stand (fewer
+    crossings), one box per node coloured by its state, arrows from box edge to box edge."""
+    inputs = {n: [up for up, down in edges if down == n] for n in nodes}
+    depth = {}
+    for node in nodes:  # dependency order: every input's depth is known first
+        depth[node] = 1 + max((depth[up] for up in inputs[node] if up in depth), default=-1)
+    columns, row = {}, {}
+    for d in sorted(set(depth.values())):
+        column = [n for n in nodes if depth[n] == d]
+        column.sort(key=lambda n: sum(row[u] for u in inputs[n]) / len(inputs[n]) if inputs[n] else 0)
+        row.update({n: i for i, n in enumerate(column)})
+        columns[d] = column
+    rows = max(len(c) for c in columns.values())
+    fig, ax = plt.subplots(figsize=(2.6 * len(columns), 0.75 * rows + 0.9), constrained_layout=True)
+    boxes = {}
+    for d, column in columns.items():
+        for i, node in enumerate(column):
+            y = (len(column) - 1) / 2 - i  # each column centred
+            boxes[node] = ax.text(d, y, node, ha="center", va="center", fontsize=8, family="monospace", zorder=2,
+                                  bbox=dict(boxstyle="round,pad=0.4", ec="#1e7e34",
+                                            fc=STATE_COLOURS.get(nodes[node], "#eee")))
+    for up, down in edges:
+        ax.annotate("", xy=(0, 0.5), xycoords=boxes[down], xytext=(1, 0.5), textcoords=boxes[up], zorder=1,
+                    arrowprops=dict(arrowstyle="-|>", color="#999", lw=0.7, shrinkA=4, shrinkB=4))
+    ax.set_xlim(-0.6, len(columns) - 0.4)
+    ax.set_ylim(-rows / 2 - 0.2, rows / 2)
+    ax.axis("off")
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=c, ec="#1e7e34") for c in STATE_COLOURS.values()]
+    ax.legend(handles, ["computed in this run", "cache hit"], loc="lower left", fontsize=7, frameon=False)
     return _save(fig, path)
 
 

@@ -11,7 +11,7 @@ r_g = max(1, ceil(3 max(scale_g) / voxel_size)) voxels around the voxel of μ_g,
 sum is differentiable in the means, scales, rotations, opacities and semantics. The logits are unnormalised
 non-negative sums (softplus semantics), fed to the loss as they are.
 
-Channels follow the shard's SurroundOcc labels (sqs/data/occupancy.py): channel 0 is "empty", channels 1..16 the
+Channels follow the shard's SurroundOcc labels (sqs/data/surroundocc.py): channel 0 is "empty", channels 1..16 the
 semantic classes. The Gaussians carry 16 class scores (channels 1..16) and add nothing to "empty"; one extra
 "empty" Gaussian, mean (0, 0, -1) m, scales (100, 100, 8) m, identity rotation, opacity 1, adds
 `empty_scalar · exp(-½ ...)` to channel 0 of every voxel, with `empty_scalar` learnable (init 10), as in
@@ -36,7 +36,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.deformable import quat_to_rotmat
 from sqs.model.gaussians import Gaussians
 

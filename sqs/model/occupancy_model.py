@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 
 from torch import Tensor, nn
 
-from sqs.data.occupancy import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
+from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.gaussian_to_voxel import EMPTY_SCALAR_INIT, GaussianToVoxel
 from sqs.model.gaussians import Gaussians
 from sqs.model.interaction import PretrainedQueries, QueryInteractions

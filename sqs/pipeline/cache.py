@@ -258,7 +258,7 @@ def write_checksums(folder: Path) -> list[dict]:
         rel = path.relative_to(folder).as_posix()
         if rel in (MANIFEST, CHECKSUMS):
             continue
-        digest, size = _sha256(path), path.stat().st_size
+        digest, size = file_sha256(path), path.stat().st_size
         lines.append(f"{digest}  {rel}\n")
         top = rel.split("/", 1)[0]
         entry = entries.setdefault(top, {"path": top, "bytes": 0, "files": 0, "sha256": hashlib.sha256()})
@@ -274,7 +274,8 @@ def write_checksums(folder: Path) -> list[dict]:
     return list(entries.values())
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """The hex SHA-256 of a local file, read 1 MiB at a time."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

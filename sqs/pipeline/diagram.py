@@ -1,37 +1,23 @@
-"""The resolved stage graph as text, each node with its state: Mermaid (for Markdown, the report) or Graphviz dot.
+"""The stage graph as text, each node with its state: Mermaid (Markdown renders it) or Graphviz dot.
 
     rows = status.pipeline_status(graph, store)[1]
-    print(mermaid(graph, rows))      # `sqs graph PIPELINE.toml`; the report embeds the same text
+    print(mermaid(graph, rows))      # `sqs graph PIPELINE.toml`
 
 A node reads `ingest` over its state (`done`, `stale (code)`, `corrupt`, `missing`, ...) and is coloured by it.
 """
 
 from __future__ import annotations
 
+from sqs.pipeline.flowchart import COLOURS, flowchart
 from sqs.pipeline.graph import Graph
 from sqs.pipeline.status import state_label
-
-# state -> (fill, stroke) shared by both formats
-COLOURS = {"done": ("#d4edda", "#28a745"), "cached": ("#d4edda", "#28a745"), "stale": ("#fff3cd", "#d39e00"),
-           "corrupt": ("#f8d7da", "#c82333"), "failed": ("#f8d7da", "#c82333"), "missing": ("#e2e3e5", "#6c757d")}
 
 
 def mermaid(graph: Graph, rows: list[dict]) -> str:
     """A `flowchart LR` with one node per graph node, labelled with its id and state."""
-    ids = _ids(graph)
     by_node = {r["node"]: r for r in rows}
-    lines = ["flowchart LR"]
-    for node in graph.nodes.values():
-        lines.append(f'    {ids[node.id]}["{node.id}<br/>{state_label(by_node[node.id])}"]')
-    for node in graph.nodes.values():
-        for up in node.inputs.values():
-            lines.append(f"    {ids[up]} --> {ids[node.id]}")
-    for state, (fill, stroke) in COLOURS.items():
-        members = [ids[r["node"]] for r in rows if r["state"] == state]
-        if members:
-            lines.append(f"    classDef {state} fill:{fill},stroke:{stroke}")
-            lines.append(f"    class {','.join(members)} {state}")
-    return "\n".join(lines) + "\n"
+    nodes = {n: (state_label(by_node[n]), by_node[n]["state"]) for n in graph.nodes}
+    return flowchart(nodes, [(up, node.id) for node in graph.nodes.values() for up in node.inputs.values()])
 
 
 def dot(graph: Graph, rows: list[dict]) -> str:
@@ -47,8 +33,3 @@ def dot(graph: Graph, rows: list[dict]) -> str:
         for up in node.inputs.values():
             lines.append(f'    "{up}" -> "{node.id}";')
     return "\n".join(lines + ["}"]) + "\n"
-
-
-def _ids(graph: Graph) -> dict:
-    """Mermaid node ids must be plain words: n0, n1, ... in dependency order."""
-    return {node_id: f"n{i}" for i, node_id in enumerate(graph.nodes)}

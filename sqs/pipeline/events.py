@@ -62,3 +62,16 @@ def read_events(path) -> list:
     """The events of one run, oldest first."""
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def run_events(store, run_id: str) -> list:
+    """A run's events so far from its store (cache.Store): the driver writes them into the root when it is
+    local; with a remote root they are uploaded when the run ends, so mid-run there are none to read."""
+    local = store.local_run_dir(run_id) / "events.jsonl"
+    if local.is_file():
+        return read_events(local)
+    try:
+        with store.fs.open_input_stream(store.run_path(run_id, "events.jsonl")) as f:
+            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+    except (FileNotFoundError, OSError):
+        return []

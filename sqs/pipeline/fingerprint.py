@@ -33,6 +33,7 @@ import sys
 from pathlib import Path
 
 import sqs
+from sqs.pipeline.cache import file_sha256
 
 PACKAGE_DIR = Path(sqs.__file__).resolve().parent
 TABLE_SUFFIXES = (".json", ".pkl", ".parquet", ".csv")
@@ -295,7 +296,7 @@ def _hash_tree(root: Path, h) -> None:
         tables = sorted(f for f in files if depth <= 1 and f.endswith(TABLE_SUFFIXES))
         data = sorted(f for f in files if f not in tables)
         for name in tables:
-            h.update(f"table {rel / name} {_sha256(Path(folder) / name)}\n".encode())
+            h.update(f"table {rel / name} {file_sha256(Path(folder) / name)}\n".encode())
         h.update(f"dir {rel} {len(data)} {hashlib.sha256('/'.join(data).encode()).hexdigest()}\n".encode())
         sample = data if len(data) <= SAMPLE_PER_DIR else sorted(
             data, key=lambda n: hashlib.sha256(n.encode()).digest())[:SAMPLE_PER_DIR]
@@ -306,10 +307,3 @@ def _hash_tree(root: Path, h) -> None:
                 continue
             h.update(f"{rel / name} {st.st_size} {st.st_mtime_ns}\n".encode())
 
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -270,10 +270,14 @@ def report(ctx: StageContext, p: ReportParams, **upstream: Pretrained | Evaluati
     `<root>/_report/`). Gather the branches: `inputs = ["pretrain", "evaluate_occupancy[*]",
     "evaluate_detection[*]"]` (any number of pre-trainings and evaluations); a section whose stages the pipeline
     lacks says so."""
-    from sqs.eval.report import publish_copy, write_report
+    from sqs.eval.report import ancestry, publish_copy, write_report
+    from sqs.pipeline.flowchart import lineage
+    from sqs.pipeline.events import run_events
 
     inputs = {name: output.manifest for name, output in upstream.items()}
-    summary = write_report(inputs, ctx.store, ctx.run_id, ctx.out, title=p.title, previews=p.previews)
+    events = run_events(ctx.store, ctx.run_id)
+    summary = write_report(inputs, ctx.store, ctx.run_id, ctx.out, title=p.title, previews=p.previews,
+                           events=events, lineage=lineage(ancestry(inputs, ctx.store), events))
     copies = publish_copy(ctx.out, ctx.store)
     ctx.log.info("report: %s (and report.html) in %s", copies[0] if copies else "report.md", ctx.store.uri)
     return dict(summary, copy=ctx.store.uri.rstrip("/") + "/report.md")

@@ -5,7 +5,7 @@
 (GaussianFormer's `OccupancyLoss`, docs/reference-model.md §2.8.) `logits` are the head's raw aggregated sums
 (sqs/model/gaussian_to_voxel.py), fed to both terms unscaled.
 
-Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/occupancy.py), and the
+Labels. The shards hold SurroundOcc's labels: 0 empty, 1-16 classes, 255 noise (sqs/data/surroundocc.py), and the
 head's channel c is label c. GaussianFormer renumbers them (0 noise, 1-16 classes, 17 empty); its rules, in
 this project's labels:
 - noise voxels (its 0, our 255) are removed from both terms (its `occ_mask = label != 0`);
