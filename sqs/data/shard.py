@@ -2,8 +2,9 @@
 
 Arrays (N cameras, images H x W): `images` uint8 (S,N,H,W,3) RGB, one chunk per sample; `depth` float16
 (S,N,H,W) metres, 0 = no return (float16 steps are 3 cm at 50 m, so the far bound itself can appear);
-`intrinsics` float64 (S,N,3,3); `cam2lidar` float64 (S,N,4,4); `lidar2ego`, `ego2global` float64 (S,4,4); `timestamps` int64 (S,) microseconds; optional `occupancy` uint8 (S,X,Y,Z) in SurroundOcc's
-labels (0 empty, 1-16 classes, 255 noise). Attributes: `tokens`, `cameras`, `image_size`, `resize_crop`, `source`,
+`intrinsics` float64 (S,N,3,3); `cam2lidar` float64 (S,N,4,4); `lidar2ego`, `ego2global` float64 (S,4,4);
+`timestamps` int64 (S,) microseconds; optional `occupancy` uint8 (S,X,Y,Z) in SurroundOcc's labels (0 empty,
+1-16 classes, 255 noise). Attributes: `tokens`, `cameras`, `image_size`, `resize_crop`, `source`,
 `format_version`, `occupancy_labels`, and `quarantine` (what the writer could not use, so a rerun that skips this
 shard still reports it).
 

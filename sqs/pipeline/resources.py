@@ -46,7 +46,8 @@ class TrainResources:
     use_gpu: bool = False
     cpus_per_worker: Annotated[float, NON_NEGATIVE] = 1.0
     gpus_per_worker: Annotated[float, NON_NEGATIVE] | None = None  # None: 1 when use_gpu
-    max_failures: Annotated[int, NON_NEGATIVE] = 0  # FailureConfig: restarts of the worker group from the last checkpoint
+    # FailureConfig: restarts of the worker group from the last checkpoint
+    max_failures: Annotated[int, NON_NEGATIVE] = 0
 
     def scaling_config(self):
         """A `ray.train.ScalingConfig` for these workers."""

@@ -48,7 +48,7 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
 class IngestParams:
     image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)  # (H, W) of the shard images after resize/crop
     shard_size: Annotated[int, POSITIVE] = 32  # samples per zarr shard
-    depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)  # metres kept from the LiDAR projection
+    depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)  # metres kept from the LiDAR
     strict: bool = False  # fail the stage if any input was quarantined
     workers: Annotated[int, NON_NEGATIVE] = 0  # shard tasks in flight; 0: one per CPU of the cluster
 
@@ -261,7 +261,8 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Da
 @dataclass
 class ReportParams:
     title: str = ""  # the report's heading; "" = "Report of run <run id>"
-    previews: Annotated[int, NON_NEGATIVE] = 3  # render previews copied per pre-training run (the first, the last, evenly between)
+    # render previews copied per pre-training run (the first, the last, evenly between)
+    previews: Annotated[int, NON_NEGATIVE] = 3
 
 
 def report(ctx: StageContext, p: ReportParams, **upstream: Pretrained | Evaluation) -> dict:

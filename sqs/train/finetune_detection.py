@@ -17,9 +17,9 @@ and multipliers: peak 2e-4, backbone x 0.1, the sampling offsets x 0.1 (`offset_
 500 warm-up steps from 1/3 of the peak, cosine to 1e-3 of the peak, clip 35.
 
 Inference: sqs/infer/predict_detection.py. Ground truth for training follows SparseBEV's filters (`make_targets`:
-detection classes, >= 1 LiDAR point, centre inside the BEV range). A flipped sample (the dataset's consistent mirror) reads the export's flipped view, what the
-frozen model infers from the mirrored images (sqs/infer/export.py; an export without it mirrors the plain view's
-geometry and keeps its features).
+detection classes, >= 1 LiDAR point, centre inside the BEV range). A flipped sample (the dataset's consistent
+mirror) reads the export's flipped view, what the frozen model infers from the mirrored images
+(sqs/infer/export.py; an export without it mirrors the plain view's geometry and keeps its features).
 """
 
 from __future__ import annotations

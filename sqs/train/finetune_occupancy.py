@@ -35,6 +35,7 @@ from sqs.train.recipe import as_tuples
 from sqs.train.run import load_backbone
 from sqs.train.samples import TrainingSamples
 
+
 class OccupancySamples(TrainingSamples):
     """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too."""
 
