@@ -23,3 +23,16 @@ def ray_session():
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def one_keyframe_dataset(ray_session, tmp_path_factory):
+    """One synthetic keyframe (6 cameras, 64 x 176 shards with LiDAR depth): the ingest output folder, shared
+    read-only by the training-loop tests."""
+    from sqs.data.ingest import ingest
+    from sqs.data.synthetic import write_dataset
+
+    root = tmp_path_factory.mktemp("one-keyframe")
+    write_dataset(root / "nuscenes", scenes=1, samples_per_scene=1, image_size=(90, 160))
+    ingest(root / "nuscenes", "nuscenes", root / "dataset", image_size=(64, 176), progress=False)
+    return root / "dataset"

@@ -33,16 +33,9 @@ def tiny(**changes) -> PretrainConfig:
     return PretrainConfig(preset="demo", **fields)
 
 
-@pytest.fixture(scope="module")
-def sample(ray_session, tmp_path_factory):
-    """One synthetic keyframe (6 cameras, 64 x 176 shards with LiDAR depth): the ingest output folder."""
-    from sqs.data.ingest import ingest
-    from sqs.data.synthetic import write_dataset
-
-    root = tmp_path_factory.mktemp("pretrain-data")
-    write_dataset(root / "nuscenes", scenes=1, samples_per_scene=1, image_size=(90, 160))
-    ingest(root / "nuscenes", "nuscenes", root / "dataset", image_size=(64, 176), progress=False)
-    return root / "dataset"
+@pytest.fixture
+def sample(one_keyframe_dataset):
+    return one_keyframe_dataset
 
 
 def read_metrics(folder: Path) -> list[dict]:
