@@ -110,11 +110,38 @@ def test_data_efficiency_plot_and_deltas_over_scratch_at_the_same_fraction(tmp_p
     assert any(b[0] == "img" for b in blocks)
     md = to_markdown(results_section(rows, []))
     assert "| sqs | sqs | both, 120 steps | 10 % | 0 | 16.00 | +6.00 | 8.00 | +3.00 |" in md  # minus scratch at 10 %
-    assert "Means over seeds" in md
-    assert "| sqs | sqs | both, 120 steps | 10 % | mean of 2 | 17.00 | +6.00 | 8.50 | +3.00 |" in md
+    # two seeds, mIoU 8 and 9: mean 8.5, sd 0.7071, t(0.975, 1) = 12.706, half-width 12.706 * 0.7071 / sqrt 2 = 6.35
+    assert "| sqs | sqs | both, 120 steps | 10 % | 2 | 17.00 ± 12.71 | 8.50 ± 6.35 |  |" in md
+    # SQS - scratch is +3 mIoU on both seeds: zero spread, so the interval is +3.00 ± 0.00 and excludes 0
+    assert "| sqs − scratch | 10 % | 2 | +6.00 ± 0.00 | +3.00 ± 0.00 |  | IoU, mIoU |" in md
     assert "no detection branches" in md
     html = to_html(blocks, tmp_path, "t")
     assert "data:image/png;base64," in html
+
+
+def test_intervals_and_paired_differences_over_seeds():
+    from sqs.eval.seed_statistics import paired_difference, t_interval
+
+    got = t_interval([1.0, 2.0, 6.0])  # mean 3, sd sqrt(7), t(0.975, 2) = 4.3027
+    assert got.n == 3 and got.mean == 3.0 and abs(got.half_width - 4.302653 * 7 ** 0.5 / 3 ** 0.5) < 1e-5
+    assert not got.excludes_zero and t_interval([4.0]).half_width is None and t_interval([4.0]).format() == "4.00"
+    diff = paired_difference({0: 5.0, 1: 7.0, 2: 9.0}, {0: 4.0, 1: 5.5, 2: 8.0, 3: 1.0})  # seed 3 has no pair
+    assert diff.n == 3 and abs(diff.mean - 3.5 / 3) < 1e-12 and diff.excludes_zero
+    assert paired_difference({0: 1.0}, {1: 1.0}) is None
+
+
+def test_rows_d_and_e_are_compared_with_each_other_seed_by_seed():
+    rows = []
+    for seed, (scratch, d, e) in enumerate([(5.0, 6.0, 6.5), (5.2, 5.4, 6.6), (4.8, 6.3, 6.4)]):
+        rows.append(_row("scratch", 1.0, scratch, seed))
+        for miou, objective in ((d, "both, 120 steps"), (e, "both, 0 steps")):
+            r = _row("queries", 1.0, miou, seed)
+            r.objective, r.label = objective, "D" if objective.endswith("120 steps") else "E"
+            rows.append(r)
+    md = to_markdown(results_section(rows, []))
+    # D - E per seed: -0.5, -1.2, -0.1; mean -0.6, sd 0.5568, half-width 4.3027 * 0.5568 / sqrt 3 = 1.38
+    assert "| D − E | 100 % | 3 | -1.20 ± 2.77 | -0.60 ± 1.38 |  | none |" in md
+    assert "| D − scratch | 100 % | 3 |" in md and "| E − scratch | 100 % | 3 |" in md
 
 
 def test_sections_say_what_is_absent():

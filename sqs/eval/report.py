@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqs.eval import report_plots
+from sqs.eval.seed_statistics import paired_difference, t_interval
 
 # Figures live in `_report/` beside report.md, both in the stage output and in the run root's copy. Stage names
 # must start with a letter (sqs.pipeline.graph.NAME), so no stage's output folder can be called that.
@@ -256,7 +257,8 @@ def pretrain_section(pretrains: list, store, out: Path, previews: int) -> list:
 
 def results_section(occupancy: list[Row], detection: list[Row]) -> list:
     """One row per setting and seed: occupancy IoU / mIoU and detection NDS / mAP, with the delta over the scratch
-    branch of the same label fraction and seed. Several seeds add a table of means."""
+    branch of the same label fraction and seed. Several seeds add the means with their intervals and the paired
+    differences (seed_blocks)."""
     blocks = [("h2", "Results")]
     if not occupancy and not detection:
         return blocks + [("p", "Absent: the report's inputs have no evaluate_occupancy or evaluate_detection "
@@ -271,18 +273,8 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
                                             keyed.get((("scratch", "-", setting[2]), seed), {}), cols)
             for (setting, seed), values in keyed.items()]
     blocks.append(("table", ["branch", "mode", "pre-training", "labels", "seed"] + _headers(cols), rows))
-    seeds = {seed for _, seed in keyed}
-    if len(seeds) > 1:
-        means = {}
-        for (setting, _), values in keyed.items():
-            for task, metrics in values.items():
-                means.setdefault(setting, {}).setdefault(task, []).append(metrics)
-        averaged = {s: {t: _mean_metrics(ms) for t, ms in v.items()} for s, v in means.items()}
-        rows = [[labels[s]] + _result_row(s, f"mean of {len(means[s][next(iter(v))])}", v,
-                                          averaged.get(("scratch", "-", s[2]), {}), cols)
-                for s, v in averaged.items()]
-        blocks += [("p", "Means over seeds:"), ("table", ["branch", "mode", "pre-training", "labels", "seeds"]
-                                                + _headers(cols), rows)]
+    if len({seed for _, seed in keyed}) > 1:
+        blocks += seed_blocks(keyed, labels, cols)
     notes = []
     if not occupancy:
         notes.append("no occupancy branches (no evaluate_occupancy stage upstream)")
@@ -297,6 +289,56 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
         text += " Absent: " + "; ".join(notes) + "."
     blocks.append(("p", text))
     return blocks
+
+
+def seed_blocks(keyed: dict, labels: dict, cols: list) -> list:
+    """Across seeds: each setting's mean with its 95 % interval, then the paired differences a study is about
+    (each pre-trained setting minus scratch at the same labels, and settings of one mode whose pre-training differs,
+    such as Table 3's rows D and E), taken seed by seed."""
+    per_seed = {}  # setting -> column -> {seed: value}
+    for (setting, seed), values in keyed.items():
+        for task, name, _, scale in cols:
+            value = _metric(values.get(task, {}), name)
+            if value is not None:
+                per_seed.setdefault(setting, {}).setdefault((task, name), {})[seed] = scale * value
+    names = [name for _, _, name, _ in cols]
+    rows = []
+    for setting, columns in per_seed.items():
+        seeds = {s for v in columns.values() for s in v}
+        cells = [t_interval(list(columns[(t, n)].values())).format() if (t, n) in columns else ""
+                 for t, n, _, _ in cols]
+        rows.append([labels[setting], setting[0], setting[1], f"{100 * setting[2]:g} %", str(len(seeds))] + cells)
+    blocks = [("p", "Across seeds: mean ± the half-width of its 95 % interval (Student's t over seeds)."),
+              ("table", ["branch", "mode", "pre-training", "labels", "seeds"] + names, rows)]
+    pairs = _comparisons(list(per_seed))
+    if pairs:
+        rows = []
+        for a, b in pairs:
+            diffs = [paired_difference(per_seed[a].get((t, n), {}), per_seed[b].get((t, n), {}))
+                     for t, n, _, _ in cols]
+            shared = max((d.n for d in diffs if d is not None), default=0)
+            beyond = [name for name, d in zip(names, diffs) if d is not None and d.excludes_zero]
+            rows.append([f"{labels[a]} − {labels[b]}", f"{100 * a[2]:g} %", str(shared)]
+                        + ["" if d is None else d.format(sign=True) for d in diffs] + [", ".join(beyond) or "none"])
+        blocks += [("p", "Paired differences over the seeds both settings ran (mean ± 95 % interval). An interval "
+                         "that contains 0 is no effect: the difference is within the spread across seeds."),
+                   ("table", ["comparison", "labels", "seeds"] + [f"Δ{n}" for n in names]
+                    + ["beyond the seed spread"], rows)]
+    return blocks
+
+
+def _comparisons(settings: list) -> list:
+    """(a, b) pairs at one label fraction: every setting against scratch, and one mode's differing pre-trainings."""
+    pairs = []
+    for a in settings:
+        scratch = ("scratch", "-", a[2])
+        if a[0] != "scratch" and scratch in settings:
+            pairs.append((a, scratch))
+    for i, a in enumerate(settings):
+        for b in settings[i + 1:]:
+            if a[0] == b[0] != "scratch" and a[2] == b[2] and a[1] != b[1]:
+                pairs.append((a, b))
+    return pairs
 
 
 def _columns(occ: bool, det: bool) -> list:
