@@ -24,9 +24,10 @@ attention mask keeps the matching queries from seeing them and the groups from s
 
 Everything 3D is in the sample's LiDAR frame; boxes are SparseBEV's 10-number code (sqs/model/box_coder.py).
 Configuration is plain data (`DetectorConfig`, sqs/model/detector_config.py, with `PRESETS`, the named ones).
-Departures from SparseBEV: single frame (the shards carry no sweeps, so no temporal sampling; see sparsebev.py), no
-GridMask or colour augmentation, no BEV rotation/scale augmentation (flip only, from the dataset), FrozenBatchNorm
-where SparseBEV trains the BatchNorm affine parameters with fixed statistics.
+Frames: `cfg.num_frames` T; with T > 1 the decoder samples every frame with SparseBEV's velocity warp
+(sqs/model/sparsebev.py), and the caller hands in the T frames' images and cameras with their ages (forward).
+Departures from SparseBEV: no GridMask or colour augmentation, no BEV rotation/scale augmentation (flip only, from
+the dataset), FrozenBatchNorm where SparseBEV trains the BatchNorm affine parameters with fixed statistics.
 """
 
 from __future__ import annotations
@@ -70,7 +71,12 @@ class DetectorOutput:
 class SparseBEVDetector(ImageEncoder):
     """forward(images (B, N, H, W, 3) RGB uint8 or [0, 1] float, intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
     targets: B dicts {"labels" (K,), "boxes" (K, 10) metric code} (for denoising, training only) or None,
-    pretrained: PretrainedQueries (required when cfg.interaction.enabled)) -> DetectorOutput.
+    pretrained: PretrainedQueries (required when cfg.interaction.enabled), time_diff (B, T) seconds or None)
+    -> DetectorOutput.
+
+    Several frames (cfg.num_frames = T > 1): the N images are T frames' cameras, frame-major (index t C + c for C
+    cameras, frame 0 the keyframe), each frame's cam2lidar taking that camera into the keyframe's LiDAR frame
+    (ego motion included), and time_diff[:, t] the keyframe's time minus frame t's (0 for the keyframe).
 
     `predict(output)` turns the last step into boxes per sample; `encode_images` (the image encoder's,
     sqs/model/image_encoder.py) and `decode` split forward in two.
@@ -85,7 +91,7 @@ class SparseBEVDetector(ImageEncoder):
         self.layers = nn.ModuleList(
             SparseBEVLayer(cfg.embed_dims, cfg.fpn_strides, cfg.pc_range, cfg.num_classes, cfg.num_heads,
                            cfg.attn_dropout, cfg.num_groups, cfg.num_points, cfg.mixing_out_points, cfg.ffn_dims,
-                           cfg.ffn_dropout, CODE_SIZE)  # fmt: skip
+                           cfg.ffn_dropout, CODE_SIZE, cfg.num_frames)  # fmt: skip
             for _ in range(steps)
         )
         self.interactions = QueryInteractions(cfg.interaction, cfg.embed_dims, cfg.num_layers)
@@ -94,17 +100,24 @@ class SparseBEVDetector(ImageEncoder):
         return self.layers[0 if self.cfg.share_layers else step]
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, targets=None,
-                pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
+                pretrained: PretrainedQueries | None = None, time_diff: Tensor | None = None) -> DetectorOutput:
         b, n, h, w = images.shape[:4]
         if intrinsics.shape != (b, n, 3, 3) or cam2lidar.shape != (b, n, 4, 4):
             raise ValueError(f"intrinsics {tuple(intrinsics.shape)} / cam2lidar {tuple(cam2lidar.shape)}: expected "
                              f"({b}, {n}, 3, 3) / ({b}, {n}, 4, 4) to match images {tuple(images.shape)}")  # fmt: skip
-        return self.decode(self.encode_images(images), intrinsics, cam2lidar, (h, w), targets, pretrained)
+        return self.decode(self.encode_images(images), intrinsics, cam2lidar, (h, w), targets, pretrained,
+                           time_diff)  # fmt: skip
 
     def decode(self, feature_maps: list[Tensor], intrinsics: Tensor, cam2lidar: Tensor, image_hw, targets=None,
-               pretrained: PretrainedQueries | None = None) -> DetectorOutput:  # fmt: skip
+               pretrained: PretrainedQueries | None = None, time_diff: Tensor | None = None) -> DetectorOutput:
         """The decoder on given FPN levels; see forward."""
         cfg = self.cfg
+        frames = 1 if time_diff is None else time_diff.shape[1]
+        if frames != cfg.num_frames or intrinsics.shape[1] % frames:
+            raise ValueError(f"this detector reads {cfg.num_frames} frame(s): got time_diff for {frames} and "
+                             f"{intrinsics.shape[1]} images")  # fmt: skip
+        if frames == 1:
+            time_diff = None  # one frame: no warp, velocity regressed in m/s
         if cfg.interaction.enabled and pretrained is None:
             raise ValueError("this detector was built with the query interaction: pass the exported queries "
                              "(`pretrained`), or build it with interaction.enabled False")  # fmt: skip
@@ -125,7 +138,7 @@ class SparseBEVDetector(ImageEncoder):
         for step in range(cfg.num_layers):
             here = self.interactions.at(step, pretrained)
             queries, logits, refined = self.layer(step)(queries, boxes, feature_maps, lidar2img, image_hw, blocked,
-                                                        here)  # fmt: skip
+                                                        here, time_diff)  # fmt: skip
             logits_all.append(logits)
             boxes_all.append(to_metric_code(refined, cfg.pc_range))
             boxes = refined.detach()

@@ -27,6 +27,7 @@ class DetectorConfig:
     Denoising: denoising_groups (10; 0 turns it off), dn_box_noise (0.5), dn_label_noise (0.5).
     Query interaction (SQS): interaction, an InteractionConfig (sqs/model/interaction_config.py; off by default,
         one module shared by every decoder step, as the steps share their weights).
+    Frames: num_frames T, the keyframe and T - 1 past camera sweeps (SparseBEV: 8); 1 is the single-frame model.
     Input: image_size (H, W), the ingest size the preset expects; any size works.
     """
 
@@ -55,6 +56,7 @@ class DetectorConfig:
     dn_label_noise: Annotated[float, PROBABILITY] = 0.5
     interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
     image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)
+    num_frames: Annotated[int, POSITIVE] = 1
 
     def __post_init__(self):
         grid = round(self.num_queries**0.5)

@@ -7,7 +7,7 @@ centre normalised to [0, 1] over pc_range, log w/l/h, sin/cos yaw, velocity):
     q = q + MLP_pos(centre)                                   [Linear, LN, ReLU] x 2 of the normalised centre
     q = LN(q + SASA(q))                                       scale-adaptive self-attention
     q = QueryInteraction(q, centre)      (optional, SQS)      the k nearest pre-trained Gaussian queries
-    s = AdaptiveSampling(q, box, image features)              G groups x P points per query, (B, Q, G, P, D/G)
+    s = AdaptiveSampling(q, box, image features)              G groups x T·P points per query, (B, Q, G, TP, D/G)
     q = LN(AdaptiveMixing(s, q))                              channel then point mixing, + q
     q = LN(q + FFN(q))
     logits = cls_branch(q) (C classes); box = refine(box, reg_branch(q))
@@ -21,6 +21,12 @@ centre normalised to [0, 1] over pc_range, log w/l/h, sin/cos yaw, velocity):
   yaw, added to its centre; every point is projected into the cameras and sampled in the first camera that sees
   it (SparseBEV keeps one view per point), bilinearly on every FPN level, the levels weighted by
   softmax_L(Linear(D -> G·P·L)(q)); group g samples channels g·D/G .. (g+1)·D/G - 1 of the features.
+- Frames (SparseBEV's temporal sampling): with T frames (the keyframe and T - 1 past camera sweeps) every point
+  is sampled in each frame, moved back by the box's velocity times the frame's age (xy - v·Δt) and projected with
+  that frame's lidar2img, so each group has T·P points, frame-major. Time enters only there and through the
+  mixing, whose point-mixing matrix gives each frame's points their own columns: SparseBEV has no learnt time
+  embedding. The velocity is regressed as a displacement over the gap to the previous frame and divided by it.
+  With T = 1 there is no warp and the velocity is regressed in m/s.
 - AdaptiveMixing (AdaMixer's): per group, M = (D/G x D/G) and S = (P_out x P) generated from q by one Linear
   (weight 0 at the start); x <- ReLU(LN(x M)), x <- ReLU(LN(S x)), flattened, Linear(G·P_out·D/G -> D), + q.
 - FFN: Linear(D -> F), ReLU, Dropout, Linear(F -> D), Dropout, + identity.
@@ -28,9 +34,6 @@ centre normalised to [0, 1] over pc_range, log w/l/h, sin/cos yaw, velocity):
   -> Linear(10). Refinement: centre = sigmoid(Δ + logit(centre)), every other number replaced by the prediction.
 
 Departures, all deliberate:
-- single frame: SparseBEV samples 8 frames (the keyframe and 7 sweeps, each point shifted back by v·Δt) and
-  divides the predicted velocity by the frames' time gap; the shards carry keyframes only, so there is one frame,
-  P points per group, and the velocity is predicted directly in m/s;
 - a point no camera sees contributes zeros (SparseBEV samples it in view 0, where it falls outside the image and
   bilinear padding gives nearly zeros);
 - feature maps are sampled as this project's deformable aggregation does (align_corners=False, level of stride s
@@ -129,8 +132,15 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
 
 
 class AdaptiveSampling(nn.Module):
-    """forward(queries (B, Q, D), box_code (B, Q, 10) metric, feature_maps, lidar2img (B, N, 3, 4), image_hw)
-    -> (B, Q, G, P, D/G) sampled features."""
+    """forward(queries (B, Q, D), box_code (B, Q, 10) metric, feature_maps, lidar2img (B, T N, 3, 4), image_hw,
+    time_diff (B, T) seconds or None) -> (B, Q, G, T P, D/G) sampled features, frame-major along T P.
+
+    Frames (SparseBEV's `SparseBEVSampling`): the T frames' cameras are stacked frame-major in the N axis of
+    feature_maps and lidar2img (index t N + n), each frame's lidar2img taking keyframe-LiDAR points into that
+    frame's image (ego motion included). The offsets and level weights are shared by every frame; in frame t,
+    whose images are time_diff[:, t] seconds older than the keyframe, each point moves back along the box's
+    velocity, xy - v Δt, before it is projected. The velocity is the input box's, detached, as in SparseBEV.
+    """
 
     def __init__(self, embed_dims: int, strides: Sequence[int], num_groups: int = 4, num_points: int = 4):
         super().__init__()
@@ -143,13 +153,28 @@ class AdaptiveSampling(nn.Module):
         nn.init.uniform_(self.sampling_offset.bias, -0.5, 0.5)
 
     def forward(self, queries: Tensor, box_code: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
-                image_hw: Sequence[int]) -> Tensor:  # fmt: skip
+                image_hw: Sequence[int], time_diff: Tensor | None = None) -> Tensor:  # fmt: skip
         b, q = queries.shape[:2]
         g, p, num_levels = self.num_groups, self.num_points, len(self.strides)
         offsets = self.sampling_offset(queries).view(b, q, g * p, 3)
         points = sample_points(box_code, offsets).view(b, q, g, p, 3)
         weights = self.scale_weights(queries).view(b, q, g, p, num_levels).softmax(dim=-1)
-        return sample_one_view(feature_maps, self.strides, points, lidar2img, image_hw, weights, g)
+        if time_diff is None:
+            return sample_one_view(feature_maps, self.strides, points, lidar2img, image_hw, weights, g)
+        frames = time_diff.shape[1]
+        cameras = lidar2img.shape[1] // frames
+        if cameras * frames != lidar2img.shape[1]:
+            raise ValueError(f"lidar2img has {lidar2img.shape[1]} cameras, not a multiple of the {frames} frames "
+                             "of time_diff")  # fmt: skip
+        velocity = box_code[..., 8:10].detach()  # (B, Q, 2) m/s
+        out = []
+        for t in range(frames):
+            shift = velocity * time_diff[:, t, None, None].to(velocity.dtype)  # (B, Q, 2) metres
+            moved = torch.cat([points[..., :2] - shift[:, :, None, None], points[..., 2:]], dim=-1)
+            cams = slice(t * cameras, (t + 1) * cameras)
+            out.append(sample_one_view([f[:, cams] for f in feature_maps], self.strides, moved, lidar2img[:, cams],
+                                       image_hw, weights, g))  # fmt: skip
+        return torch.cat(out, dim=3)
 
 
 class AdaptiveMixing(nn.Module):
@@ -195,24 +220,28 @@ class FFN(nn.Module):
 class SparseBEVLayer(nn.Module):
     """One refinement step; see the module docstring.
 
-    forward(queries (B, Q, D), box (B, Q, 10) query code, feature_maps [L x (B, N, D, H_l, W_l)],
-            lidar2img (B, N, 3, 4), image_hw, blocked (Q, Q) bool or None, interact: callable(queries,
-            centers (B, Q, 3) metres) -> queries, or None)
+    forward(queries (B, Q, D), box (B, Q, 10) query code, feature_maps [L x (B, T N, D, H_l, W_l)],
+            lidar2img (B, T N, 3, 4), image_hw, blocked (Q, Q) bool or None, interact: callable(queries,
+            centers (B, Q, 3) metres) -> queries, or None, time_diff (B, T) seconds or None for one frame)
       -> (queries (B, Q, D), logits (B, Q, C), box (B, Q, 10) query code, refined).
+
+    With T = num_frames > 1 frames the mixing sees T P points per group, and the regression's velocity is a
+    displacement over the gap to the previous frame, divided by that gap (time_diff[:, 1]) into m/s, as SparseBEV
+    does; with one frame it is m/s directly.
     """
 
     def __init__(self, embed_dims: int, strides: Sequence[int], pc_range: Sequence[float], num_classes: int = 10,
                  num_heads: int = 8, attn_dropout: float = 0.1, num_groups: int = 4, num_points: int = 4,
                  mixing_out_points: int = 128, ffn_dims: int = 512, ffn_dropout: float = 0.1,
-                 code_size: int = 10):  # fmt: skip
+                 code_size: int = 10, num_frames: int = 1):  # fmt: skip
         super().__init__()
-        self.pc_range = tuple(pc_range)
+        self.pc_range, self.num_frames = tuple(pc_range), num_frames
         d = embed_dims
         self.position_encoder = nn.Sequential(nn.Linear(3, d), nn.LayerNorm(d), nn.ReLU(inplace=True),
                                               nn.Linear(d, d), nn.LayerNorm(d), nn.ReLU(inplace=True))  # fmt: skip
         self.self_attn = ScaleAdaptiveSelfAttention(d, num_heads, attn_dropout)
         self.sampling = AdaptiveSampling(d, strides, num_groups, num_points)
-        self.mixing = AdaptiveMixing(d, num_points, num_groups, mixing_out_points)
+        self.mixing = AdaptiveMixing(d, num_points * num_frames, num_groups, mixing_out_points)
         self.ffn = FFN(d, ffn_dims, ffn_dropout)
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         cls = []
@@ -224,16 +253,25 @@ class SparseBEVLayer(nn.Module):
         nn.init.constant_(self.cls_branch[-1].bias, -math.log((1 - PRIOR_PROB) / PRIOR_PROB))
 
     def forward(self, queries: Tensor, box: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
-                image_hw: Sequence[int], blocked: Tensor | None = None, interact=None):  # fmt: skip
+                image_hw: Sequence[int], blocked: Tensor | None = None, interact=None,
+                time_diff: Tensor | None = None):  # fmt: skip
+        frames = 1 if time_diff is None else time_diff.shape[1]
+        if frames != self.num_frames:
+            raise ValueError(f"this layer was built for {self.num_frames} frame(s), got time_diff for {frames}")
         metric = to_metric_code(box, self.pc_range)
         queries = queries + self.position_encoder(box[..., :3])
         queries = self.norm1(self.self_attn(queries, metric[..., :2], blocked))
         if interact is not None:
             queries = interact(queries, metric[..., :3])
-        sampled = self.sampling(queries, metric, feature_maps, lidar2img, image_hw)
+        sampled = self.sampling(queries, metric, feature_maps, lidar2img, image_hw, time_diff)
         queries = self.norm2(self.mixing(sampled, queries))
         queries = self.norm3(self.ffn(queries))
         logits = self.cls_branch(queries)
         delta = self.reg_branch(queries)
-        refined = torch.cat([torch.sigmoid(delta[..., :3] + inverse_sigmoid(box[..., :3])), delta[..., 3:]], dim=-1)
+        velocity = delta[..., 8:10]
+        if frames > 1:  # a displacement over the gap to the previous frame; gaps under 10 us (padding) count 1 s
+            gap = time_diff[:, 1].to(delta.dtype)
+            velocity = velocity / torch.where(gap < 1e-5, torch.ones_like(gap), gap)[:, None, None]
+        refined = torch.cat([torch.sigmoid(delta[..., :3] + inverse_sigmoid(box[..., :3])), delta[..., 3:8],
+                             velocity, delta[..., 10:]], dim=-1)  # fmt: skip
         return queries, logits, refined
