@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from sqs.data.dataset import ShardDataset
@@ -35,13 +36,15 @@ from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
 from sqs.train.detection_loss import DetectionLoss, make_targets
-from sqs.train.finetune_detection_config import DetectionFinetuneConfig
+from sqs.train.detection_augment import augment
+from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.recipe import as_tuples
 from sqs.train.run import load_backbone
 from sqs.train.samples import TrainingSamples
 
 DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch without denoising queries
+AUGMENT_STREAM = 1  # the augmentation's random stream, apart from the dataset's flip draw (seed, epoch, index)
 
 
 # -- data ------------------------------------------------------------------------------------------------------
@@ -49,17 +52,29 @@ DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch witho
 
 class DetectionSamples(TrainingSamples):
     """Training samples (sqs/train/samples.py) with their training targets (`make_targets`, in the detector's
-    `pc_range`) kept as lists, with the frames needed for global-frame results."""
+    `pc_range`) kept as lists, with the frames needed for global-frame results. With `augment` enabled, each
+    item gets SparseBEV's image and BEV augmentations (sqs/train/detection_augment.py), drawn from (the dataset's
+    seed, epoch, position) when `training`, the deterministic test-time resize and crop otherwise."""
 
     keep = ("targets", "lidar2ego", "ego2global")
 
-    def __init__(self, dataset: ShardDataset, positions: list[int], pc_range, exported=None):
+    def __init__(self, dataset: ShardDataset, positions: list[int], pc_range, exported=None,
+                 augment: DetectionAugmentConfig | None = None, training: bool = True):  # fmt: skip
         super().__init__(dataset, positions, exported)
         self.pc_range = tuple(pc_range)
+        self.augment, self.training = augment, training
 
     def add(self, item: dict, row: dict) -> None:
         points = torch.as_tensor(row["box_num_lidar_pts"], dtype=torch.long)
         item["targets"] = make_targets(item["boxes"], self.pc_range, points)
+
+    def __getitem__(self, i: int) -> dict:
+        item = super().__getitem__(i)
+        if self.augment is None or not self.augment.enabled:
+            return item
+        d = self.dataset
+        rng = np.random.default_rng([d.seed, d.epoch, self.positions[i], AUGMENT_STREAM]) if self.training else None
+        return augment(item, self.augment, rng)
 
 
 class Detection(Head):
@@ -100,7 +115,7 @@ class Detection(Head):
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> DetectionSamples:
         queries = ExportedQueries(export_dir) if cfg.interacts else None
-        return DetectionSamples(dataset, positions, model.cfg.pc_range, queries)
+        return DetectionSamples(dataset, positions, model.cfg.pc_range, queries, cfg.augment)
 
     def name_mults(self, cfg: DetectionFinetuneConfig) -> dict:
         return {"sampling_offset": cfg.offset_lr_mult}

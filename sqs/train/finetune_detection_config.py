@@ -11,9 +11,34 @@ from typing import Annotated
 from sqs.model import detector_config as detectors
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
-from sqs.pipeline.config import NON_NEGATIVE
+from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
+
+
+@dataclass(frozen=True)
+class DetectionAugmentConfig:
+    """SparseBEV's detection augmentations (sqs/train/detection_augment.py), R50 704 x 256's values by default.
+
+    enabled: off keeps the stored images as they are (the demo and the tests). resize: the range of the resize
+    factor against source_hw (H, W pixels, nuScenes' 900 x 1600); final_hw: the crop fed to the network; flip:
+    left-right image flip with probability 1/2 (the cameras follow, the world does not mirror); rotation: the BEV
+    rotation range ±rad; scale: the BEV scale range.
+    """
+
+    enabled: bool = False
+    resize: Annotated[tuple[float, float], POSITIVE] = (0.38, 0.55)
+    source_hw: Annotated[tuple[int, int], POSITIVE] = (900, 1600)
+    final_hw: Annotated[tuple[int, int], POSITIVE] = (256, 704)
+    flip: bool = True
+    rotation: Annotated[float, NON_NEGATIVE] = 0.3925
+    scale: Annotated[tuple[float, float], POSITIVE] = (0.95, 1.05)
+
+    def __post_init__(self):
+        for name in ("resize", "scale"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"finetune_detection.augment.{name}: {(lo, hi)} must be (low, high) with low <= high")
 
 
 @dataclass(frozen=True)
@@ -25,15 +50,17 @@ class DetectionFinetuneConfig(Recipe):
     model: the detector (a DetectorConfig; a table sets some fields over the preset's); its interaction's
         `enabled` and widths follow the mode and the export.
     offset_lr_mult: the LR factor of the adaptive sampling offsets (SparseBEV's paramwise_cfg).
+    augment: SparseBEV's image and BEV augmentations (DetectionAugmentConfig; a table sets some fields).
     """
 
     preset: str = "demo"
     mode: str = ""
     model: DetectorConfig | None = None
     offset_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
+    augment: DetectionAugmentConfig | None = None
 
     def __post_init__(self):
-        resolve_preset(self, "finetune_detection", nested=("model",))
+        resolve_preset(self, "finetune_detection", nested=("model", "augment"))
         if isinstance(self.model.interaction, dict):  # a nested table of the model's table
             interaction = InteractionConfig(**as_tuples(self.model.interaction))
             object.__setattr__(self, "model", dataclasses.replace(self.model, interaction=interaction))
@@ -52,7 +79,8 @@ class DetectionFinetuneConfig(Recipe):
 PRESETS: dict[str, DetectionFinetuneConfig] = {}  # filled below, each a complete value
 DetectionFinetuneConfig.presets = PRESETS
 _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.01, clip_grad_norm=35.0,
-               backbone_weights="", offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0)
+               backbone_weights="", offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0,
+               augment=DetectionAugmentConfig())
 PRESETS.update({
     # SparseBEV R50 704 x 256 (configs/r50_nuimg_704x256.py): 24 epochs at a global batch of 8, warm-up from 1/3.
     "paper": DetectionFinetuneConfig(
