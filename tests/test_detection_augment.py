@@ -122,3 +122,27 @@ def test_a_shard_holding_the_test_time_crop_passes_through_the_test_time_transfo
     K = torch.tensor([[[560.0, 0, 352], [0, 560, 100], [0, 0, 1]]], dtype=torch.float64)
     out, K2 = transform_images(images, K, draw_image_transform(cfg, None), cfg.source_hw, stored_from_source)
     assert torch.equal(out, images) and torch.equal(K2, K)
+
+
+def test_exported_gaussians_move_with_the_world():
+    from sqs.train.detection_augment import bev_matrix, transform_gaussians
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(5, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    g = {"means": rng.normal(size=(5, 3)).astype(np.float32), "scales": np.abs(rng.normal(size=(5, 3))),
+         "quats": q, "feats": np.ones((5, 8))}  # fmt: skip
+    out = transform_gaussians(g, 0.3, 1.05)
+    m = bev_matrix(0.3, 1.05).numpy()
+    np.testing.assert_allclose(out["means"], g["means"] @ m[:3, :3].T, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out["scales"], g["scales"] * 1.05, rtol=1e-6)
+
+    def rotation(q):  # (w, x, y, z) -> 3 x 3
+        w, x, y, z = q
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+
+    for before, after in zip(q, out["quats"]):  # each Gaussian's axes rotate with the world about z
+        np.testing.assert_allclose(rotation(after), m[:3, :3] / 1.05 @ rotation(before), atol=1e-6)
+    assert out["feats"] is g["feats"]

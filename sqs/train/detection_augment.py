@@ -15,7 +15,8 @@ Two transforms, drawn once per sample and applied alike to every camera of every
   M = diag(s, s, s, 1) R(a)), so the images need no change.
 
 Tensors: images (M, h, w, 3) uint8 for M = frames x cameras; intrinsics (M, 3, 3) pixels; cam2lidar (M, 4, 4);
-boxes (K, 10) metric code (sqs/model/box_coder.py).
+boxes (K, 10) metric code (sqs/model/box_coder.py). The exported Gaussian queries a sample carries for SQS move
+with the BEV transform too (`transform_gaussians`).
 """
 
 from __future__ import annotations
@@ -124,6 +125,20 @@ def transform_bev(boxes: Tensor, cam2lidar: Tensor, angle: float, scale: float) 
     return out, m.to(cam2lidar.dtype) @ cam2lidar
 
 
+def transform_gaussians(pretrained: dict, angle: float, scale: float) -> dict:
+    """The exported Gaussian queries (sqs/infer/exported_queries.py `sample`: numpy "means" (n, 3) m, "scales"
+    (n, 3) m, "quats" (n, 4) w x y z) moved with the world: means -> s R means, scales x s, quats -> q_R q with
+    q_R the rotation about z. Their features, what the frozen model saw, stay as they are."""
+    out = dict(pretrained)
+    m = bev_matrix(angle, scale).numpy()
+    out["means"] = (np.asarray(pretrained["means"], np.float64) @ m[:3, :3].T).astype(np.float32)
+    out["scales"] = (np.asarray(pretrained["scales"], np.float64) * scale).astype(np.float32)
+    w, x, y, z = np.moveaxis(np.asarray(pretrained["quats"], np.float64), -1, 0)
+    c, s = math.cos(angle / 2), math.sin(angle / 2)  # q_R = (c, 0, 0, s); the Hamilton product q_R q
+    out["quats"] = np.stack([c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w], -1).astype(np.float32)
+    return out
+
+
 def augment(item: dict, cfg: DetectionAugmentConfig, rng: np.random.Generator | None,
             stored_from_source: Tensor | None = None) -> dict:  # fmt: skip
     """Both transforms on one sample's "images", "intrinsics", "cam2lidar" and "targets"["boxes"]; `rng` None is
@@ -142,5 +157,7 @@ def augment(item: dict, cfg: DetectionAugmentConfig, rng: np.random.Generator | 
                                                            angle, scale)  # fmt: skip
         targets["boxes"] = targets["boxes"].to(item["targets"]["boxes"].dtype)
         out["targets"] = targets
+        if "pretrained" in item:
+            out["pretrained"] = transform_gaussians(item["pretrained"], angle, scale)
     return out
 

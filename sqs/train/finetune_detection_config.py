@@ -81,12 +81,25 @@ DetectionFinetuneConfig.presets = PRESETS
 _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.01, clip_grad_norm=35.0,
                backbone_weights="", offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0,
                augment=DetectionAugmentConfig())
+# SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
+# 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.
+_SPARSEBEV = dict(steps=0, batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1 / 3 * 2e-4, min_lr_ratio=1e-3,
+                  checkpoint_every=2000, log_every=10, flip_prob=0.0, loader_workers=2)
+_R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8)
+_R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8)
 PRESETS.update({
-    # SparseBEV R50 704 x 256 (configs/r50_nuimg_704x256.py): 24 epochs at a global batch of 8, warm-up from 1/3.
+    # SparseBEV R50 704 x 256, 900 queries, 24 epochs (configs/r50_nuimg_704x256.py).
     "paper": DetectionFinetuneConfig(
-        preset="paper", model=detectors.PRESETS["paper"], steps=0, epochs=24.0, batch_size=8, lr=2e-4,
-        warmup_steps=500, warmup_init_lr=1 / 3 * 2e-4, min_lr_ratio=1e-3, backbone_lr_mult=0.1,
-        checkpoint_every=2000, log_every=10, flip_prob=0.5, loader_workers=2, **_COMMON),
+        preset="paper", model=_R50, epochs=24.0, backbone_lr_mult=0.1, **_SPARSEBEV,
+        **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True)})),
+    # The paper's Table 2 R50 row: 400 queries, 36 epochs (configs/r50_nuimg_704x256_400q_36ep.py).
+    "r50_400q_36ep": DetectionFinetuneConfig(
+        preset="r50_400q_36ep", model=dataclasses.replace(_R50, num_queries=400), epochs=36.0, backbone_lr_mult=0.1,
+        **_SPARSEBEV, **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True)})),
+    # The R101 row at 1408 x 512 (configs/r101_nuimg_1408x512.py): twice the resize, 5 levels, backbone x 0.2.
+    "r101_1408x512": DetectionFinetuneConfig(
+        preset="r101_1408x512", model=_R101, epochs=24.0, backbone_lr_mult=0.2, **_SPARSEBEV,
+        **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True, resize=(0.76, 1.1), final_hw=(512, 1408))})),
     # Minutes on 2 CPU cores on 256 x 704 shards; the random-init backbone trains at the full LR.
     "demo": DetectionFinetuneConfig(
         preset="demo", model=detectors.PRESETS["demo"], steps=300, epochs=0.0, batch_size=2, lr=1e-3,
