@@ -120,8 +120,9 @@ def test_a_shard_holding_the_test_time_crop_passes_through_the_test_time_transfo
     cfg = DetectionAugmentConfig(enabled=True)
     images = torch.randint(0, 256, (1, 256, 704, 3), dtype=torch.uint8)
     K = torch.tensor([[[560.0, 0, 352], [0, 560, 100], [0, 0, 1]]], dtype=torch.float64)
-    out, K2 = transform_images(images, K, draw_image_transform(cfg, None), cfg.source_hw, stored_from_source)
-    assert torch.equal(out, images) and torch.equal(K2, K)
+    for given in (stored_from_source, None):  # None: ingest's own resize and crop
+        out, K2 = transform_images(images, K, draw_image_transform(cfg, None), cfg.source_hw, given)
+        assert torch.equal(out, images) and torch.equal(K2, K)
 
 
 def test_exported_gaussians_move_with_the_world():

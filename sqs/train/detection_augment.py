@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from sqs.data.images import ResizeCrop
 from sqs.model.box_coder import LOG_SIZE, VEL, decode_boxes, encode_boxes
 from sqs.train.finetune_detection_config import DetectionAugmentConfig
 
@@ -60,15 +61,17 @@ def transform_images(images: Tensor, intrinsics: Tensor, t: ImageTransform, sour
     """Apply `t` (drawn against a source_hw image) to the stored images and their intrinsics.
 
     images (M, h, w, 3) uint8, intrinsics (M, 3, 3) of the stored size; stored_from_source (3, 3), the pixel map
-    from the source image to the stored one (ingest's resize and crop, sqs/data/images.py ResizeCrop), None when
-    the stored image is the whole source frame at its own size. Returns (M, fh, fw, 3) uint8 and the intrinsics
+    from the source image to the stored one; None is what ingest does (sqs/data/images.py `ResizeCrop.fit`: the
+    smallest cover of the stored size, centred columns, the bottom rows). Returns (M, fh, fw, 3) uint8 and the intrinsics
     of exactly what was done: the resize to whole pixels (anti-aliased when it shrinks), a crop at whole pixels
     padded with zeros where it leaves the image, then the flip.
     """
     m, h, w, _ = images.shape
     (src_h, src_w), (fh, fw) = source_hw, t.final_hw
     if stored_from_source is None:
-        stored_from_source = torch.diag(torch.tensor([w / src_w, h / src_h, 1.0], dtype=torch.float64))
+        rc = ResizeCrop.fit(src_h, src_w, h, w)
+        stored_from_source = torch.tensor([[rc.scale, 0, -rc.crop_x], [0, rc.scale, -rc.crop_y], [0, 0, 1]],
+                                          dtype=torch.float64)  # fmt: skip
     stored_from_source = stored_from_source.to(torch.float64)
     # stored pixel -> output pixel before the flip: u' = a u + b, per axis
     source_to_resized = torch.tensor([t.new_hw[1] / src_w, t.new_hw[0] / src_h], dtype=torch.float64)
