@@ -2,6 +2,9 @@
 
 `ingest(source, fmt, out)` writes
     out/shards/shard_<i>_<key>.zarr   one zarr v3 group per shard (see `sqs.data.shard`)
+    out/frames/<scene>_<key>.zarr     with `sweeps`: one frame store per scene, every camera frame of the scene
+                                      (keyframes and sweeps) once (see `sqs.data.frame_store`); the shards then
+                                      hold each keyframe's frame indices instead of its images
     out/samples.parquet               one row per sample: token, scene, timestamp, split, shard, row, boxes
     out/quarantine.parquet            every input that could not be used: sample, file, field, reason, action
     out/manifest.json                 parameters, counts, shards, timings
@@ -10,8 +13,8 @@ MCAP recordings are first extracted into `out/mcap_cache/` (their keyframe JPEGs
 `sqs.data.mcap_reader`), so every format reaches the shard tasks as files; the cache is removed once the shards
 are written.
 
-A shard's key hashes its sample tokens and the parameters, so a rerun skips the shards that are complete and
-rewrites only what changed. Bad input never stops the run: it is quarantined with its reason and the rest lands.
+A shard's key hashes its sample tokens and the parameters (a frame store's: its frames and the parameters), so a
+rerun skips the shards and stores that are complete and rewrites only what changed. Bad input never stops the run: it is quarantined with its reason and the rest lands.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from sqs.data import mcap_reader, mmdet3d, nuscenes
+from sqs.data import frame_store, jpeg_array, mcap_reader, mmdet3d, nuscenes
+from sqs.data.image_codec import DEFAULT_QUALITY, JPEG, ImageCodec, encode as encode_image
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.depth import project_depths
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
@@ -41,6 +45,7 @@ from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
 from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
 
 SKIPPED = "sample skipped"
+SWEEP_SKIPPED = "sweep skipped, the loader pads from the frames that exist"
 MCAP_CACHE = "mcap_cache"  # under the ingest output: MCAP images and sweeps extracted for the shard tasks
 KEPT_WITHOUT_OCCUPANCY = "sample kept, occupancy set to ignore"
 
@@ -53,6 +58,13 @@ class IngestParams:
     depth_range: tuple[float, float] = (1.0, 50.0)  # metres, [near, far)
     cameras: tuple[str, ...] = tuple(NUSCENES_CAMERAS)
     source: str = "nuscenes"
+    image_codec: str = JPEG  # or "lossless" (sqs/data/image_codec.py)
+    jpeg_quality: int = DEFAULT_QUALITY
+    sweeps: bool = False  # every camera frame, keyframes and sweeps, into per-scene frame stores
+
+    @property
+    def codec(self) -> ImageCodec:
+        return ImageCodec(self.image_codec, self.jpeg_quality)
 
 
 @dataclass
@@ -87,14 +99,15 @@ class IngestSummary:
 
 
 def read_source(source: str | Path, fmt: str, version: str | None = None, occupancy_root: str | Path | None = None,
-                cameras: list[str] | None = None,
-                cache: str | Path | None = None) -> tuple[list[Sample], list[BadInput]]:
+                cameras: list[str] | None = None, cache: str | Path | None = None,
+                sweeps: bool = False) -> tuple[list[Sample], list[BadInput]]:
     """The samples of a dataset and the inputs its reader could not use.
 
     `cache` is where the `mcap` reader extracts a recording's images and sweeps (required for that format only).
+    `sweeps`: nuScenes samples also carry their camera sweeps (the other readers' samples carry none yet).
     """
     if fmt == "nuscenes":
-        items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras)
+        items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras, sweeps)
     elif fmt == "mmdet3d":
         items = mmdet3d.read_samples(source, occupancy_root, cameras)
     elif fmt == "mcap":
@@ -131,17 +144,22 @@ def _only_version(root) -> str:
 def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 704), shard_size: int = 32,
            workers: int | None = None, strict: bool = False, depth_range=(1.0, 50.0),
            occupancy_root: str | Path | None = None, version: str | None = None,
-           cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True) -> IngestSummary:
+           cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True,
+           image_codec: str = JPEG, jpeg_quality: int = DEFAULT_QUALITY,
+           sweeps: bool = False) -> IngestSummary:
     """Turn `source` (nuScenes tables, mmdet3d infos or MCAP recordings) into shards under `out` (see the module).
 
-    Runs one Ray task per shard, at most `workers` at once (default: the cluster's CPUs). Raises `ValueError`
-    after writing everything if `strict` and anything was quarantined.
+    Runs one Ray task per shard (and with `sweeps`, first one per scene's frame store), at most `workers` at once
+    (default: the cluster's CPUs). Raises `ValueError` after writing everything if `strict` and anything was
+    quarantined.
     """
     import ray
 
     start = time.perf_counter()
     say = _printer(progress)
-    params = IngestParams(tuple(image_size), tuple(depth_range), tuple(cameras or NUSCENES_CAMERAS), fmt)
+    params = IngestParams(tuple(image_size), tuple(depth_range), tuple(cameras or NUSCENES_CAMERAS), fmt,
+                          image_codec, int(jpeg_quality), bool(sweeps))
+    params.codec  # noqa: B018 - checks the codec's values before any work
     out = Path(out)
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
@@ -149,30 +167,41 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     if leftovers:
         say(f"ingest: removed {len(leftovers)} partial shard(s) left by a killed writer")
 
-    samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras), out / MCAP_CACHE)
+    samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras), out / MCAP_CACHE,
+                               params.sweeps)
     quarantine = [_record(b, SKIPPED) for b in bad]
+    quarantine += [_record(note, SWEEP_SKIPPED) for s in samples for note in s.notes]
     groups = [samples[i:i + shard_size] for i in range(0, len(samples), shard_size)]
-    names = [f"shard_{i:05d}_{_shard_key(g, params)}.zarr" for i, g in enumerate(groups)]
-    say(f"ingest: {len(samples)} samples ({len(bad)} unreadable) from {source} -> {len(groups)} shards")
+    stores = _plan_frame_stores(samples, params) if params.sweeps else {}
+    store_of = {t: name for name, (_, _, tokens) in stores.items() for t in tokens}
+    names = [f"shard_{i:05d}_{_shard_key(g, params, store_of)}.zarr" for i, g in enumerate(groups)]
+    say(f"ingest: {len(samples)} samples ({len(bad)} unreadable) from {source} -> {len(groups)} shards"
+        + (f", {len(stores)} frame stores" if params.sweeps else ""))
 
     if not ray.is_initialized():
         ray.init()
     workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
-    results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples))
+    index_of = {}
+    if not params.sweeps:
+        shutil.rmtree(out / frame_store.FRAMES_DIR, ignore_errors=True)  # an earlier run's, now orphans
+    else:
+        quarantine += _run_frame_stores(stores, out / frame_store.FRAMES_DIR, params, workers)
+        index_of = {s.token: frame_store.keyframe_index(stores[store_of[s.token]][1], s) for s in samples}
+    results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of)
     _remove_other_shards(shard_dir, set(names))
 
     rows = []
     for name, group, result in zip(names, groups, results):
         quarantine += result["quarantine"]
         by_token = {s.token: s for s in group}
-        rows += [(by_token[t], name, r) for r, t in enumerate(result["tokens"])]
+        rows += [(by_token[t], name, r, store_of.get(t, "")) for r, t in enumerate(result["tokens"])]
     _write_samples_table(out / "samples.parquet", rows)
     _write_quarantine_table(out / "quarantine.parquet", quarantine)
     summary = IngestSummary(
         samples=len(rows), shards=len(names), quarantined=len(quarantine), skipped_shards=skipped,
         seconds=time.perf_counter() - start, out=str(out), quarantine=quarantine,
     )
-    _write_manifest(out / "manifest.json", source, params, shard_size, names, summary)
+    _write_manifest(out / "manifest.json", source, params, shard_size, names, summary, sorted(stores))
     shutil.rmtree(out / MCAP_CACHE, ignore_errors=True)  # every shard that needed it is written
     say(str(summary))
     if strict and quarantine:
@@ -190,13 +219,71 @@ def _printer(progress) -> Callable[[str], None]:
     return lambda line: None
 
 
-def _shard_key(group: list[Sample], params: IngestParams) -> str:
+def _shard_key(group: list[Sample], params: IngestParams, store_of: dict[str, str]) -> str:
     h = hashlib.sha256(json.dumps([FORMAT_VERSION, asdict(params), [s.token for s in group],
-                                   [s.occupancy_path != "" for s in group]]).encode())
+                                   [s.occupancy_path != "" for s in group],
+                                   [store_of.get(s.token, "") for s in group]]).encode())
     return h.hexdigest()[:10]
 
 
-def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: int, say, total: int):
+def _plan_frame_stores(samples: list[Sample], params: IngestParams) -> dict[str, tuple]:
+    """store name -> (scene, channel -> frames, sample tokens): one store per scene, named by its content."""
+    by_scene: dict[str, list[Sample]] = {}
+    for s in samples:
+        by_scene.setdefault(s.scene, []).append(s)
+    stores = {}
+    for scene, group in by_scene.items():
+        frames = frame_store.scene_frames(group, list(params.cameras))
+        content = [FORMAT_VERSION, asdict(params), scene,
+                   {c: [(f.path, f.timestamp, f.cam2global.round(9).tolist(), f.intrinsics.round(9).tolist())
+                        for f in fs] for c, fs in frames.items()}]
+        key = hashlib.sha256(json.dumps(content).encode()).hexdigest()[:10]
+        safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in scene)[:64]
+        stores[f"{safe}_{key}.zarr"] = (scene, frames, [s.token for s in group])
+    return stores
+
+
+def _run_frame_stores(stores: dict[str, tuple], folder: Path, params: IngestParams, workers: int) -> list[dict]:
+    """Write every missing frame store (one Ray task per scene, at most `workers` in flight), remove the others;
+    the quarantine records of every store's unreadable frames."""
+    import ray
+    import zarr
+
+    folder.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(folder)
+    task = ray.remote(num_cpus=1, max_retries=3)(_write_one_frame_store)
+    records, pending, todo = [], {}, []
+    for name, (scene, frames, _) in stores.items():
+        try:
+            records += list(zarr.open_group(str(folder / name), mode="r").attrs["quarantine"])
+        except Exception:  # noqa: BLE001 - absent or unreadable: (re)write it
+            todo.append((name, scene, frames))
+    while todo or pending:
+        while todo and len(pending) < workers:
+            name, scene, frames = todo.pop(0)
+            pending[task.remote(str(folder / name), scene, frames, params)] = name
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            name = pending.pop(ref)
+            try:
+                records += ray.get(ref)
+            except Exception as e:
+                raise RuntimeError(f"ingest: writing frame store {name} failed: {e}") from e
+    for p in folder.glob("*.zarr"):
+        if p.name not in stores and TMP_MARK not in p.name:
+            shutil.rmtree(p, ignore_errors=True)
+    return records
+
+
+def _write_one_frame_store(path: str, scene: str, frames: dict, params: IngestParams) -> list[dict]:
+    import cv2
+
+    cv2.setNumThreads(1)
+    return frame_store.write_frame_store(path, scene, frames, params.image_size, params.codec)
+
+
+def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: int, say, total: int,
+                index_of: dict[str, np.ndarray]):
     """Write every missing shard with at most `workers` Ray tasks in flight; (per-shard results, skipped count)."""
     import ray
 
@@ -216,7 +303,8 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
     while todo or pending:
         while todo and len(pending) < workers:
             i = todo.pop(0)
-            pending[task.remote(groups[i], str(shard_dir / names[i]), params, counter)] = i
+            index = {s.token: index_of[s.token] for s in groups[i] if s.token in index_of}
+            pending[task.remote(groups[i], str(shard_dir / names[i]), params, counter, index)] = i
         ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
         for ref in ready:
             i = pending.pop(ref)
@@ -300,15 +388,19 @@ class _LazyCounter:
 _Counter = _LazyCounter()
 
 
-def _write_one_shard(group: list[Sample], path: str, params: IngestParams, counter=None) -> dict:
-    """Ray task: decode, resize/crop, project and write one shard. Returns its tokens and quarantined inputs."""
+def _write_one_shard(group: list[Sample], path: str, params: IngestParams, counter=None,
+                     frame_index: dict[str, np.ndarray] | None = None) -> dict:
+    """Ray task: decode, resize/crop, project and write one shard. Returns its tokens and quarantined inputs.
+
+    `frame_index`: token -> (N,) rows of the sample's cameras in its frame store, when the images live there.
+    """
     import cv2
 
     cv2.setNumThreads(1)  # one task per core; OpenCV's own threads would oversubscribe
     kept, quarantine, converted = [], [], []
     for sample in group:
         try:
-            arrays, notes = convert_sample(sample, params)
+            arrays, notes = convert_sample(sample, params, (frame_index or {}).get(sample.token))
         except BadInputError as e:
             quarantine.append(_record(e.bad, SKIPPED))
         except Exception as e:  # noqa: BLE001 - one sample's surprise must not cost the shard its other samples
@@ -320,7 +412,9 @@ def _write_one_shard(group: list[Sample], path: str, params: IngestParams, count
         if counter is not None:
             counter.add.remote(1)
     if converted:
-        stacked = {k: np.stack([c[k] for c in converted]) for k in converted[0]}
+        stacked = {k: np.stack([c[k] for c in converted]) for k in converted[0] if k != "jpeg"}
+        if "jpeg" in converted[0]:
+            stacked["jpeg"], stacked["jpeg_length"] = jpeg_array.pack([c["jpeg"] for c in converted])
         write_shard(path, stacked, _attrs(params, kept, quarantine))
     return {"tokens": kept, "quarantine": quarantine, "skipped": False}
 
@@ -331,6 +425,7 @@ def _attrs(params: IngestParams, tokens: list[str], quarantine: list[dict]) -> d
         "tokens": tokens,
         "cameras": list(params.cameras),
         "image_size": [h, w],
+        "image_codec": params.codec.to_dict(),
         "depth_range": list(params.depth_range),
         "source": params.source,
         "format_version": FORMAT_VERSION,
@@ -339,14 +434,19 @@ def _attrs(params: IngestParams, tokens: list[str], quarantine: list[dict]) -> d
     }
 
 
-def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.ndarray], list[dict]]:
+def convert_sample(sample: Sample, params: IngestParams,
+                   frame_index: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], list[dict]]:
     """One sample's shard rows: images, depth, calibration (and occupancy); plus notes on inputs kept partially.
 
-    Raises BadInputError naming the file and field when the sample cannot be used.
+    The images are `images` (N,H,W,3) for the lossless codec, `jpeg` (N files) and `jpeg_corner` (N,2) for JPEG,
+    or only `frame_index` (N,) when given (they are in the scene's frame store; each is still decoded here, so
+    a damaged keyframe costs its sample). Raises BadInputError naming the file and field when the sample cannot
+    be used.
     """
     out_h, out_w = params.image_size
     points = _read(sample, sample.lidar_path, "lidar_path", load_sweep)
-    images, Ks, cam2lidar = [], [], []
+    codec = params.codec
+    images, jpegs, corners, Ks, cam2lidar = [], [], [], [], []
     for cam in sample.cameras:
         data = _read(sample, cam.path, f"{cam.channel}.filename", lambda p: Path(p).read_bytes())
         try:
@@ -355,13 +455,24 @@ def convert_sample(sample: Sample, params: IngestParams) -> tuple[dict[str, np.n
             image, _, _ = decode_jpeg(data, rc.scale)
         except Exception as e:  # noqa: BLE001 - whatever a damaged image provokes in the decoder
             raise BadInputError(BadInput(sample.token, cam.path, f"{cam.channel}.image", _reason(e))) from None
-        images.append(resize_crop(image, full_h, full_w, rc))
+        image = resize_crop(image, full_h, full_w, rc)
+        if frame_index is None and codec.kind == JPEG:
+            jpeg, corner = encode_image(data, image, rc, codec)
+            jpegs.append(jpeg)
+            corners.append(corner)
+        elif frame_index is None:
+            images.append(image)
         Ks.append(rc.intrinsics(cam.intrinsics))
         cam2lidar.append(cam.cam2lidar)
     Ks, cam2lidar = np.stack(Ks), np.stack(cam2lidar)
     depth = project_depths(points, cam2lidar, Ks, out_h, out_w, params.depth_range)
-    arrays = {
-        "images": np.stack(images),
+    if frame_index is not None:
+        arrays = {"frame_index": np.asarray(frame_index, dtype=np.int32)}
+    elif codec.kind == JPEG:
+        arrays = {"jpeg": jpegs, "jpeg_corner": np.array(corners, dtype=np.int32)}
+    else:
+        arrays = {"images": np.stack(images)}
+    arrays |= {
         "depth": depth.astype(np.float16),
         "intrinsics": Ks,
         "cam2lidar": cam2lidar,
@@ -404,7 +515,7 @@ _VEC = lambda n: pa.list_(pa.list_(pa.float64(), n))  # noqa: E731
 
 SAMPLES_SCHEMA = pa.schema([
     ("token", pa.string()), ("scene", pa.string()), ("timestamp", pa.int64()), ("split", pa.string()),
-    ("shard", pa.string()), ("row", pa.int32()),
+    ("shard", pa.string()), ("row", pa.int32()), ("frames", pa.string()),
     ("box_center", _VEC(3)), ("box_size", _VEC(3)), ("box_yaw", pa.list_(pa.float64())),
     ("box_velocity", _VEC(2)), ("box_label", pa.list_(pa.string())), ("box_category", pa.list_(pa.string())),
     ("box_num_lidar_pts", pa.list_(pa.int64())), ("box_token", pa.list_(pa.string())),
@@ -416,14 +527,15 @@ QUARANTINE_SCHEMA = pa.schema([
 ])
 
 
-def _write_samples_table(path: Path, rows: list[tuple[Sample, str, int]]) -> None:
-    """samples.parquet: boxes in the LiDAR frame as nested lists (centre, w/l/h, yaw, velocity, class...)."""
+def _write_samples_table(path: Path, rows: list[tuple[Sample, str, int, str]]) -> None:
+    """samples.parquet: boxes in the LiDAR frame as nested lists (centre, w/l/h, yaw, velocity, class...), and
+    `frames`, the sample's frame store under frames/ ("" when its images are in its shard)."""
     cols = {name: [] for name in SAMPLES_SCHEMA.names}
-    for s, shard, row in rows:
+    for s, shard, row, frames in rows:
         b = s.boxes
         for name, value in [
             ("token", s.token), ("scene", s.scene), ("timestamp", s.timestamp), ("split", s.split),
-            ("shard", shard), ("row", row), ("box_center", b.centers.tolist()), ("box_size", b.sizes.tolist()),
+            ("shard", shard), ("row", row), ("frames", frames), ("box_center", b.centers.tolist()), ("box_size", b.sizes.tolist()),
             ("box_yaw", b.yaws.tolist()), ("box_velocity", b.velocities.tolist()), ("box_label", b.labels),
             ("box_category", b.categories), ("box_num_lidar_pts", b.num_lidar_pts.tolist()),
             ("box_token", b.tokens),
@@ -444,7 +556,7 @@ def _atomic_parquet(table: pa.Table, path: Path) -> None:
 
 
 def _write_manifest(path: Path, source, params: IngestParams, shard_size: int, names: list[str],
-                    summary: IngestSummary) -> None:
+                    summary: IngestSummary, frame_stores: list[str]) -> None:
     import ray
     import zarr
 
@@ -454,6 +566,7 @@ def _write_manifest(path: Path, source, params: IngestParams, shard_size: int, n
         "params": {**asdict(params), "shard_size": shard_size},
         "format_version": FORMAT_VERSION,
         "shards": names,
+        "frame_stores": frame_stores,
         "summary": {k: v for k, v in summary.to_dict().items() if k != "quarantine"},
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "zarr": zarr.__version__,
                      "pyarrow": pa.__version__, "ray": ray.__version__},

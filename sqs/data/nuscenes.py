@@ -7,6 +7,11 @@ LiDAR, in float64 (the devkit rounds global coordinates to float32 and is the le
 Tables come from elsewhere: every field used is checked (type, shape, finite numbers, links to existing rows) and a
 bad one costs the sample that uses it, as a `BadInput` naming `<table>[<token>].<key>`; any other error while reading
 one sample is quarantined with its type. Only a table file that is missing or not a JSON list raises.
+
+Sweeps. With `sweeps`, each keyframe also carries its cameras' sweeps: the non-keyframe `sample_data` rows
+reached from its camera's keyframe row by `prev` until the previous keyframe (or the chain's start), files under
+`sweeps/<CHANNEL>/`. A sweep row that is unusable (a dangling `prev`, a bad pose, a loop) ends that camera's walk
+and is noted on the sample (quarantined with "sweep skipped"); the keyframe is kept.
 """
 
 from __future__ import annotations
@@ -228,7 +233,7 @@ def _nested(value, shape: tuple[int, ...]) -> np.ndarray | None:
 
 
 def read_samples(root: str | Path, version: str, occupancy_root: str | Path | None = None,
-                 cameras: list[str] | None = None) -> Iterator[Sample | BadInput]:
+                 cameras: list[str] | None = None, sweeps: bool = False) -> Iterator[Sample | BadInput]:
     """Every keyframe of `root/version`, in scene order then time order: a `Sample`, or a `BadInput` saying why not.
 
     Only a table that cannot be read at all raises; anything wrong inside one row costs the samples that use it.
@@ -243,10 +248,11 @@ def read_samples(root: str | Path, version: str, occupancy_root: str | Path | No
         except BadInputError as e:
             yield e.bad
     for _, scene in sorted(scenes, key=lambda s: s[0]):
-        yield from _scene_samples(db, scene, cameras, occupancy_root)
+        yield from _scene_samples(db, scene, cameras, occupancy_root, sweeps)
 
 
-def _scene_samples(db: NuScenesTables, scene: dict, cameras: list[str], occupancy_root) -> Iterator[Sample | BadInput]:
+def _scene_samples(db: NuScenesTables, scene: dict, cameras: list[str], occupancy_root,
+                   sweeps: bool = False) -> Iterator[Sample | BadInput]:
     """One scene's keyframes, following `first_sample_token` then each sample's `next`."""
     key, table, row = "first_sample_token", "scene", scene
     seen = set()
@@ -260,17 +266,22 @@ def _scene_samples(db: NuScenesTables, scene: dict, cameras: list[str], occupanc
         except BadInputError as e:  # the chain is broken: the rest of the scene cannot be found
             yield e.bad
             return
-        yield _one_sample(db, sample, scene, cameras, occupancy_root)
+        yield _one_sample(db, sample, scene, cameras, occupancy_root, sweeps)
         key, table, row = "next", "sample", sample
 
 
-def _one_sample(db: NuScenesTables, sample: dict, scene: dict, cameras: list[str], occupancy_root) -> Sample | BadInput:
+def _one_sample(db: NuScenesTables, sample: dict, scene: dict, cameras: list[str], occupancy_root,
+                sweeps: bool = False) -> Sample | BadInput:
     """A Sample, or a BadInput naming what is wrong; an unexpected error is quarantined with its type, never raised."""
     token = sample["token"]
     if token in db.broken:
         return db.broken[token]
     try:
-        return _read_sample(db, sample, scene, cameras, occupancy_root)
+        read = _read_sample(db, sample, scene, cameras, occupancy_root)
+        if sweeps:
+            for cam in read.cameras:
+                _add_sweeps(db, read, db.row("sample_data", db.sample_data_of[token][cam.channel]), cam.channel)
+        return read
     except BadInputError as e:
         return e.bad
     except Exception as e:  # noqa: BLE001 - one sample's surprise must not end the run
@@ -301,19 +312,7 @@ def _read_sample(db: NuScenesTables, sample: dict, scene: dict, cameras: list[st
     cams = []
     for channel in cameras:
         sd = db.get("sample_data", data[channel], token, f"sample.data.{channel}")
-        cs = db.link("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor", token)
-        K = numbers(db, "calibrated_sensor", cs, "camera_intrinsic", token, (3, 3))
-        cam2global = _ego_pose(db, sd, token) @ _sensor_pose(db, sd, token)
-        name = text(db, "sample_data", sd, "filename", token)
-        cams.append(Camera(
-            channel=channel,
-            path=resolve_inside(db.root, name, token, f"sample_data[{sd['token']}].filename"),
-            timestamp=integer(db, "sample_data", sd, "timestamp", token),
-            intrinsics=K,
-            cam2lidar=global2lidar @ cam2global,
-            width=integer(db, "sample_data", sd, "width", token, default=0, minimum=0),
-            height=integer(db, "sample_data", sd, "height", token, default=0, minimum=0),
-        ))
+        cams.append(_camera(db, sd, channel, token, global2lidar))
 
     occupancy_path = ""
     if occupancy_root:
@@ -330,6 +329,52 @@ def _read_sample(db: NuScenesTables, sample: dict, scene: dict, cameras: list[st
         boxes=_boxes(db, token, global2lidar),
         occupancy_path=occupancy_path,
     )
+
+
+def _camera(db: NuScenesTables, sd: dict, channel: str, token: str, global2lidar: np.ndarray) -> Camera:
+    """The camera of sample_data row `sd`, with cam2lidar into the LiDAR frame whose inverse pose is given."""
+    cs = db.link("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor", token)
+    K = numbers(db, "calibrated_sensor", cs, "camera_intrinsic", token, (3, 3))
+    cam2global = _ego_pose(db, sd, token) @ _sensor_pose(db, sd, token)
+    name = text(db, "sample_data", sd, "filename", token)
+    return Camera(
+        channel=channel,
+        path=resolve_inside(db.root, name, token, f"sample_data[{sd['token']}].filename"),
+        timestamp=integer(db, "sample_data", sd, "timestamp", token),
+        intrinsics=K,
+        cam2lidar=global2lidar @ cam2global,
+        width=integer(db, "sample_data", sd, "width", token, default=0, minimum=0),
+        height=integer(db, "sample_data", sd, "height", token, default=0, minimum=0),
+    )
+
+
+def _add_sweeps(db: NuScenesTables, sample: Sample, keyframe_sd: dict, channel: str) -> None:
+    """Append to `sample.sweeps` the camera's frames before `keyframe_sd` back to the previous keyframe (nearest
+    first); a row that cannot be used ends the walk and is noted on the sample."""
+    global2lidar = invert(sample.ego2global @ sample.lidar2ego)
+    row, seen = keyframe_sd, {keyframe_sd["token"]}
+    while True:
+        prev = row.get("prev")
+        if prev == "" or prev is None:
+            return
+        sd = db.row("sample_data", prev)
+        where = f"sample_data[{row['token']}].prev"
+        if sd is None or prev in seen:
+            reason = "loops back on the chain" if prev in seen else f"dangling token {prev!r}: no such sample_data"
+            sample.notes.append(BadInput(sample.token, db.file("sample_data"), where, reason))
+            return
+        seen.add(prev)
+        if sd.get("is_key_frame") is True:
+            return
+        try:
+            if sd.get("is_key_frame") is not False:
+                raise _bad(db, sample.token, "sample_data", sd, "is_key_frame",
+                           f"expected true or false, got {sd.get('is_key_frame')!r}")
+            sample.sweeps.append(_camera(db, sd, channel, sample.token, global2lidar))
+        except BadInputError as e:
+            sample.notes.append(e.bad)
+            return
+        row = sd
 
 
 def _finite_pose(db: NuScenesTables, row: dict, sample: str, table: str) -> np.ndarray:

@@ -68,6 +68,10 @@ class Sample:
     cameras: list[Camera]
     boxes: Boxes = field(default_factory=Boxes)
     occupancy_path: str = ""
+    # Camera sweeps (non-keyframe camera frames) read with `--sweeps`, each `cam2lidar` relative to this
+    # keyframe's LiDAR frame like its cameras'; and the sweep rows that could not be followed (kept out).
+    sweeps: list[Camera] = field(default_factory=list)
+    notes: list["BadInput"] = field(default_factory=list)
 
 
 @dataclass
@@ -113,7 +117,7 @@ def check_sample(sample: Sample, file: str = "") -> None:
     _check_int(sample.timestamp, "timestamp", bad)
     _check_array(sample.lidar2ego, (4, 4), "lidar2ego", bad)
     _check_array(sample.ego2global, (4, 4), "ego2global", bad)
-    for cam in sample.cameras:
+    for cam in [*sample.cameras, *sample.sweeps]:
         channel = cam.channel if isinstance(cam.channel, str) else repr(cam.channel)
         if not isinstance(cam.channel, str) or not isinstance(cam.path, str):
             bad(f"{channel}.path", f"expected string channel and path, got {cam.channel!r}, {cam.path!r}")

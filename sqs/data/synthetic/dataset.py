@@ -3,11 +3,15 @@
     <out>/<version>/{13 tables}.json, splits.json
     <out>/maps/<token>.png                                     drivable-area mask per log (0.1 m / pixel)
     <out>/samples/CAM_*/<logfile>__<CHANNEL>__<us>.jpg          RGB renders
+    <out>/sweeps/CAM_*/<logfile>__<CHANNEL>__<us>.jpg           with `sweeps`: the camera frames between keyframes
     <out>/samples/LIDAR_TOP/<logfile>__LIDAR_TOP__<us>.pcd.bin  float32 (N, 5): x, y, z, intensity, ring
     <out>/surroundocc/samples/<lidar file name>.npy             (N, 4) int64 [i, j, k, label]
     <out>/sqs_synth.json                                       the generator's parameters, to rebuild scenes
 
-Only keyframes are written (no sweeps); every sample_data row is a keyframe with its own ego pose.
+Every sample_data row has its own ego pose. Without `sweeps` only keyframes are written; with it each camera
+also writes its 12 Hz sweeps (5 between two keyframes, sqs/data/synthetic/scene.py), non-keyframe sample_data
+rows in the camera's prev/next chain, each ray cast at its own time with the actors moved on. The keyframes are
+the same either way (same files, same rows, same tokens).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from sqs.data.synthetic import occupancy_labels, rig as rigs
 from sqs.data.synthetic.classes import attribute_name, visibility_token
 from sqs.data.synthetic.road import drivable_mask
-from sqs.data.synthetic.scene import SyntheticScene
+from sqs.data.synthetic.scene import SWEEPS_PER_INTERVAL, SyntheticScene
 from sqs.data.synthetic.tables import (Tables, add_vocabulary, attribute_token, calibrated_sensor_row,
                                        category_token, link, pose_fields, token)
 
@@ -40,7 +44,8 @@ GROUND_MARGIN = 0.001
 
 
 def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
-                  image_size: tuple[int, int] = (900, 1600), version: str = "v1.0-mini") -> dict:
+                  image_size: tuple[int, int] = (900, 1600), version: str = "v1.0-mini",
+                  sweeps: bool = False) -> dict:
     """Generate `scenes` scenes of `samples_per_scene` keyframes into `out`; returns a JSON-able summary.
 
     `image_size` is (height, width) of every camera; the intrinsics scale with it from nuScenes' 1600 x 900.
@@ -59,7 +64,7 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
     with ThreadPoolExecutor(threads) as pool:
         for index in range(scenes):
             scene = SyntheticScene(seed, index, samples_per_scene, image_size)
-            SceneWriter(root, scene, tables, pool).write()
+            SceneWriter(root, scene, tables, pool, sweeps).write()
             names.append(scene.name)
     tables.write(root / version)
     splits = {"train": names[:-1], "val": names[-1:]} if scenes >= 2 else {"train": names, "val": []}
@@ -67,11 +72,16 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
         json.dump(splits, f, indent=1)
     params = {"generator": "sqs.data.synthetic", "seed": seed, "scenes": scenes,
               "samples_per_scene": samples_per_scene, "image_size": list(image_size), "version": version}
+    if sweeps:  # only then, so that a dataset without sweeps stays byte-identical to before
+        params["sweeps"] = True
     with open(root / PARAMS_FILE, "w") as f:
         json.dump(params, f, indent=1)
-    return {"root": str(root), "version": version, "scenes": scenes, "keyframes": scenes * samples_per_scene,
-            "image_size": list(image_size), "tables": tables.counts(), "splits": splits,
-            "seconds": round(time.perf_counter() - started, 3)}
+    summary = {"root": str(root), "version": version, "scenes": scenes, "keyframes": scenes * samples_per_scene,
+               "image_size": list(image_size), "tables": tables.counts(), "splits": splits,
+               "seconds": round(time.perf_counter() - started, 3)}
+    if sweeps:
+        summary["sweeps"] = tables.counts()["sample_data"] - scenes * samples_per_scene * (len(rigs.CAMERAS) + 1)
+    return summary
 
 
 def sample_token(seed: int, index: int, k: int) -> str:
@@ -96,8 +106,9 @@ class SceneWriter:
     Rows are added in a fixed order whatever the threads do, so the tables are deterministic.
     """
 
-    def __init__(self, root: Path, scene: SyntheticScene, tables: Tables, pool: ThreadPoolExecutor):
-        self.root, self.scene, self.tables, self.pool = root, scene, tables, pool
+    def __init__(self, root: Path, scene: SyntheticScene, tables: Tables, pool: ThreadPoolExecutor,
+                 sweeps: bool = False):
+        self.root, self.scene, self.tables, self.pool, self.sweeps = root, scene, tables, pool, sweeps
         self.key = (scene.seed, scene.index)
         self.scene_token = token("scene", *self.key)
         self.samples: list[dict] = []
@@ -158,6 +169,8 @@ class SceneWriter:
                   "scene_token": self.scene_token}
         self.tables.add("sample", sample)
         self.samples.append(sample)
+        if self.sweeps and k > 0:
+            self._sweeps_before(k, sample["token"])
         n_shapes = len(self.scene.shapes(k)[0])  # freezes the world once, before the threads share it
         cameras = [self.pool.submit(self._camera, k, channel, n_shapes) for channel in rigs.CAMERAS]
         points = self._lidar(k, sample["token"])
@@ -173,6 +186,34 @@ class SceneWriter:
                 row = self._annotation(k, a, sample["token"], points, visible, covered)
                 self.tables.add("sample_annotation", row)
                 self.annotations[a].append(row)
+
+    def _sweeps_before(self, k: int, sample: str) -> None:
+        """Render and record every camera's sweeps between keyframes k - 1 and k (rows in time order)."""
+        per = SWEEPS_PER_INTERVAL
+        jobs = {(channel, j): self.pool.submit(self._sweep, channel, int(self.scene.sweep_us(channel)[(k - 1) * per + j]))
+                for channel in rigs.CAMERAS for j in range(per)}
+        for channel in rigs.CAMERAS:
+            for j in range(per):
+                timestamp = int(self.scene.sweep_us(channel)[(k - 1) * per + j])
+                filename, width, height = jobs[channel, j].result()
+                ego_token = self.tables.add("ego_pose", {"token": token("ego_pose", *self.key, "sweep", channel,
+                                                                        timestamp),
+                                                         "timestamp": timestamp,
+                                                         **pose_fields(self.scene.ego_pose(timestamp))})
+                row = {"token": token("sample_data", *self.key, "sweep", channel, timestamp), "sample_token": sample,
+                       "ego_pose_token": ego_token, "calibrated_sensor_token": self.calibrated[channel],
+                       "timestamp": timestamp, "fileformat": "jpg", "is_key_frame": False, "height": height,
+                       "width": width, "filename": filename}
+                self.tables.add("sample_data", row)
+                self.sample_data[channel].append(row)
+
+    def _sweep(self, channel: str, timestamp: int):
+        """Render one camera sweep at `timestamp` and write its JPEG; (filename, width, height)."""
+        rgb, _, _ = self.scene.render(0, channel, at_us=timestamp)
+        filename = f"sweeps/{channel}/{self.scene.logfile}__{channel}__{timestamp}.jpg"
+        (self.root / filename).parent.mkdir(parents=True, exist_ok=True)
+        _imwrite(self.root / filename, np.ascontiguousarray(rgb[:, :, ::-1]))
+        return filename, rgb.shape[1], rgb.shape[0]
 
     def _file_name(self, k: int, channel: str, extension: str) -> str:
         timestamp = int(self.scene.sensor_us[channel][k])

@@ -8,6 +8,10 @@ Time. Keyframe k's LiDAR fires at `lidar_us[k]` (about 0.5 s apart) and its came
 world is frozen at the keyframe's LiDAR time for all of that keyframe's sensors: only ego motion separates a
 camera's view from the LiDAR's, so LiDAR returns and camera depth agree exactly through the nuScenes transform chain.
 Actors move between keyframes.
+
+Sweeps. With camera sweeps (`sweep_us`), each camera also fires 5 times between consecutive keyframes, evenly
+spaced between its own keyframe exposures (12 Hz at the 2 Hz keyframes, as nuScenes' cameras); a sweep sees the
+world frozen at its own timestamp (actors moved on), from the ego pose at that timestamp (`render_at`).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ KEYFRAME_INTERVAL_US = 500_000
 ANNOTATION_RANGE = 60.0  # metres from the ego (xy) within which actors are annotated
 EPOCH_US = 1_532_400_000_000_000  # July 2018, like nuScenes' logs
 MIN_RADIUS = 150.0  # metres: the tightest curve
+SWEEPS_PER_INTERVAL = 5  # camera sweeps between two keyframes: 12 Hz cameras, 2 Hz keyframes
 RAY_CACHE = 8  # camera ray grids kept per scene (the six cameras and a couple of others)
 
 
@@ -58,7 +63,7 @@ class SyntheticScene:
         self._lidar_rays = rigs.lidar_rays()
         self._camera_rays = {}  # (K bytes, H, W) -> camera-frame rays and their lengths
         self._camera_rays_lock = threading.Lock()
-        self._world_at = lru_cache(maxsize=2)(self._freeze)
+        self._world_at = lru_cache(maxsize=2)(self.world.shapes_at)
 
     # --- construction -------------------------------------------------------------------------------------------
 
@@ -114,19 +119,29 @@ class SyntheticScene:
         """Scene time of keyframe k, the time its world is frozen at."""
         return self.seconds(self.lidar_us[k])
 
-    def _freeze(self, k: int):
-        return self.world.shapes_at(self.keyframe_seconds(k))
+    def shapes(self, k: int, at_us: int | None = None):
+        """(shapes, materials, actor index per shape or -1) of the world frozen at keyframe k (or at `at_us`)."""
+        return self._world_at(self.keyframe_seconds(k) if at_us is None else self.seconds(at_us))
 
-    def shapes(self, k: int):
-        """(shapes, materials, actor index per shape or -1) of the world frozen at keyframe k."""
-        return self._world_at(k)
+    def sweep_us(self, channel: str) -> np.ndarray:
+        """(S,) int64 timestamps of `channel`'s sweeps: SWEEPS_PER_INTERVAL evenly between each two keyframes."""
+        t = self.sensor_us[channel].astype(np.int64)
+        j = np.arange(1, SWEEPS_PER_INTERVAL + 1)
+        gaps = t[:-1, None] + (t[1:, None] - t[:-1, None]) * j // (SWEEPS_PER_INTERVAL + 1)
+        return gaps.reshape(-1)
+
+    def camera2global_at(self, channel: str, timestamp_us: int) -> np.ndarray:
+        """(4, 4) camera -> global at any timestamp: the ego pose then, then the camera's calibration."""
+        return self.ego_pose(timestamp_us) @ self.rig[channel].sensor2ego
 
     # --- cameras --------------------------------------------------------------------------------------------------
 
-    def cast_camera(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int):
-        """Ray-cast keyframe k's world through every pixel: (Hits, (3, H, W) float32 global ray directions)."""
+    def cast_camera(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int,
+                    at_us: int | None = None):
+        """Ray-cast keyframe k's world (or the world at `at_us`) through every pixel: (Hits, (3, H, W) float32
+        global ray directions)."""
         dirs = rigs.rotate(cam2global[:3, :3], self._rays(K, height, width)[0])
-        shapes = self.shapes(k)[0]
+        shapes = self.shapes(k, at_us)[0]
         return cast(shapes, cam2global[:3, 3], dirs, camera_select(invert(cam2global), K, height, width)), dirs
 
     def _rays(self, K: np.ndarray, height: int, width: int):
@@ -140,13 +155,14 @@ class SyntheticScene:
                 self._camera_rays[key] = rays, np.sqrt((rays * rays).sum(axis=0))
             return self._camera_rays[key]
 
-    def depth_image(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    def depth_image(self, k: int, cam2global: np.ndarray, K: np.ndarray, height: int, width: int,
+                    at_us: int | None = None) -> np.ndarray:
         """(height, width) float32 exact camera-space depth z (metres) of keyframe k's world; 0 where sky.
 
         `cam2global` (4, 4) maps OpenCV camera-frame points to the global frame; `K` (3, 3) is in pixels of this
         image; pixel (i, j) is the ray through u = j + 0.5, v = i + 0.5.
         """
-        hits, _ = self.cast_camera(k, cam2global, K, height, width)
+        hits, _ = self.cast_camera(k, cam2global, K, height, width, at_us)
         return np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32)
 
     def depth_at(self, k: int, cam2global: np.ndarray, K: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -156,25 +172,28 @@ class SyntheticScene:
         hits = cast(self.shapes(k)[0], cam2global[:3, 3], dirs, points_select(invert(cam2global), K, uv))
         return np.where(np.isfinite(hits.t[:, 0]), hits.t[:, 0], 0.0)
 
-    def render(self, k: int, channel: str):
-        """Keyframe k as `channel` sees it: ((H, W, 3) uint8 RGB, (H, W) float32 depth (0 = sky), Hits)."""
+    def render(self, k: int, channel: str, at_us: int | None = None):
+        """Keyframe k as `channel` sees it: ((H, W, 3) uint8 RGB, (H, W) float32 depth (0 = sky), Hits).
+
+        With `at_us`, the camera's frame at that timestamp instead (a sweep: the world and the ego both then).
+        """
         sensor = self.rig[channel]
         height, width = sensor.image_size
-        cam2global = self.sensor2global(k, channel)
-        hits, dirs = self.cast_camera(k, cam2global, sensor.intrinsics, height, width)
+        cam2global = self.sensor2global(k, channel) if at_us is None else self.camera2global_at(channel, at_us)
+        hits, dirs = self.cast_camera(k, cam2global, sensor.intrinsics, height, width, at_us)
         dirs = dirs.reshape(3, -1)
-        albedo_rgb, normals, _ = self._surfaces(k, cam2global[:3, 3], dirs, hits)
+        albedo_rgb, normals, _ = self._surfaces(k, cam2global[:3, 3], dirs, hits, at_us)
         distance = hits.t.ravel() * self._rays(sensor.intrinsics, height, width)[1].ravel()
         image = camera_pixels(albedo_rgb, normals, distance, dirs, self.sun).reshape(height, width, 3)
         depth = np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32)
         return image, depth, hits
 
-    def _surfaces(self, k: int, origin: np.ndarray, dirs: np.ndarray, hits: Hits):
+    def _surfaces(self, k: int, origin: np.ndarray, dirs: np.ndarray, hits: Hits, at_us: int | None = None):
         """What the rays hit: (3, N) float32 albedo, (3, N) float32 normals, (N,) float32 LiDAR reflectivity.
 
         `dirs` (3, N) float32 global ray directions from `origin` (3,), `hits` their casting; zeros where no hit.
         """
-        shapes, materials, _ = self.shapes(k)
+        shapes, materials, _ = self.shapes(k, at_us)
         n = dirs.shape[1]
         albedo_rgb = np.zeros((3, n), dtype=np.float32)
         normals = np.zeros((3, n), dtype=np.float32)
