@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples-per-scene", type=positive_int, default=4, help="keyframes per scene")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=image_size, default=(900, 1600), metavar="HxW", help="camera images (900x1600)")
+    p.add_argument("--sweeps", action="store_true",
+                   help="also write 12 Hz camera sweeps between the 2 Hz keyframes (about 6x the rendering)")
     p.set_defaults(func=cmd_synth)
 
     p = verbs.add_parser("ingest", help="dataset -> zarr shards with LiDAR depth",
@@ -74,6 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="exit 1 if any input was quarantined")
     p.add_argument("--occupancy-root", default=None, help="SurroundOcc samples folder")
     p.add_argument("--version", default=None, help="nuScenes table folder, e.g. v1.0-trainval")
+    p.add_argument("--sweeps", action="store_true",
+                   help="store every camera frame (keyframes and nuScenes sweeps) once, in per-scene frame stores")
+    p.add_argument("--image-codec", choices=["jpeg", "lossless"], default="jpeg",
+                   help="shard and frame-store images: JPEG-coded (default) or lossless pixels")
+    p.add_argument("--jpeg-quality", type=positive_int, default=None,
+                   help="quality of re-encoded JPEGs, 1-100 (default: the measured choice, docs/storage.md)")
     p.set_defaults(func=cmd_ingest)
 
     p = verbs.add_parser("convert-mcap", help="nuScenes-layout dataset -> one MCAP per scene",
@@ -187,17 +195,19 @@ def cmd_synth(args, stages=None) -> int:
     from sqs.data.synthetic import write_dataset
 
     summary = write_dataset(args.out, scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed,
-                            image_size=args.image_size)
+                            image_size=args.image_size, sweeps=args.sweeps)
     h, w = summary["image_size"]
     tables = ", ".join(f"{n} {summary['tables'][n]}" for n in ("scene", "sample", "sample_data", "sample_annotation"))
     print(f"synth: {summary['keyframes']} keyframes ({args.scenes} scenes x {args.samples_per_scene}), six {w}x{h} "
-          f"cameras and LIDAR_TOP, in {summary['seconds']:.1f} s -> {args.out} ({summary['version']}: {tables})")
+          f"cameras and LIDAR_TOP{', with ' + str(summary['sweeps']) + ' camera sweeps' if args.sweeps else ''}, "
+          f"in {summary['seconds']:.1f} s -> {args.out} ({summary['version']}: {tables})")
     return 0
 
 
 def cmd_ingest(args, stages=None) -> int:
     from pathlib import Path
 
+    from sqs.data.image_codec import DEFAULT_QUALITY
     from sqs.data.ingest import ingest
     from sqs.pipeline.lock import FileLock, describe
 
@@ -212,7 +222,8 @@ def cmd_ingest(args, stages=None) -> int:
         # --strict once everything is written if anything was quarantined.
         _init_ray()
         ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
-               workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+               workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version,
+               sweeps=args.sweeps, image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY)
     finally:
         lock.release()
     return 0

@@ -37,7 +37,8 @@ import pyarrow.parquet as pq
 from mcap_protobuf.writer import Writer
 
 from sqs.data import foxglove as fg
-from sqs.data.shard import open_shard
+from sqs.data.frame_store import FRAMES_DIR, FrameStore
+from sqs.data.shard import open_shard, read_images
 
 INPUT_IMAGE = "image_rect_compressed"
 LIDAR_DEPTH = "lidar_depth"
@@ -200,18 +201,20 @@ def export_mcap(stage_dir: str | Path, out: str | Path) -> dict:
         for row in rows:
             if row["shard"] not in shards:
                 shards[row["shard"]] = open_shard(dataset / "shards" / row["shard"])
-            _write_sample(writer, shards[row["shard"]], row, row["timestamp"] * 1000 + shifts[row["scene"]])
+            store = FrameStore(dataset / FRAMES_DIR / row["frames"]) if row.get("frames") else None
+            _write_sample(writer, shards[row["shard"]], row, row["timestamp"] * 1000 + shifts[row["scene"]], store)
         writer.metadata("sqs-scenes", {scene: json.dumps({"start_ns": lo + shifts[scene], "end_ns": hi + shifts[scene],
                                                           "shift_ns": shifts[scene]})
                                        for scene, (lo, hi) in spans.items()})
     return {"out": str(out), "samples": len(rows), "scenes": len(spans), "messages": dict(writer.counts)}
 
 
-def _write_sample(writer: ExportWriter, shard, row: dict, t_ns: int) -> None:
-    """One ingested sample: its transforms, images, calibrations, LiDAR depth, boxes and occupancy."""
+def _write_sample(writer: ExportWriter, shard, row: dict, t_ns: int, store: FrameStore | None = None) -> None:
+    """One ingested sample: its transforms, images, calibrations, LiDAR depth, boxes and occupancy (`store`: the
+    sample's frame store, where its images are)."""
     i = row["row"]
     cameras = list(shard.attrs["cameras"])
-    images = shard["images"][i]
+    images = store.images(shard["frame_index"][i]) if store is not None else read_images(shard, i)
     height, width = images.shape[1:3]
     writer.transforms(t_ns, cameras, shard["ego2global"][i], shard["lidar2ego"][i], shard["cam2lidar"][i])
     writer.calibrations(t_ns, cameras, shard["intrinsics"][i], height, width)

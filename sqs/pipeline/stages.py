@@ -33,6 +33,7 @@ class SynthParams:
     samples_per_scene: Annotated[int, POSITIVE] = 4
     seed: Annotated[int, NON_NEGATIVE] = 0
     image_size: Annotated[tuple[int, int], POSITIVE] = (900, 1600)  # (H, W) of the generated camera images
+    sweeps: bool = False  # also 12 Hz camera sweeps between the keyframes (about 6x the rendering)
 
 
 def synth(ctx: StageContext, p: SynthParams) -> dict:
@@ -41,7 +42,7 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
 
     version = ctx.card.version if ctx.card is not None and ctx.card.version else "v1.0-mini"
     return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene,
-                         seed=p.seed, image_size=tuple(p.image_size), version=version)
+                         seed=p.seed, image_size=tuple(p.image_size), version=version, sweeps=p.sweeps)
 
 
 @dataclass
@@ -51,6 +52,11 @@ class IngestParams:
     depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)  # metres kept from the LiDAR
     strict: bool = False  # fail the stage if any input was quarantined
     workers: Annotated[int, NON_NEGATIVE] = 0  # shard tasks in flight; 0: one per CPU of the cluster
+    # Shard images: "jpeg" (compact, docs/storage.md) or "lossless". The stage keeps lossless by default so that
+    # the demo's recorded results (docs/results.md) stand; the nuScenes pipelines should set "jpeg".
+    image_codec: str = "lossless"
+    jpeg_quality: Annotated[int, POSITIVE] = 90  # re-encoded JPEGs (sqs/data/image_codec.py DEFAULT_QUALITY)
+    sweeps: bool = False  # every camera frame once, in per-scene frame stores (sqs/data/frame_store.py)
 
 
 def ingest(ctx: StageContext, p: IngestParams, synth: SynthOutput | None = None) -> dict:
@@ -80,7 +86,8 @@ def ingest(ctx: StageContext, p: IngestParams, synth: SynthOutput | None = None)
     summary = ingest_dataset(source, fmt, ctx.local_work() / Dataset.DIR, image_size=tuple(p.image_size),
                              shard_size=p.shard_size, workers=p.workers or None, strict=p.strict,
                              depth_range=tuple(p.depth_range), occupancy_root=occupancy,
-                             version=card.version or None, cameras=list(card.cameras), progress=ctx.log.info)
+                             version=card.version or None, cameras=list(card.cameras), progress=ctx.log.info,
+                             image_codec=p.image_codec, jpeg_quality=p.jpeg_quality, sweeps=p.sweeps)
     metrics = summary.to_dict()
     metrics.pop("quarantine", None)  # the full list is in quarantine.parquet; the manifest keeps the count
     metrics.pop("out", None)  # a scratch path, meaningless once published

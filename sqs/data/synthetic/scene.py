@@ -165,11 +165,12 @@ class SyntheticScene:
         hits, _ = self.cast_camera(k, cam2global, K, height, width, at_us)
         return np.where(np.isfinite(hits.t), hits.t, 0.0).astype(np.float32)
 
-    def depth_at(self, k: int, cam2global: np.ndarray, K: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    def depth_at(self, k: int, cam2global: np.ndarray, K: np.ndarray, uv: np.ndarray,
+                 at_us: int | None = None) -> np.ndarray:
         """(N,) float64 exact camera-space depth (metres) along the rays through image points uv (N, 2); 0 = sky."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         dirs = rigs.rotate(cam2global[:3, :3], rigs.pixel_rays(K, uv.T))[:, :, None]  # an (N, 1) grid
-        hits = cast(self.shapes(k)[0], cam2global[:3, 3], dirs, points_select(invert(cam2global), K, uv))
+        hits = cast(self.shapes(k, at_us)[0], cam2global[:3, 3], dirs, points_select(invert(cam2global), K, uv))
         return np.where(np.isfinite(hits.t[:, 0]), hits.t[:, 0], 0.0)
 
     def render(self, k: int, channel: str, at_us: int | None = None):
