@@ -9,8 +9,9 @@ bad one costs the sample that uses it, as a `BadInput` naming `<table>[<token>].
 one sample is quarantined with its type. Only a table file that is missing or not a JSON list raises.
 
 Sweeps. With `sweeps`, each keyframe also carries its cameras' sweeps: the non-keyframe `sample_data` rows
-reached from its camera's keyframe row by `prev` until the previous keyframe (or the chain's start), files under
-`sweeps/<CHANNEL>/`. A sweep row that is unusable (a dangling `prev`, a bad pose, a loop) ends that camera's walk
+reached from its camera's keyframe row by `prev` until the previous keyframe, files under `sweeps/<CHANNEL>/`.
+A scene's first keyframe gets none, as in SparseBEV's info files (MCG-NJU/SparseBEV `gen_sweep_info.py`), so
+the frames before it are not read. A sweep row that is unusable (a dangling `prev`, a bad pose, a loop) ends that camera's walk
 and is noted on the sample (quarantined with "sweep skipped"); the keyframe is kept.
 """
 
@@ -278,7 +279,7 @@ def _one_sample(db: NuScenesTables, sample: dict, scene: dict, cameras: list[str
         return db.broken[token]
     try:
         read = _read_sample(db, sample, scene, cameras, occupancy_root)
-        if sweeps:
+        if sweeps and sample.get("prev"):  # as SparseBEV's infos: none before a scene's first keyframe
             for cam in read.cameras:
                 _add_sweeps(db, read, db.row("sample_data", db.sample_data_of[token][cam.channel]), cam.channel)
         return read

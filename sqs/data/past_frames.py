@@ -7,7 +7,10 @@ MCG-NJU/SparseBEV `loaders/pipelines/loading.py` (`LoadMultiViewImageFromMultiSw
   - training with at most K frames before it: all of them, then the earliest repeated;
   - training otherwise: one interval drawn uniformly from [min(4, m), m], m = min(8, P // K) for P frames
     before the keyframe, and choices (k + 1) * interval - 1.
-SparseBEV's configs take K = 7 (8 frames with the keyframe). Where the chosen frame of a camera could not be
+SparseBEV's configs take K = 7 (8 frames with the keyframe). Its `prev` list (`loaders/nuscenes_dataset.py`,
+`collect_sweeps`) is every camera frame before the keyframe back to the scene's first keyframe, sweeps and
+keyframes alike, as the rows of a frame store are; it stops collecting after about 60, which this rule never
+reaches past (8 x 7 = 56). Where the chosen frame of a camera could not be
 read (its file missing or damaged, quarantined at ingest), SparseBEV steps one frame towards the keyframe; this
 steps on until a frame exists (the keyframe itself always does).
 """
