@@ -249,3 +249,54 @@ def test_sweeps_leave_the_keyframes_as_they_were(sweeps_root, tmp_path):
     for a, b in zip(json.loads((tmp_path / "v1.0-mini" / "sample_data.json").read_text()), keyframes):
         assert {k: v for k, v in a.items() if k not in ("prev", "next")} == \
                {k: v for k, v in b.items() if k not in ("prev", "next")}
+
+
+@pytest.mark.skipif(not SAMPLE.is_dir(), reason="the real nuScenes keyframe is not here")
+def test_sparsebev_sweep_entries_in_an_info_file_become_sweeps(ray_session, tmp_path):
+    import pickle
+
+    from sqs.data import mmdet3d
+
+    pkl = next(SAMPLE.glob("*.pkl"))
+    infos = mmdet3d.load_infos(pkl)
+    for f in SAMPLE.iterdir():
+        if f.suffix != ".pkl":
+            (tmp_path / f.name).symlink_to(f)
+    (key,) = list(mmdet3d.read_samples(pkl))
+    lidar2global = key.ego2global @ key.lidar2ego
+    sweeps = []
+    for j in range(2):  # two sweeps, 0.08 s apart, the ego 1 m further back each
+        entry = {}
+        for cam in key.cameras:
+            cam2global = lidar2global @ cam.cam2lidar
+            cam2global[:3, 3] -= (j + 1) * cam2global[:3, :3] @ np.array([0.0, 0.0, 1.0])
+            name = f"sweeps/{cam.channel}/sweep{j}__{cam.channel}.jpg"
+            (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(cam.path, tmp_path / name)
+            entry[cam.channel] = {"data_path": f"data/nuscenes/{name}", "timestamp": cam.timestamp - 83_000 * (j + 1),
+                                  "sensor2global_rotation": cam2global[:3, :3].T,
+                                  "sensor2global_translation": cam2global[:3, 3], "cam_intrinsic": cam.intrinsics}
+        sweeps.append(entry)
+    del sweeps[1]["CAM_BACK"]["sensor2global_rotation"]  # a damaged entry: CAM_BACK's sweeps end there
+    infos["data_list"][0]["sweeps"] = sweeps
+    with open(tmp_path / "infos_val.pkl", "wb") as f:
+        pickle.dump(infos, f)
+    (sample,) = list(mmdet3d.read_samples(tmp_path / "infos_val.pkl", sweeps=True))
+    assert len(sample.sweeps) == 11 and [n.field for n in sample.notes] == \
+           ["data_list[0].sweeps[1].CAM_BACK.sensor2global_rotation"]
+    for cam in sample.sweeps:
+        k = next(c for c in key.cameras if c.channel == cam.channel)
+        back = round((k.timestamp - cam.timestamp) / 83_000)  # sweeps back: 1 or 2
+        moved = k.cam2lidar.copy()
+        moved[:3, 3] -= back * k.cam2lidar[:3, :3] @ [0, 0, 1.0]
+        np.testing.assert_allclose(cam.cam2lidar, moved, atol=1e-6)  # the info file's float32 poses
+        assert back in (1, 2) and Path(cam.path).parent.name == cam.channel
+    summary = ingest(tmp_path / "infos_val.pkl", "mmdet3d", tmp_path / "out", image_size=(256, 704), sweeps=True,
+                     progress=False)
+    assert summary.samples == 1 and [q["action"] for q in summary.quarantine] == [SWEEP_SKIPPED]
+    store = FrameStore(next((tmp_path / "out" / FRAMES_DIR).iterdir()))
+    assert len(store) == 3 and int(store.present.sum()) == 17  # 6 keyframes and 11 sweeps, each once
+    item = ShardDataset(tmp_path / "out", past_frames=2, train=False)[0]
+    n = store.cameras.index("CAM_FRONT")
+    assert item["past_back"].tolist() == [1, 1]  # CAM_BACK has only one frame before its keyframe
+    assert item["past_timestamps"][0, n] == store.timestamps[1, n] == store.timestamps[2, n] - 83_000

@@ -104,12 +104,12 @@ def read_source(source: str | Path, fmt: str, version: str | None = None, occupa
     """The samples of a dataset and the inputs its reader could not use.
 
     `cache` is where the `mcap` reader extracts a recording's images and sweeps (required for that format only).
-    `sweeps`: nuScenes samples also carry their camera sweeps (the other readers' samples carry none yet).
+    `sweeps`: nuScenes and mmdet3d samples also carry their camera sweeps (MCAP samples carry none yet).
     """
     if fmt == "nuscenes":
         items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras, sweeps)
     elif fmt == "mmdet3d":
-        items = mmdet3d.read_samples(source, occupancy_root, cameras)
+        items = mmdet3d.read_samples(source, occupancy_root, cameras, sweeps)
     elif fmt == "mcap":
         if cache is None:
             raise ValueError("the mcap reader needs a cache folder to extract images and sweeps into")

@@ -19,6 +19,13 @@ Conventions of the format: `lidar2cam` (4x4) already composes lidar -> ego -> gl
 the box's gravity centre (mmdet3d's dataset wraps them with origin (0.5, 0.5, 0.5); counting the real sample's
 LiDAR points inside its boxes reproduces `num_lidar_pts` for 61 of 69 boxes with z as the centre and for 14 with
 z as the bottom); timestamps in seconds.
+
+Camera sweeps, read with `sweeps` where an entry has them, follow SparseBEV's info files (MCG-NJU/SparseBEV
+`gen_sweep_info.py`): `sweeps` is a list, nearest first, of the camera frames between this keyframe and the one
+before, each a dict of channel -> {`data_path`, `timestamp` (integer microseconds, the sample_data's),
+`sensor2global_rotation` (3x3, applied to row vectors: global = p @ R + t, so the camera -> global rotation is its
+transpose), `sensor2global_translation` (3), `cam_intrinsic` (3x3)}. A sweep entry that cannot be used ends that
+camera's sweeps and is noted on the sample (quarantined as a skipped sweep); the keyframe is kept.
 """
 
 from __future__ import annotations
@@ -57,7 +64,7 @@ def load_infos(path: str | Path, limits: PickleLimits = DEFAULT_LIMITS) -> dict:
 
 
 def read_samples(source: str | Path, occupancy_root: str | Path | None = None,
-                 cameras: list[str] | None = None) -> Iterator[Sample | BadInput]:
+                 cameras: list[str] | None = None, sweeps: bool = False) -> Iterator[Sample | BadInput]:
     """Every entry of the pickle(s) at `source` (a .pkl file or a folder of them) as a `Sample` or a `BadInput`.
 
     Files are looked up beside the pickle as mmdet3d lays them out (`samples/<CHANNEL>/<name>`) or flat.
@@ -79,13 +86,13 @@ def read_samples(source: str | Path, occupancy_root: str | Path | None = None,
             continue
         split = _split_of(pkl)
         for i, info in enumerate(infos["data_list"]):
-            yield _entry(info, i, pkl, split, classes, cameras or NUSCENES_CAMERAS, occupancy_root)
+            yield _entry(info, i, pkl, split, classes, cameras or NUSCENES_CAMERAS, occupancy_root, sweeps)
     if len(refused) == len(pickles):
         raise ValueError(f"{source}: none of its {len(pickles)} info pickles can be read; the first: {refused[0]}")
 
 
 def _entry(info, i: int, pkl: Path, split: str, classes: list[str], cameras: list[str],
-           occupancy_root) -> Sample | BadInput:
+           occupancy_root, sweeps: bool = False) -> Sample | BadInput:
     """One entry as a Sample, or the BadInput that quarantines it (whatever went wrong converting it)."""
     token = info.get("token") if isinstance(info, dict) else None
     name = token if isinstance(token, str) and token else f"{pkl.name}#{i}"
@@ -95,7 +102,10 @@ def _entry(info, i: int, pkl: Path, split: str, classes: list[str], cameras: lis
             at.bad("", f"info entry is a {type(info).__name__}, not a dict")
         if not isinstance(token, str) or not token:
             at.bad("token", f"expected a non-empty string, got {_short(token)}")
-        return _read_sample(info, at, pkl, split, classes, cameras, occupancy_root)
+        sample = _read_sample(info, at, pkl, split, classes, cameras, occupancy_root)
+        if sweeps:
+            _add_sweeps(sample, info.get("sweeps", []), at, pkl.parent)
+        return sample
     except BadInputError as e:
         return e.bad
     except Exception as e:  # anything else a hostile entry can provoke still costs only this entry
@@ -248,6 +258,52 @@ def _read_sample(info: dict, at: _At, pkl: Path, split: str, classes: list[str],
         boxes=_boxes(instances, classes, at),
         occupancy_path=occupancy_path,
     )
+
+
+def _add_sweeps(sample: Sample, entries, at: _At, root: Path) -> None:
+    """Append the entry's SparseBEV-style camera sweeps to `sample.sweeps` (see the module)."""
+    if not isinstance(entries, list):
+        sample.notes.append(BadInput(sample.token, at.file, f"{at.prefix}.sweeps",
+                                     f"expected a list of sweeps, got {_short(entries)}"))
+        return
+    global2lidar = invert(sample.ego2global @ sample.lidar2ego)
+    ended: set[str] = set()
+    for j, entry in enumerate(entries):
+        for cam in sample.cameras:
+            if cam.channel in ended:
+                continue
+            field = f"sweeps[{j}].{cam.channel}"
+            try:
+                frame = at.get(entry, cam.channel, field)
+                R = at.matrix(at.get(frame, "sensor2global_rotation", f"{field}.sensor2global_rotation"), (3, 3),
+                              f"{field}.sensor2global_rotation")
+                t = at.matrix(at.get(frame, "sensor2global_translation", f"{field}.sensor2global_translation"),
+                              (3,), f"{field}.sensor2global_translation")
+                stamp = at.get(frame, "timestamp", f"{field}.timestamp")
+                if not _is_int(stamp) or not 0 <= int(stamp) < 2**63:
+                    at.bad(f"{field}.timestamp", f"expected integer microseconds, got {_short(stamp)}")
+                name = at.string(at.get(frame, "data_path", f"{field}.data_path"), f"{field}.data_path")
+                cam2global = np.eye(4)
+                cam2global[:3, :3], cam2global[:3, 3] = R.T, t
+                sample.sweeps.append(Camera(
+                    channel=cam.channel,
+                    path=_locate_sweep(root, name, cam.channel, sample.token, f"{at.prefix}.{field}.data_path"),
+                    timestamp=int(stamp),
+                    intrinsics=at.matrix(at.get(frame, "cam_intrinsic", f"{field}.cam_intrinsic"), (3, 3),
+                                         f"{field}.cam_intrinsic"),
+                    cam2lidar=global2lidar @ cam2global, width=0, height=0))
+            except BadInputError as e:
+                sample.notes.append(e.bad)
+                ended.add(cam.channel)
+
+
+def _locate_sweep(root: Path, name: str, channel: str, token: str, field: str) -> str:
+    """SparseBEV writes `<data root>/sweeps/<CHANNEL>/<file>`; look under root's sweeps/ and beside the pickle."""
+    for candidate in (f"sweeps/{channel}/{Path(name).name}", Path(name).name):
+        path = resolve_inside(root, candidate, token, field)
+        if Path(path).exists():
+            return path
+    return resolve_inside(root, f"sweeps/{channel}/{Path(name).name}", token, field)
 
 
 def _boxes(instances: list, classes: list[str], at: _At) -> Boxes:
