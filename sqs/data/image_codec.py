@@ -57,7 +57,10 @@ def encode(source: bytes, image: np.ndarray, rc: ResizeCrop, codec: ImageCodec) 
 
 def decode(data: bytes, corner, out_hw: tuple[int, int], min_scale: float = 1.0) -> np.ndarray:
     """A stored JPEG -> (h, w, 3) uint8 RGB: (out_h, out_w) at `min_scale` 1, else libjpeg's 1/2, 1/4 or 1/8
-    shrink while it stays >= `min_scale` (sides rounded up, the window's corner and size divided alike)."""
+    shrink while it stays >= `min_scale` (sides rounded up, the window's corner and size divided alike).
+
+    A window is returned as a view of the decoded image (not contiguous): stack or copy it.
+    """
     image, full_h, _ = decode_jpeg(data, min_scale)
     factor = full_h / image.shape[0] if image.shape[0] else 1.0
     factor = 1 if factor < 1.5 else 2 ** round(np.log2(factor))
@@ -67,5 +70,5 @@ def decode(data: bytes, corner, out_hw: tuple[int, int], min_scale: float = 1.0)
         if y + h > image.shape[0] or x + w > image.shape[1]:
             raise ValueError(f"stored JPEG is {image.shape[1]}x{image.shape[0]}, too small for the "
                              f"{w}x{h} window at ({x}, {y})")
-        image = image[y:y + h, x:x + w]
-    return np.ascontiguousarray(image)
+        image = image[y:y + h, x:x + w]  # a view: the caller's np.stack makes the one copy
+    return image
