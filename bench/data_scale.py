@@ -226,40 +226,49 @@ def occupancy_bytes(work: Path) -> int:
 # -- loader ------------------------------------------------------------------------------------------------------
 
 
-def rate(fn, loads: int, runs: int) -> tuple[float, list[float]]:
-    fn()  # opens the stores, warms the page cache
-    rates = []
+def paired(fn, baselines: dict, loads: int, runs: int) -> dict:
+    """Runs of `fn` and of each baseline, alternated (so a busy machine slows them alike): medians of each one's
+    items/s, all of fn's runs, and the median of fn's rate over each baseline's in the same round."""
+    for f in (fn, *baselines.values()):
+        f()  # opens the stores, warms the page cache
+    rates = {name: [] for name in ("case", *baselines)}
     for _ in range(runs):
-        t = time.perf_counter()
-        for _ in range(loads):
-            fn()
-        rates.append(loads / (time.perf_counter() - t))
-    return statistics.median(rates), [round(r, 2) for r in rates]
+        for name, f in (("case", fn), *baselines.items()):
+            t = time.perf_counter()
+            for _ in range(loads):
+                f()
+            rates[name].append(loads / (time.perf_counter() - t))
+    out = {"case": statistics.median(rates["case"]), "runs": [round(r, 2) for r in rates["case"]]}
+    for name in baselines:
+        out[name] = statistics.median(rates[name])
+        out[name + "_ratio"] = statistics.median(a / b for a, b in zip(rates["case"], rates[name]))
+    return out
 
 
 def loader_rows(outs: dict, runs: int, loads: int) -> None:
     from sqs.data.dataset import ShardDataset
 
     sources = [f.read_bytes() for f in source_files()]
+    rc = ResizeCrop.fit(900, 1600, *SMALL)
     full = lambda: [decode_jpeg(d) for d in sources]  # noqa: E731
-    base, base_runs = rate(full, loads, runs)
+    reduced = lambda: [resize_crop(decode_jpeg(d, rc.scale)[0], 900, 1600, rc) for d in sources]  # noqa: E731
     cases = [
-        ("864x1600", ShardDataset(outs[(PAPER, "jpeg")]), 1, 3.0),
-        ("864x1600 + 432x800 targets", ShardDataset(outs[(PAPER, "jpeg")], target_scale=0.5), 1, None),
-        ("256x704 x 8 frames", ShardDataset(outs[(SMALL, "frames")], past_frames=7, train=False), 8, 2.0),
+        ("864x1600", ShardDataset(outs[(PAPER, "jpeg")]), 1, 3.0, {"full": full}),
+        ("864x1600 + 432x800 targets", ShardDataset(outs[(PAPER, "jpeg")], target_scale=0.5), 1, None,
+         {"full": full}),
+        ("256x704 x 8 frames", ShardDataset(outs[(SMALL, "frames")], past_frames=7, train=False), 8, 2.0,
+         {"full": full, "reduced": reduced}),
     ]
-    for name, ds, frames, target in cases:
-        median, all_runs = rate(lambda: ds[0], loads, runs)
-        row = {"bench": "loader", "case": name, "keyframes_per_s": round(median, 2), "runs": all_runs,
-               "source_full_decode_keyframes_per_s": round(base / frames, 2), "source_runs": base_runs,
-               "ratio_to_source": round(median / (base / frames), 2)}
-        if frames > 1:
-            rc = ResizeCrop.fit(900, 1600, *SMALL)
-            reduced = lambda: [resize_crop(decode_jpeg(d, rc.scale)[0], 900, 1600, rc) for d in sources]  # noqa
-            cheap, _ = rate(reduced, loads, runs)
-            row["source_reduced_decode_resize_keyframes_per_s"] = round(cheap / frames, 2)
+    for name, ds, frames, target, baselines in cases:
+        # a baseline decodes one keyframe's six source JPEGs: `frames` of them make one item
+        m = paired(lambda: ds[0], baselines, loads, runs)
+        row = {"bench": "loader", "case": name, "keyframes_per_s": round(m["case"], 2), "runs": m["runs"]}
+        for b in baselines:
+            what = {"full": "source_full_decode", "reduced": "source_reduced_decode_resize"}[b]
+            row[f"{what}_keyframes_per_s"] = round(m[b] / frames, 2)
+            row[f"ratio_to_{what}"] = round(m[b + "_ratio"] * frames, 2)
         if target:
-            row |= {"target_per_core": target, "met": median >= target}
+            row |= {"target_per_core": target, "met": m["case"] >= target}
         emit(**row)
 
 
