@@ -1,7 +1,8 @@
 """The `sqs` command line: one verb per job, each with --help.
 
-    sqs synth  --out DIR [--scenes N] [--samples-per-scene M] [--seed S] [--image-size HxW]
-    sqs ingest --source DIR --format nuscenes|mmdet3d|mcap --out DIR [--image-size HxW] [--shard-size N] ...
+    sqs synth  --out DIR [--scenes N] [--samples-per-scene M] [--seed S] [--image-size HxW] [--sweeps]
+    sqs ingest --source DIR --format nuscenes|mmdet3d|mcap --out DIR [--image-size HxW] [--shard-size N]
+               [--sweeps] [--image-codec jpeg|lossless] [--jpeg-quality Q] ...
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
     sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
     sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
@@ -49,6 +50,12 @@ def positive_int(text: str) -> int:
     return int(text)
 
 
+def jpeg_quality(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 100:
+        raise argparse.ArgumentTypeError(f"expected a JPEG quality 1-100, got {text!r}")
+    return int(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sqs", description="SQS pre-training and fine-tuning as a DAG on Ray.")
     verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
@@ -80,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="store every camera frame (keyframes and nuScenes sweeps) once, in per-scene frame stores")
     p.add_argument("--image-codec", choices=["jpeg", "lossless"], default="jpeg",
                    help="shard and frame-store images: JPEG-coded (default) or lossless pixels")
-    p.add_argument("--jpeg-quality", type=positive_int, default=None,
+    p.add_argument("--jpeg-quality", type=jpeg_quality, default=None,
                    help="quality of re-encoded JPEGs, 1-100 (default: the measured choice, docs/storage.md)")
     p.set_defaults(func=cmd_ingest)
 

@@ -62,6 +62,9 @@ class IngestParams:
     jpeg_quality: int = DEFAULT_QUALITY
     sweeps: bool = False  # every camera frame, keyframes and sweeps, into per-scene frame stores
 
+    def __post_init__(self):
+        self.codec  # noqa: B018 - refuses a codec or quality it cannot use, before any work
+
     @property
     def codec(self) -> ImageCodec:
         return ImageCodec(self.image_codec, self.jpeg_quality)
@@ -159,7 +162,6 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     say = _printer(progress)
     params = IngestParams(tuple(image_size), tuple(depth_range), tuple(cameras or NUSCENES_CAMERAS), fmt,
                           image_codec, int(jpeg_quality), bool(sweeps))
-    params.codec  # noqa: B018 - checks the codec's values before any work
     out = Path(out)
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
