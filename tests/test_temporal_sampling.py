@@ -95,3 +95,39 @@ def test_a_multi_frame_detector_trains_through_every_frame():
     assert images.grad[0, 0].abs().sum() > 0 and images.grad[0, 1].abs().sum() > 0  # the past frame is read too
     with pytest.raises(ValueError, match="reads 2 frame"):
         model(images.detach(), torch.stack(K)[None], torch.stack(cam2lidar)[None])
+
+
+def test_the_detection_head_reads_past_frames_trains_and_predicts(ray_session, tmp_path):
+    """Synthetic scenes with 12 Hz camera sweeps, ingested into frame stores: the 3-frame tiny detector reads the
+    keyframe and two past frames (SparseBEV's rule) with their ages, trains with the augmentations, and predicts."""
+    from sqs.data.dataset import ShardDataset
+    from sqs.data.ingest import ingest
+    from sqs.data.synthetic import write_dataset
+    from sqs.infer.predict_detection import predict
+    from sqs.train.finetune_detection import DETECTION, DetectionSamples
+    from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
+    from sqs.train.loop import train
+
+    write_dataset(tmp_path / "src", scenes=1, samples_per_scene=3, seed=2, image_size=(72, 128), sweeps=True)
+    ingest(tmp_path / "src", "nuscenes", tmp_path / "data", image_size=(48, 128), sweeps=True, progress=False)
+    augment = DetectionAugmentConfig(enabled=True, source_hw=(72, 128), final_hw=(48, 128), resize=(0.9, 1.1))
+    cfg = DetectionFinetuneConfig(preset="tiny", steps=2, checkpoint_every=2, split="",
+                                  model=dict(num_frames=3, image_size=(48, 128)), augment=augment)  # fmt: skip
+    dataset = ShardDataset(tmp_path / "data", **DETECTION.dataset_options(cfg))
+    samples = DetectionSamples(dataset, [0, 1, 2], (-40, -40, -5, 40, 40, 3), augment=cfg.augment)
+    batch = samples.collate([samples[2]])
+    assert batch["images"].shape == (1, 3 * 6, 48, 128, 3) and batch["time_diff"].shape == (1, 3)
+    ages = batch["time_diff"][0]
+    # the keyframe, then one interval of 4 to 8 camera frames (12 Hz) back, then two intervals
+    assert ages[0] == 0 and 4 / 12 - 0.01 < ages[1] < 8 / 12 + 0.01 and abs(ages[2] - 2 * ages[1]) < 0.01, ages
+    summary = train(DETECTION, cfg, tmp_path / "data", log_dir=tmp_path / "log")
+    assert summary["step"] == 2 and torch.isfinite(torch.tensor(summary["loss"]))
+    model = DETECTION.model_from_config(json_config(DETECTION.model_config(cfg, None)))
+    results = predict(model, tmp_path / "data")
+    assert len(results) == 3
+
+
+def json_config(cfg) -> dict:
+    import json
+
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))

@@ -42,7 +42,8 @@ class ShardDataset(torch.utils.data.Dataset):
       DETECTION_CLASSES (-1 for none); token (str); flipped (bool); lidar2img (N,4,4) pixels of the image.
     With `past_frames` P > 0 (see the module): past_images (P,N,H,W,3) uint8, past_cam2lidar (P,N,4,4),
       past_intrinsics (P,N,3,3), past_lidar2img (P,N,4,4), past_timestamps (P,N) int64 microseconds, and
-      past_back (P,) int64, how many camera frames back each is (0: the keyframe itself, at a scene's start).
+      past_back (P,) int64, how many camera frames back each is (0: the keyframe itself, at a scene's start),
+      past_age (P,) float64 seconds, the keyframe's camera times minus the frame's, averaged over the cameras.
       `train` picks SparseBEV's training rule (a random interval) or its test rule (every 6th frame).
     `target_scale` < 1 adds target_images (N,h,w,3): the images decoded at libjpeg's 1/2, 1/4 or 1/8 while that
       stays >= target_scale (render targets; full size for lossless shards).
@@ -136,6 +137,8 @@ class ShardDataset(torch.utils.data.Dataset):
             "past_intrinsics": store.intrinsics[rows, cameras],
             "past_timestamps": store.timestamps[rows, cameras],
             "past_back": np.asarray(back, dtype=np.int64),
+            # SparseBEV's time_diff: each past frame's age, seconds, averaged over the cameras
+            "past_age": (store.timestamps[key_rows, cameras][None] - store.timestamps[rows, cameras]).mean(1) / 1e6,
         }
 
     def _flip_draw(self, index: int) -> float:

@@ -25,21 +25,23 @@ def predict(model: SparseBEVDetector, data_root: str | Path, split: str | None =
             max_samples: int = 0) -> dict[str, list[dict]]:  # fmt: skip
     """Detections of every sample of `split` (None: all; `max_samples` > 0: its first n) as nuScenes result boxes,
     global frame, keyed by sample token in dataset order (sqs/eval/nuscenes_json.py); with the interaction, the
-    exported queries of `export_dir` (plain view). Unflipped, in eval mode."""
+    exported queries of `export_dir` (plain view); a multi-frame detector reads its past frames by SparseBEV's test
+    rule (every 6th camera frame). Unflipped, in eval mode."""
     from sqs.eval.nuscenes_json import sample_results
 
-    dataset = ShardDataset(data_root, split=split)
+    dataset = ShardDataset(data_root, split=split, past_frames=model.cfg.num_frames - 1, train=False)
     queries = ExportedQueries(export_dir) if model.cfg.interaction.enabled else None
     if model.cfg.interaction.enabled and export_dir is None:
         raise ValueError("predict: the detector uses the query interaction; pass the export folder")
     count = min(len(dataset), max_samples) if max_samples > 0 else len(dataset)
-    samples = DetectionSamples(dataset, list(range(count)), model.cfg.pc_range, queries)
+    samples = DetectionSamples(dataset, list(range(count)), model.cfg.pc_range, queries, training=False)
     loader = DataLoader(samples, batch_size=batch_size, shuffle=False, collate_fn=samples.collate)
     model.to(device).eval()
     results = {}
     for batch in loader:
         batch = DETECTION.to_device(batch, device)
-        out = model(batch["images"], batch["intrinsics"], batch["cam2lidar"], pretrained=batch.get("pretrained"))
+        out = model(batch["images"], batch["intrinsics"], batch["cam2lidar"], pretrained=batch.get("pretrained"),
+                    time_diff=batch.get("time_diff"))  # fmt: skip
         for token, det, l2e, e2g in zip(batch["tokens"], model.predict(out), batch["lidar2ego"], batch["ego2global"]):
             d = {k: v.cpu().numpy() for k, v in det.items()}
             results[token] = sample_results(token, d["centers"], d["sizes"], d["yaws"], d["velocities"], d["scores"],

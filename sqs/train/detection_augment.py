@@ -147,7 +147,7 @@ def augment(item: dict, cfg: DetectionAugmentConfig, rng: np.random.Generator | 
     """Both transforms on one sample's "images", "intrinsics", "cam2lidar" and "targets"["boxes"]; `rng` None is
     the test-time path (the deterministic resize and crop, no BEV transform); stored_from_source as in
     transform_images. Returns a new dict."""
-    out = dict(item)
+    out = {k: v for k, v in item.items() if k != "lidar2img"}  # stale once the cameras move; lidar_to_image remakes it
     t = draw_image_transform(cfg, rng)
     intrinsics = torch.as_tensor(item["intrinsics"])
     images, new_intrinsics = transform_images(torch.as_tensor(item["images"]), intrinsics.double(), t,

@@ -63,18 +63,35 @@ class DetectionSamples(TrainingSamples):
         super().__init__(dataset, positions, exported)
         self.pc_range = tuple(pc_range)
         self.augment, self.training = augment, training
+        if dataset.past_frames > 0:
+            self.stack = TrainingSamples.stack + ("time_diff",)
 
     def add(self, item: dict, row: dict) -> None:
         points = torch.as_tensor(row["box_num_lidar_pts"], dtype=torch.long)
         item["targets"] = make_targets(item["boxes"], self.pc_range, points)
 
     def __getitem__(self, i: int) -> dict:
-        item = super().__getitem__(i)
+        item = with_past_frames(super().__getitem__(i))
         if self.augment is None or not self.augment.enabled:
             return item
         d = self.dataset
         rng = np.random.default_rng([d.seed, d.epoch, self.positions[i], AUGMENT_STREAM]) if self.training else None
         return augment(item, self.augment, rng)
+
+
+def with_past_frames(item: dict) -> dict:
+    """An item with past frames (ShardDataset `past_frames` > 0) as the detector reads T = 1 + P frames: images
+    (T N, H, W, 3), intrinsics (T N, 3, 3), cam2lidar (T N, 4, 4) frame-major from the keyframe back, and
+    time_diff (T,) float32 seconds (0 for the keyframe). An item without them is returned as it is."""
+    if "past_images" not in item:
+        return item
+    out = dict(item)
+    for name in ("images", "intrinsics", "cam2lidar"):
+        out[name] = torch.cat([item[name][None], item["past_" + name].to(item[name].dtype)]).flatten(0, 1)
+    out["time_diff"] = torch.cat([torch.zeros(1), item["past_age"].float()])
+    for name in [k for k in out if k.startswith("past_")]:
+        del out[name]
+    return out
 
 
 class Detection(Head):
@@ -117,13 +134,17 @@ class Detection(Head):
         queries = ExportedQueries(export_dir) if cfg.interacts else None
         return DetectionSamples(dataset, positions, model.cfg.pc_range, queries, cfg.augment)
 
+    def dataset_options(self, cfg: DetectionFinetuneConfig) -> dict:
+        return {"past_frames": cfg.model.num_frames - 1}
+
     def name_mults(self, cfg: DetectionFinetuneConfig) -> dict:
         return {"sampling_offset": cfg.offset_lr_mult}
 
     def to_device(self, batch: dict, device) -> dict:
         out = dict(batch)
-        for k in ("images", "intrinsics", "cam2lidar"):
-            out[k] = batch[k].to(device, non_blocking=True)
+        for k in ("images", "intrinsics", "cam2lidar", "time_diff"):
+            if k in batch:
+                out[k] = batch[k].to(device, non_blocking=True)
         out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
         if "pretrained" in batch:
             out["pretrained"] = batch["pretrained"].to(device)
@@ -134,7 +155,7 @@ class Detection(Head):
 
         def step(model, batch: dict):
             out = model(batch["images"], batch["intrinsics"], batch["cam2lidar"], batch["targets"],
-                        batch.get("pretrained"))  # fmt: skip
+                        batch.get("pretrained"), batch.get("time_diff"))  # fmt: skip
             terms = criterion(out, batch["targets"])
             if out.denoising is None:
                 terms.update({k: None for k in DENOISING_TERMS})

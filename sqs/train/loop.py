@@ -69,6 +69,7 @@ class Head:
     model_config(cfg, export_meta) -> the model's configuration (a dataclass, written into config.json), given
         the export's config.json (or None without an export input); model_from_config(config) -> the model.
     With defaults:
+    dataset_options(cfg) -> extra ShardDataset arguments (the detector's past frames); {}.
     name_mults(cfg) -> {parameter name part: LR factor} for sqs.train.optim.build_optimizer; {}.
     to_device(batch, device) -> the batch's tensors (and exported queries) on `device`.
     batch_metrics(output, batch) -> {name: float or None}, logged beside the terms; {}.
@@ -92,6 +93,9 @@ class Head:
 
     def model_from_config(self, config: dict) -> nn.Module:
         raise NotImplementedError
+
+    def dataset_options(self, cfg: Recipe) -> dict:
+        return {}
 
     def name_mults(self, cfg: Recipe) -> dict[str, float]:
         return {}
@@ -129,7 +133,8 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     rank, world, device = env.rank, env.world_size, env.device
     if cfg.batch_size % world:
         raise ValueError(f"{head.name}.batch_size ({cfg.batch_size}) must be a multiple of the {world} workers")
-    dataset = ShardDataset(data_root, split=cfg.split or None, flip_prob=cfg.flip_prob, seed=cfg.seed)
+    dataset = ShardDataset(data_root, split=cfg.split or None, flip_prob=cfg.flip_prob, seed=cfg.seed,
+                           **head.dataset_options(cfg))  # fmt: skip
     positions = label_subset(len(dataset), cfg.label_fraction, cfg.label_seed)
     total = cfg.total_steps(len(positions))
 
