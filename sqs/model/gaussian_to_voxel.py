@@ -63,6 +63,12 @@ def _cube(radius: int, grid: Sequence[int], device) -> Tensor:
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
+def flat_index(cells: Tensor, grid: Sequence[int]) -> Tensor:
+    """(..., 3) int64 (x, y, z) -> (...) int64 (x * Y + y) * Z + z. Multiply-adds, not `cells @ strides`: CUDA
+    has no integer matrix product (tests/test_cuda_ops.py)."""
+    return (cells[..., 0] * grid[1] + cells[..., 1]) * grid[2] + cells[..., 2]
+
+
 def _chunks(centre: Tensor, radius: Tensor, grid: tuple[int, ...], voxel_size: float, pairs_per_chunk: int):
     """The (Gaussian, voxel) pairs, chunk by chunk, from integers only (no gradients, cheap to redo).
 
@@ -70,7 +76,6 @@ def _chunks(centre: Tensor, radius: Tensor, grid: tuple[int, ...], voxel_size: f
     offsets; a chunk is n of them with n x O <= pairs_per_chunk (at least one). Yields (rows (n,) Gaussian ids,
     offsets (O, 3) metres, flat (n, O) voxel ids, valid (n, O) inside the grid; invalid pairs point at voxel 0).
     """
-    strides = torch.tensor([grid[1] * grid[2], grid[2], 1], device=centre.device)
     for r in radius.unique().tolist():
         members = (radius == r).nonzero().squeeze(1)
         cube = _cube(r, grid, centre.device)
@@ -82,7 +87,7 @@ def _chunks(centre: Tensor, radius: Tensor, grid: tuple[int, ...], voxel_size: f
             for axis, n in enumerate(grid):  # per axis: (n, O) comparisons instead of an (n, O, 3) tensor
                 v = c[:, axis, None] + cube[None, :, axis]
                 valid &= (v >= 0) & (v < n)
-            flat = ((c @ strides)[:, None] + (cube @ strides)[None]).masked_fill(~valid, 0)
+            flat = (flat_index(c, grid)[:, None] + flat_index(cube, grid)[None]).masked_fill(~valid, 0)
             yield rows, cube.to(torch.float32) * voxel_size, flat, valid
 
 
