@@ -1,4 +1,5 @@
-"""Every model's forward and backward dispatches only ops CUDA has kernels for at their dtypes.
+"""Every model's forward and backward dispatches only ops CUDA has kernels for at their dtypes, in float32 and
+under CPU autocast (bfloat16, float16), with finite gradients.
 
 No GPU runs these tests: each model runs on CPU (tiny configurations) under tests/cuda_kernels.py's dispatch mode,
 which raises on an integer matrix product, an integer bilinear resize or a half-precision matrix decomposition:
@@ -54,6 +55,14 @@ def pretrained_queries(b: int, g: int = 40, dims: int = 16) -> PretrainedQueries
                              means, mask)  # fmt: skip
 
 
+def autocast(dtype):
+    """CPU autocast in `dtype`, or nothing for None (float32)."""
+    return torch.autocast("cpu", dtype=dtype or torch.bfloat16, enabled=dtype is not None)
+
+
+PRECISIONS = pytest.mark.parametrize("precision", [None, torch.bfloat16, torch.float16], ids=["fp32", "bf16", "fp16"])
+
+
 def backward_is_finite(model: torch.nn.Module, loss: torch.Tensor) -> None:
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
@@ -78,7 +87,8 @@ def test_the_mode_catches_what_cuda_lacks():
         (ints * torch.tensor([3, 2, 1])).sum(-1)
 
 
-def test_pretraining_forward_loss_and_backward():
+@PRECISIONS
+def test_pretraining_forward_loss_and_backward(precision):
     torch.manual_seed(0)
     cfg = replace(PRESETS["demo"], depth=18, num_gaussians=96, embed_dims=32, ffn_dims=64, sh_degree=1,
                   pc_range=(-8.0, -8.0, -2.0, 8.0, 8.0, 2.0), scale_range=(0.1, 1.5))  # fmt: skip
@@ -87,14 +97,16 @@ def test_pretraining_forward_loss_and_backward():
     depth = torch.rand(1, 2, H, W) * 20
     intrinsics, cam2lidar = ring_cameras(1, 2)
     with CudaKernels() as mode:
-        out = model(images, intrinsics, cam2lidar)
-        loss = reconstruction_loss(out.gaussians, images, depth, intrinsics, cam2lidar,
-                                   LossConfig(render_size=(16, 44), backend="torch"))  # fmt: skip
+        with autocast(precision):
+            out = model(images, intrinsics, cam2lidar)
+            loss = reconstruction_loss(out.gaussians, images, depth, intrinsics, cam2lidar,
+                                       LossConfig(render_size=(16, 44), backend="torch"))  # fmt: skip
         backward_is_finite(model, loss.total)
     assert {"convolution", "grid_sampler_2d", "linalg_inv_ex", "index_add", "bmm"} <= mode.seen
 
 
-def test_occupancy_training_and_evaluation_with_the_interaction():
+@PRECISIONS
+def test_occupancy_training_and_evaluation_with_the_interaction(precision):
     torch.manual_seed(0)
     net = replace(OCCUPANCY_PRESETS["demo"].net, depth=18, num_gaussians=120, embed_dims=32, ffn_dims=64,
                   scale_range=(0.08, 1.0))  # fmt: skip
@@ -107,34 +119,38 @@ def test_occupancy_training_and_evaluation_with_the_interaction():
     pretrained = pretrained_queries(1)
     with CudaKernels() as mode:
         inputs = network_inputs(images, intrinsics, (H, W))  # resized as training and evaluation do
-        out = model(*inputs, cam2lidar, pretrained)
-        backward_is_finite(model, occupancy_loss(out.logits, labels)["loss"])
+        with autocast(precision):
+            loss = occupancy_loss(model(*inputs, cam2lidar, pretrained).logits, labels)["loss"]
+        backward_is_finite(model, loss)
         model.eval()
-        with torch.no_grad():  # sqs/infer/evaluate_occupancy.py's path
+        with torch.no_grad(), autocast(precision):  # sqs/infer/evaluate_occupancy.py's path
             metric = OccupancyMetric()
             metric.update(model(*inputs, cam2lidar, pretrained).logits.argmax(-1), labels)
     assert metric.compute()["iou"] >= 0
     assert {"_upsample_bilinear2d_aa", "index_add", "topk", "linalg_inv_ex"} <= mode.seen
 
 
-@pytest.mark.parametrize("interaction", [False, True])
-def test_detection_training_and_prediction(interaction):
+@pytest.mark.parametrize("interaction, precision", [(False, None), (True, None), (True, torch.bfloat16),
+                                                     (True, torch.float16)], ids=["fp32", "sqs-fp32", "sqs-bf16",
+                                                                                  "sqs-fp16"])  # fmt: skip
+def test_detection_training_and_prediction(interaction, precision):
     torch.manual_seed(0)
     tiny = DETECTOR_PRESETS["tiny"]
     cfg = replace(tiny, interaction=replace(tiny.interaction, enabled=interaction, gaussian_dims=16, param_dims=14,
                                             layers=(1,) if interaction else ()))  # fmt: skip
     model = SparseBEVDetector(cfg).train()
-    images = torch.randint(0, 256, (2, 3, 64, 176, 3), dtype=torch.uint8)
-    intrinsics, cam2lidar = ring_cameras(2, 3, 64, 176)
+    images = torch.randint(0, 256, (2, 3, H, W, 3), dtype=torch.uint8)
+    intrinsics, cam2lidar = ring_cameras(2, 3)
     boxes = encode_boxes(torch.tensor([[10.0, 2, 0], [-5, 8, 1]]), torch.tensor([[2.0, 4.5, 1.6], [3, 11, 3.5]]),
                          torch.tensor([0.3, -1.0]), torch.tensor([[1.0, 0], [0, 0]]))  # fmt: skip
     targets = [{"labels": torch.tensor([0, 3]), "boxes": boxes}, {"labels": torch.tensor([7]), "boxes": boxes[:1]}]
     pretrained = pretrained_queries(2) if interaction else None
     with CudaKernels():
-        out = model(images, intrinsics, cam2lidar, targets, pretrained)
-        backward_is_finite(model, DetectionLoss(cfg.num_classes)(out, targets)["loss"])
+        with autocast(precision):
+            loss = DetectionLoss(cfg.num_classes)(model(images, intrinsics, cam2lidar, targets, pretrained), targets)
+        backward_is_finite(model, loss["loss"])
         model.eval()
-        with torch.no_grad():
+        with torch.no_grad(), autocast(precision):
             dets = model.predict(model(images, intrinsics, cam2lidar, pretrained=pretrained))
     assert len(dets) == 2
 

@@ -37,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sqs.model.gaussians import Gaussians
+from sqs.model.precision import full_precision, full_precision_dtype
 
 FIXED_KEY_POINTS = ((0.0, 0.0, 0.0), (0.45, 0.0, 0.0), (-0.45, 0.0, 0.0), (0.0, 0.45, 0.0), (0.0, -0.45, 0.0),
                     (0.0, 0.0, 0.45), (0.0, 0.0, -0.45))  # fmt: skip
@@ -67,28 +68,36 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     return torch.stack(rows, dim=-1).unflatten(-1, (3, 3))
 
 
+@full_precision
 def key_points(means: Tensor, quats: Tensor, scales: Tensor, offsets: Tensor) -> Tensor:
     """μ + R (o ⊙ s). means, scales (B, K, 3) metres; quats (B, K, 4); offsets (B, K, P, 3) in scale units.
 
-    Returns (B, K, P, 3) metres, LiDAR frame.
+    Returns (B, K, P, 3) metres, LiDAR frame, float32 (or float64) under autocast too (sqs/model/precision.py).
     """
     local = offsets * scales[:, :, None]
     return means[:, :, None] + torch.einsum("bkij,bkpj->bkpi", quat_to_rotmat(quats), local)
 
 
+@full_precision
 def lidar_to_image(intrinsics: Tensor, cam2lidar: Tensor) -> Tensor:
-    """intrinsics (B, N, 3, 3) pixels, cam2lidar (B, N, 4, 4) -> lidar2img (B, N, 3, 4) = K @ inv(cam2lidar)[:3]."""
-    return intrinsics @ torch.linalg.inv(cam2lidar)[..., :3, :]
+    """intrinsics (B, N, 3, 3) pixels, cam2lidar (B, N, 4, 4) -> lidar2img (B, N, 3, 4) = K @ inv(cam2lidar)[:3],
+    float32 (or float64) under autocast too: CUDA has no half-precision inverse (sqs/model/precision.py)."""
+    dtype = full_precision_dtype(intrinsics, cam2lidar)
+    return intrinsics.to(dtype) @ torch.linalg.inv(cam2lidar.to(dtype))[..., :3, :]
 
 
+@full_precision
 def project(points: Tensor, lidar2img: Tensor, image_hw: Sequence[int], eps: float = PROJECTION_EPS):
     """Project points into every camera.
 
     points (B, K, P, 3) metres; lidar2img (B, N, 3, 4); image_hw (H, W) pixels.
     Returns uv (B, N, K, P, 2) pixel coordinates (pixel (i, j) covers [j, j+1) x [i, i+1)) and valid
-    (B, N, K, P): in front of the camera (z > eps) and strictly inside the image.
+    (B, N, K, P): in front of the camera (z > eps) and strictly inside the image. uv is float32 (or float64)
+    under autocast too: in half precision 1 / z near eps overflows, and uv loses pixels.
     """
     height, width = image_hw
+    dtype = full_precision_dtype(points, lidar2img)
+    points, lidar2img = points.to(dtype), lidar2img.to(dtype)
     cam = torch.einsum("bnij,bkpj->bnkpi", lidar2img[..., :3], points) + lidar2img[:, :, None, None, :, 3]
     z = cam[..., 2]
     uv = cam[..., :2] / z.clamp_min(eps)[..., None]
@@ -108,6 +117,9 @@ def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor
     out = None
     for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
         c, h, w = fmap.shape[2:]
+        # Sampled at full-precision locations: half-precision maps are promoted, as CUDA autocast promotes
+        # grid_sample's inputs to the widest of the two.
+        fmap = fmap.to(torch.promote_types(fmap.dtype, uv.dtype))
         # align_corners=False: grid -1 / +1 are the map's outer edges, i.e. image pixels 0 and s * W_l.
         grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1], -1)
         sampled = F.grid_sample(fmap.flatten(0, 1), grid.reshape(b * n, k, p, 2), mode="bilinear",

@@ -110,7 +110,7 @@ class SparseBEVDetector(ImageEncoder):
                              "(`pretrained`), or build it with interaction.enabled False")  # fmt: skip
         b = feature_maps[0].shape[0]
         dtype = feature_maps[0].dtype
-        lidar2img = lidar_to_image(intrinsics.to(dtype), cam2lidar.to(dtype))
+        lidar2img = lidar_to_image(intrinsics, cam2lidar)  # float32 under autocast too (sqs/model/precision.py)
         boxes = self.init_boxes.to(dtype)[None].expand(b, -1, -1)
         content = torch.cat([self.label_enc.weight[cfg.num_classes], self.label_enc.weight.new_zeros(1)])
         queries = content.to(dtype)[None, None].expand(b, cfg.num_queries, -1)

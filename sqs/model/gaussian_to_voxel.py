@@ -39,6 +39,7 @@ from torch import Tensor, nn
 from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.deformable import quat_to_rotmat
 from sqs.model.gaussians import Gaussians
+from sqs.model.precision import full_precision
 
 EMPTY_MEAN = (0.0, 0.0, -1.0)  # metres, GaussianFormer's empty Gaussian
 EMPTY_SCALE = (100.0, 100.0, 8.0)
@@ -49,7 +50,10 @@ SIGMA_RANGE = 3.0  # the box half-width in standard deviations
 def inverse_covariance(scales: Tensor, quats: Tensor) -> Tensor:
     """Σ⁻¹ = R diag(1 / s²) Rᵀ: scales (..., 3) metres, quats (..., 4) unit w, x, y, z -> (..., 3, 3) m⁻²."""
     rot = quat_to_rotmat(quats)
-    return (rot / scales.square()[..., None, :]) @ rot.transpose(-1, -2)
+    scaled = rot / scales.square()[..., None, :]
+    # A broadcast sum, not `scaled @ rot.T`: elementwise ops stay float32 in a backward run under autocast,
+    # where a matrix product would be recast to half precision.
+    return (scaled[..., :, None, :] * rot[..., None, :, :]).sum(-1)
 
 
 def voxel_radius(scales: Tensor, voxel_size: float) -> Tensor:
@@ -117,6 +121,7 @@ class _Splat(torch.autograd.Function):
     is computed twice, as with activation checkpointing)."""
 
     @staticmethod
+    @full_precision
     def forward(ctx, means, cov_inv, opacities, semantics, centre, radius, pc_min, voxel_size, grid, pairs_per_chunk):
         out = means.new_zeros(math.prod(grid), semantics.shape[-1])
         for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
@@ -128,6 +133,7 @@ class _Splat(torch.autograd.Function):
         return out
 
     @staticmethod
+    @full_precision  # the recomputation runs in the forward's precision, whatever autocast says at backward
     def backward(ctx, grad_out):
         means, cov_inv, opacities, semantics, centre, radius, pc_min = ctx.saved_tensors
         voxel_size, grid, pairs_per_chunk = ctx.settings
@@ -146,6 +152,7 @@ class _Splat(torch.autograd.Function):
         return (*grads, None, None, None, None, None, None)
 
 
+@full_precision
 def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, semantics: Tensor,
                     pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
                     grid: Sequence[int] = GRID, pairs_per_chunk: int = 1 << 20) -> Tensor:  # fmt: skip
@@ -154,7 +161,8 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
     means (G, 3) metres; scales (G, 3) metres; quats (G, 4) unit w, x, y, z; opacities (G,); semantics (G, C).
     pc_min: the grid's lower corner (metres); voxel_size: metres; grid: (X, Y, Z) voxels.
     Returns (X * Y * Z, C), voxels in x-major order (index (x * Y + y) * Z + z, as `occupancy.reshape(-1)`).
-    Differentiable in means, scales, quats, opacities and semantics (not twice).
+    Differentiable in means, scales, quats, opacities and semantics (not twice). Runs in float32 (float64
+    inputs: float64) whatever the autocast state (sqs/model/precision.py); returns that dtype.
     """
     grid = tuple(int(n) for n in grid)
     lo = means.new_tensor(pc_min)

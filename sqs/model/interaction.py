@@ -45,6 +45,7 @@ from torch import Tensor, nn
 
 from sqs.model.deformable import linear_relu_ln
 from sqs.model.interaction_config import DEFAULT_PC_RANGE, InteractionConfig
+from sqs.model.precision import full_precision
 
 
 def gaussian_params(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, colors: Tensor,
@@ -98,18 +99,19 @@ def _knn_dense(qp: Tensor, pts: Tensor, k: int, chunk: int) -> tuple[Tensor, Ten
     idx, d2 = [], []
     for start in range(0, qp.shape[0], chunk):
         a = qp[start:start + chunk]
-        centre = a.mean(0)  # centring keeps |a|² and |b|² small where they cancel in float32
-        ac, pc = a - centre, pts - centre
-        rank = torch.addmm((pc * pc).sum(-1)[None], ac, pc.T, alpha=-2)  # |b|² - 2 a·b: same order as |a - b|²
-        _, nearest = rank.topk(k, dim=1, largest=False, sorted=False)
-        exact = (a[:, None] - pts[nearest]).square().sum(-1)
-        exact, order = exact.sort(dim=1)
-        idx.append(nearest.gather(1, order))
-        d2.append(exact)
+        # Squared differences summed per axis, not |a|² - 2 a·b + |b|²: no cancellation, and no matrix product
+        # that TF32 or autocast would round (they cost exact neighbours, sqs/model/precision.py).
+        exact = (a[:, None, 0] - pts[None, :, 0]).square()
+        for axis in (1, 2):
+            exact += (a[:, None, axis] - pts[None, :, axis]).square()
+        near_d2, nearest = exact.topk(k, dim=1, largest=False, sorted=True)
+        idx.append(nearest)
+        d2.append(near_d2)
     return torch.cat(idx), torch.cat(d2)
 
 
 @torch.no_grad()
+@full_precision
 def knn(query_pos: Tensor, points: Tensor, k: int, mask: Tensor | None = None,
         chunk: int = 256) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
     """The k nearest points of every query by Euclidean distance, exact, without a Q x G distance matrix.
@@ -117,6 +119,8 @@ def knn(query_pos: Tensor, points: Tensor, k: int, mask: Tensor | None = None,
     query_pos (B, Q, 3), points (B, G, 3), mask (B, G) bool (True = searchable; None = all).
     Returns idx (B, Q, k') int64 into G, dist (B, Q, k') (ascending, the inputs' units), valid (B, Q, k') bool,
     with k' = min(k, G); an entry is invalid where fewer than k' points are searchable (its idx is then 0).
+    Distances are ranked in float32 (float64 inputs: float64) whatever the autocast state: in half precision
+    the |b|² - 2 a·b ranking loses the exact neighbours (sqs/model/precision.py).
 
     How: queries are sorted along a Z-order curve and cut into blocks of `chunk` neighbouring queries. A block
     searches only the points inside its bounding box grown by a radius R (R: the 90th percentile of the k-th

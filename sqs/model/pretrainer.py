@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from torch import Tensor
 
 from sqs.model.decoder import GaussianDecoder
@@ -68,7 +69,8 @@ class SQSPretrainer(ImageEncoder):
                              f"({b}, {n}, 3, 3) / ({b}, {n}, 4, 4) to match images {tuple(images.shape)}")  # fmt: skip
         feature_maps = self.encode_images(images)
         anchor, queries = self.anchors(b)
-        dtype = feature_maps[0].dtype
+        # Camera geometry stays in full precision under autocast (sqs/model/precision.py).
+        dtype = torch.promote_types(feature_maps[0].dtype, torch.float32)
         anchors, queries = self.decoder(anchor, queries, feature_maps, intrinsics.to(dtype), cam2lidar.to(dtype),
                                         (h, w), interactions)  # fmt: skip
         layers = [self.decoder.decode(a) for a in anchors]

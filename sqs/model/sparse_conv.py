@@ -190,7 +190,10 @@ class SubMConv3d(nn.Module):
         gathered = voxel_features[source].split(counts)
         taps = self.weight.flatten(1, 3).permute(1, 2, 0).unbind(0)  # T x (Cin, Cout), in `offsets` order
         contributions = torch.cat([x @ w for x, w in zip(gathered, taps)])
-        out = voxel_features.new_zeros(table.num_voxels, self.weight.shape[0]).index_add(0, centre, contributions)
+        # Under autocast the products are half precision; the sum over up to k³ taps accumulates in float32.
+        acc = torch.promote_types(contributions.dtype, torch.float32)
+        out = contributions.new_zeros(table.num_voxels, self.weight.shape[0], dtype=acc)
+        out = out.index_add(0, centre, contributions.to(acc))
         if self.bias is not None:
             out = out + self.bias
         return out[table.voxel_of_row]

@@ -76,7 +76,7 @@ def render_views(gaussians: Gaussians, intrinsics: Tensor, cam2lidar: Tensor, im
     intrinsics (B, N, 3, 3) in pixels of the image_hw input images; cam2lidar (B, N, 4, 4).
     Returns rgb (B, N, h, w, 3), depth (B, N, h, w) = Σ z α T, alpha (B, N, h, w).
     """
-    dtype = gaussians.means.dtype
+    dtype = torch.promote_types(gaussians.means.dtype, torch.float32)  # poses stay float32 under autocast
     h, w = cfg.render_size
     ks = scale_intrinsics(intrinsics.to(dtype), image_hw, (h, w))
     viewmats = torch.linalg.inv(cam2lidar.to(dtype))

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..precision import full_precision
 from .dense import rasterize_dense
 from .gsplat_backend import gsplat_installed, render_gsplat
 from .project import project
@@ -30,6 +31,7 @@ class RenderOutput:
     alpha: Tensor
 
 
+@full_precision
 def render(
     means: Tensor,
     quats: Tensor,
@@ -67,7 +69,8 @@ def render(
         tile_size: tile side in pixels (default: 8 for torch, 16 for gsplat); results do not depend on it.
 
     Every input may carry a leading batch dimension B (one set of Gaussians and cameras per sample); the
-    outputs then carry it too.
+    outputs then carry it too. Rendering runs in float32 (float64 inputs: float64) whatever the autocast
+    state; float16 / bfloat16 inputs are cast to float32 and the outputs are float32 (sqs/model/precision.py).
 
     Rules: EWA projection with the perspective Jacobian, 0.3 px² added to the 2D covariance's diagonal;
     front to back by camera z; alpha = min(0.999, o exp(-½ dᵀ Σ₂D⁻¹ d)), skipped at a pixel where < 1/255;

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
+from ..precision import full_precision
 from .project import ALPHA_THRESHOLD, Projection
 from .tiles import TileBins, bin_gaussians, tile_offsets
 
@@ -181,6 +182,7 @@ class _RasterizeTiles(torch.autograd.Function):
     """table (E, 6 + F) -> features (I, H, W, F) = sum of f alpha T, and final transmittance T (I, H, W)."""
 
     @staticmethod
+    @full_precision
     def forward(ctx, table: Tensor, bins: TileBins, width: int, height: int, chunk: int):
         num_feat, pix = table.shape[1] - FEAT, bins.tile_size**2
         slabs = _build_slabs(table, bins)
@@ -202,6 +204,7 @@ class _RasterizeTiles(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
+    @full_precision  # the sweep is recomputed in the forward's precision, whatever autocast says at backward
     def backward(ctx, grad_feats: Tensor, grad_trans: Tensor):
         slabs, feats, final = ctx.saved_tensors
         bins = ctx.bins
