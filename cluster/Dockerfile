@@ -9,3 +9,5 @@ COPY --chown=ray:users sqs ./sqs
 COPY --chown=ray:users pipelines ./pipelines
 COPY --chown=ray:users datasets ./datasets
 RUN pip install --no-cache-dir -e .
+# gsplat's CUDA extension built here, not by each worker at step 1 (sqs/model/splat/gsplat_backend.py loads it).
+RUN pip install --no-cache-dir "gsplat>=1.5" && TORCH_CUDA_ARCH_LIST="7.5;8.0;8.6;8.9;9.0" python -c "from gsplat.cuda._backend import _C; assert _C is not None, 'gsplat: no CUDA toolkit in the image'"

@@ -1,6 +1,9 @@
 """The Gaussian splatting renderer: closed forms, the tiled renderer against brute force, gradients, edge cases."""
 
+import fcntl
 import importlib
+import importlib.abc
+import importlib.machinery
 import math
 import sys
 import types
@@ -9,6 +12,7 @@ import pytest
 import torch
 
 from sqs.model.splat import RenderOutput, render
+from sqs.model.splat import gsplat_backend
 from sqs.model.splat.gsplat_backend import render_gsplat
 from sqs.model.splat.project import project
 from sqs.model.splat.sh import SH_C0, SH_C1, rgb_to_sh0, sh_to_rgb, view_colors
@@ -358,12 +362,95 @@ def test_auto_backend_on_cpu_never_imports_gsplat(monkeypatch):
     def refuse():
         raise AssertionError("gsplat must not be imported on a CPU path")
 
-    monkeypatch.setattr(render_module, "_gsplat_imports", refuse)
+    monkeypatch.setattr(render_module, "gsplat_extension", refuse)
     scene = random_scene(num=10)
     out = render_fn(**scene, width=WIDTH, height=HEIGHT)  # backend="auto"
     assert out.rgb.shape == (2, HEIGHT, WIDTH, 3)
     with pytest.raises(ValueError, match="CUDA"):
         render_fn(**scene, width=WIDTH, height=HEIGHT, backend="gsplat")
+
+
+class FakeGsplat(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Stands in for an installed gsplat: `gsplat` and `gsplat.cuda` import; importing `gsplat.cuda._backend`
+    (the import that builds or loads the CUDA extension) gives `_C = extension`, or raises `error`. While that
+    import runs, it records whether another process could have taken the build lock."""
+
+    NAMES = ("gsplat", "gsplat.cuda", "gsplat.cuda._backend")
+
+    def __init__(self, extension=None, error: Exception | None = None, lock_path: str = ""):
+        self.extension, self.error, self.lock_path = extension, error, lock_path
+        self.lock_was_free: list[bool] = []
+
+    def find_spec(self, name, path=None, target=None):
+        return importlib.machinery.ModuleSpec(name, self, is_package=name != self.NAMES[2]) if name in self.NAMES \
+            else None  # fmt: skip
+
+    def create_module(self, spec):
+        return None
+
+    def exec_module(self, module):
+        if module.__name__ != self.NAMES[2]:
+            return
+        with open(self.lock_path, "a") as other:  # a second open file: flock excludes it like another process
+            try:
+                fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                self.lock_was_free.append(True)
+            except BlockingIOError:
+                self.lock_was_free.append(False)
+        if self.error is not None:
+            raise self.error
+        module._C = self.extension
+
+
+@pytest.fixture
+def fake_gsplat(monkeypatch, tmp_path):
+    """Install a FakeGsplat (call the fixture's value with its arguments); CUDA-like inputs for the chooser."""
+    for name in FakeGsplat.NAMES:
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    monkeypatch.setattr(gsplat_backend, "BUILD_LOCK", str(tmp_path / "build.lock"))
+    monkeypatch.setattr(render_module, "_warned", set())
+    gsplat_backend.gsplat_extension.cache_clear()
+
+    def install(**kw):
+        fake = FakeGsplat(lock_path=str(tmp_path / "build.lock"), **kw)
+        monkeypatch.setattr(sys, "meta_path", [fake, *sys.meta_path])
+        return fake
+
+    yield install
+    gsplat_backend.gsplat_extension.cache_clear()
+    for name in FakeGsplat.NAMES:  # imported through the fake: gone with it
+        sys.modules.pop(name, None)
+
+
+CUDA_LIKE = types.SimpleNamespace(is_cuda=True, dtype=torch.float32, device=torch.device("cuda", 0))
+
+
+@pytest.mark.parametrize("extension, error, reason", [
+    (None, None, "no CUDA toolkit"),  # gsplat's _backend: no toolkit, `_C = None`
+    (None, ImportError("gsplat_cuda.so: cannot open shared object file"), "cannot open shared object"),  # failed build
+])  # fmt: skip
+def test_auto_falls_back_to_torch_with_one_warning_when_gsplats_extension_is_absent(fake_gsplat, caplog, extension,
+                                                                                     error, reason):  # fmt: skip
+    fake = fake_gsplat(extension=extension, error=error)
+    with caplog.at_level("WARNING", logger="sqs.model.splat"):
+        assert render_module._choose_backend("auto", CUDA_LIKE) == "torch"
+        assert render_module._choose_backend("auto", CUDA_LIKE) == "torch"
+    assert len(caplog.records) == 1 and reason in caplog.records[0].getMessage()
+    assert "torch backend" in caplog.records[0].getMessage()
+    assert fake.lock_was_free == [False]  # loaded once, under the node's build lock
+    with pytest.raises(ValueError, match=reason):
+        render_module._choose_backend("gsplat", CUDA_LIKE)
+    # CPU inputs never reach gsplat at all.
+    assert render_module._choose_backend("auto", torch.zeros(1)) == "torch" and fake.lock_was_free == [False]
+
+
+def test_auto_picks_gsplat_once_its_extension_is_loaded(fake_gsplat, caplog):
+    fake = fake_gsplat(extension=types.SimpleNamespace(name="gsplat_cuda"))
+    with caplog.at_level("WARNING", logger="sqs.model.splat"):
+        assert render_module._choose_backend("auto", CUDA_LIKE) == "gsplat"
+        assert render_module._choose_backend("gsplat", CUDA_LIKE) == "gsplat"
+    assert not caplog.records and fake.lock_was_free == [False]
+    assert render_module._choose_backend("auto", types.SimpleNamespace(is_cuda=True, dtype=torch.float64)) == "torch"
 
 
 def test_gsplat_adapter_maps_outputs_to_our_convention(monkeypatch):

@@ -1,18 +1,50 @@
 """Adapter to gsplat's CUDA rasterizer (optional extra `gpu`). gsplat is imported here, lazily, and only
 when this backend is called: on a CPU path it is never imported (its CUDA build cannot run there anyway).
+
+gsplat from the package index is pure Python: its CUDA extension is a prebuilt `gsplat.csrc` (a source build,
+or the cluster image's build step, cluster/Dockerfile) or is compiled on first use into torch's extension
+folder (`gsplat/cuda/_backend.py`, which sets `_C` to None when no CUDA toolkit is found). `gsplat_extension`
+loads it once per process, under a per-node file lock so that workers sharing a node never run two builds in one
+folder (the later ones wait, then load the finished build), and says why when it cannot.
 """
 
+import fcntl
+import functools
 import importlib.util
+import os
+import tempfile
 
 import torch
 from torch import Tensor
 
 from .sh import sh_degree
 
+BUILD_LOCK = os.path.join(tempfile.gettempdir(), "sqs-gsplat-extension.lock")  # node-local
+
 
 def gsplat_installed() -> bool:
     """True if a `gsplat` package is installed (without importing it)."""
     return importlib.util.find_spec("gsplat") is not None
+
+
+@functools.cache
+def gsplat_extension() -> str | None:
+    """Load gsplat's CUDA extension (building it if gsplat must, one process per node at a time).
+
+    Returns None when it is loaded and gsplat can render, else the reason it cannot (one line). Cached: the
+    import, the build and a failure happen at most once per process.
+    """
+    if not gsplat_installed():
+        return "gsplat is not installed (pip install 'sqs[gpu]')"
+    with open(BUILD_LOCK, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
+        try:
+            from gsplat.cuda._backend import _C  # noqa: PLC0415 (the import is the build)
+        except Exception as exc:  # a failed build raises anything from OSError to RuntimeError
+            return f"gsplat's CUDA extension failed to load: {type(exc).__name__}: {str(exc).splitlines()[0]}"
+    if _C is None:
+        return "gsplat's CUDA extension is not built and no CUDA toolkit was found to build it"
+    return None
 
 
 def render_gsplat(

@@ -1,6 +1,6 @@
 """The renderer's public entry: `render` (Gaussians -> RGB, depth and alpha per camera) and its result."""
 
-import functools
+import logging
 from dataclasses import dataclass
 
 import torch
@@ -8,12 +8,14 @@ from torch import Tensor
 
 from ..precision import full_precision
 from .dense import rasterize_dense
-from .gsplat_backend import gsplat_installed, render_gsplat
+from .gsplat_backend import gsplat_extension, render_gsplat
 from .project import project
 from .sh import sh_degree, view_colors
 from .torch_backend import TILE_SIZE, rasterize_torch
 
 BACKENDS = ("auto", "torch", "gsplat", "dense")
+
+log = logging.getLogger("sqs.model.splat")
 
 
 @dataclass
@@ -64,8 +66,9 @@ def render(
         near, far: Gaussians whose camera z is outside [near, far] metres are culled in that camera.
         background: None (black), (3,), (C, 3) or (B, C, 3) colour behind the Gaussians; depth has none.
         backend: "torch" (tiled pure-PyTorch reference, CPU or CUDA), "gsplat" (CUDA, float32, needs the
-            `gpu` extra), "auto" (gsplat for float32 CUDA inputs when it imports, else torch) or "dense"
-            (every Gaussian at every pixel; tiny scenes, tests only).
+            `gpu` extra), "auto" (gsplat for float32 CUDA inputs when its CUDA extension loads, else torch
+            with one warning line per process) or "dense" (every Gaussian at every pixel; tiny scenes, tests
+            only).
         tile_size: tile side in pixels (default: 8 for torch, 16 for gsplat); results do not depend on it.
 
     Every input may carry a leading batch dimension B (one set of Gaussians and cameras per sample); the
@@ -111,28 +114,34 @@ def render(
     return RenderOutput(rgb=rgb, depth=depth, alpha=alpha)
 
 
-@functools.cache
-def _gsplat_imports() -> bool:
-    try:
-        import gsplat  # noqa: F401, PLC0415
-    except ImportError:
-        return False
-    return True
-
-
 def _choose_backend(backend: str, means: Tensor) -> str:
     if backend not in BACKENDS:
         raise ValueError(f"backend: expected one of {BACKENDS}, got {backend!r}")
     if backend == "auto":
         # Check the device first: gsplat is never imported for CPU tensors.
-        fast = means.is_cuda and means.dtype == torch.float32 and gsplat_installed() and _gsplat_imports()
-        return "gsplat" if fast else "torch"
+        if not (means.is_cuda and means.dtype == torch.float32):
+            return "torch"
+        problem = gsplat_extension()
+        if problem is not None:
+            _warn_fallback(problem)
+            return "torch"
+        return "gsplat"
     if backend == "gsplat":
         if not means.is_cuda:
             raise ValueError(f"backend 'gsplat' needs CUDA tensors, got tensors on {means.device}")
-        if not gsplat_installed():
-            raise ValueError("backend 'gsplat' needs gsplat installed (pip install 'sqs[gpu]')")
+        problem = gsplat_extension()
+        if problem is not None:
+            raise ValueError(f"backend 'gsplat': {problem}")
     return backend
+
+
+_warned: set[str] = set()
+
+
+def _warn_fallback(problem: str) -> None:
+    if problem not in _warned:
+        _warned.add(problem)
+        log.warning("renderer backend 'auto': %s; rendering with the torch backend", problem)
 
 
 def _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, width, height) -> None:
