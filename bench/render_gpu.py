@@ -10,6 +10,8 @@ earlier or later, so single pixels may differ more). Gradients: the cosine simil
 gradient between the backends. Times: CUDA-synchronised medians after warm-up of the forward (inputs
 requiring grad) and forward + backward; peak memory is torch.cuda.max_memory_allocated over one step.
 ratio = torch time / gsplat time. Exit status 1 when parity fails or the GPU or gsplat is missing.
+The asserted parity check (every gradient, SH degree 3, a background, near/far 0.1 / 64 m, a batch) is
+tests/test_gpu.py (`pytest -m gpu`); this script measures speed.
 """
 
 import argparse
