@@ -105,8 +105,8 @@ def test_the_occupancy_splatting_and_its_recomputing_backward_run_in_float32(dty
 
 def _conv_inputs(seed=0, count=300):
     gen = torch.Generator().manual_seed(seed)
-    coords = torch.cat([torch.randint(0, 2, (count, 1), generator=gen), torch.randint(0, 10, (count, 3), generator=gen)],
-                       1)  # fmt: skip
+    batch = torch.randint(0, 2, (count, 1), generator=gen)
+    coords = torch.cat([batch, torch.randint(0, 10, (count, 3), generator=gen)], 1)
     return coords, torch.randn(count, 16, generator=gen)
 
 
@@ -230,3 +230,26 @@ def test_knn_is_exact_under_autocast(dtype):
     unambiguous[..., 1:] &= gap > 1e-4
     unambiguous[..., :-1] &= gap > 1e-4
     assert (idx == ref_i)[unambiguous].all()  # every query keeps its exact 16 neighbours
+
+
+def test_full_precision_regions_turn_tf32_off_and_restore_the_callers_setting():
+    from sqs.model import precision
+
+    inside = []
+
+    @precision.full_precision
+    def probe(x):
+        inside.append((torch.get_float32_matmul_precision(), torch.is_autocast_enabled("cpu"), x.dtype))
+        return x
+
+    saved = torch.get_float32_matmul_precision()
+    try:
+        torch.set_float32_matmul_precision("high")  # TF32 allowed on CUDA, bf16 passes on CPU
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            probe(torch.zeros(2, dtype=torch.bfloat16))
+            probe(torch.zeros(2, dtype=torch.float64))
+            assert torch.is_autocast_enabled("cpu")
+        assert torch.get_float32_matmul_precision() == "high"
+    finally:
+        torch.set_float32_matmul_precision(saved)
+    assert inside == [("highest", False, torch.float32), ("highest", False, torch.float64)]

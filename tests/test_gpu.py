@@ -39,7 +39,8 @@ def parity_scene(batch=2, num=4000, cams=3, width=320, height=192, seed=0):
     Ks = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]).repeat(batch, cams, 1, 1)
     scene = dict(means=means, quats=torch.randn(batch, num, 4, generator=gen),
                  scales=torch.exp(torch.randn(batch, num, 3, generator=gen) * 0.5 - 2.0) * (1 + dist[..., None] / 10),
-                 opacities=torch.rand(batch, num, generator=gen), colors=0.4 * torch.randn(batch, num, 16, 3, generator=gen),
+                 opacities=torch.rand(batch, num, generator=gen),
+                 colors=0.4 * torch.randn(batch, num, 16, 3, generator=gen),
                  viewmats=viewmats, Ks=Ks, background=torch.rand(batch, cams, 3, generator=gen))  # fmt: skip
     return {k: v.cuda() for k, v in scene.items()}, width, height
 
@@ -137,7 +138,8 @@ def test_one_training_step_of_every_preset_on_cuda(precision):
         batch = _batch(head_name, cfg, size)
         step = head.losses(cfg, model)
         trainable = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
-        optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
+        optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult,
+                                    name_mults=head.name_mults(cfg))
         with torch.autocast("cuda", dtype=precision or torch.bfloat16, enabled=precision is not None):
             terms, _ = step(model, batch)
         bad = [k for k, v in terms.items() if v is not None and not torch.isfinite(v)]

@@ -8,9 +8,11 @@ Under `torch.autocast` matrix products run in half precision. That is right for 
 - distances ranked by the exact kNN (float16 keeps the exact 16 neighbours for about 3 in 4 queries).
 
 `full_precision` marks such a function: its floating-point tensor arguments below float32 are cast to float32
-(float64 stays float64), and it runs with autocast disabled on its tensors' device. On the forward and backward
-of a `torch.autograd.Function` it does what `torch.amp.custom_fwd(cast_inputs=torch.float32)` / `custom_bwd`
-do, for any device type and without demoting float64.
+(float64 stays float64), and it runs with autocast disabled on its tensors' device and with float32 matrix
+products in full precision (`torch.set_float32_matmul_precision("highest")`: no TF32 on CUDA, no bfloat16
+passes on CPU), the caller's setting restored after. On the forward and backward of a `torch.autograd.Function`
+it does what `torch.amp.custom_fwd(cast_inputs=torch.float32)` / `custom_bwd` do, for any device type and
+without demoting float64.
 """
 
 from __future__ import annotations
@@ -45,6 +47,20 @@ def autocast_off(device: torch.device) -> contextlib.AbstractContextManager:
     return contextlib.nullcontext()
 
 
+@contextlib.contextmanager
+def highest_matmul_precision():
+    """float32 matrix products in full float32 inside (no TF32), the previous setting restored after."""
+    saved = torch.get_float32_matmul_precision()
+    if saved == "highest":
+        yield
+        return
+    torch.set_float32_matmul_precision("highest")
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(saved)
+
+
 def full_precision(fn):
     """Decorator: run `fn` in full precision (module docstring). Only direct tensor arguments are cast."""
 
@@ -55,7 +71,7 @@ def full_precision(fn):
             return fn(*args, **kwargs)
         args = [at_least_float32(a) if isinstance(a, Tensor) else a for a in args]
         kwargs = {k: at_least_float32(v) if isinstance(v, Tensor) else v for k, v in kwargs.items()}
-        with autocast_off(tensors[0].device):
+        with autocast_off(tensors[0].device), highest_matmul_precision():
             return fn(*args, **kwargs)
 
     return wrapper
