@@ -300,3 +300,19 @@ def test_sparsebev_sweep_entries_in_an_info_file_become_sweeps(ray_session, tmp_
     n = store.cameras.index("CAM_FRONT")
     assert item["past_back"].tolist() == [1, 1]  # CAM_BACK has only one frame before its keyframe
     assert item["past_timestamps"][0, n] == store.timestamps[1, n] == store.timestamps[2, n] - 83_000
+
+
+def test_the_command_line_takes_sweeps_and_the_codec(tmp_path, capsys):
+    from sqs.cli import build_parser, main
+
+    args = build_parser().parse_args(["ingest", "--source", "s", "--format", "nuscenes", "--out", "o", "--sweeps",
+                                      "--image-codec", "lossless", "--jpeg-quality", "80"])
+    assert (args.sweeps, args.image_codec, args.jpeg_quality) == (True, "lossless", 80)
+    for bad in (["--jpeg-quality", "101"], ["--image-codec", "png"]):
+        with pytest.raises(SystemExit) as e:
+            build_parser().parse_args(["ingest", "--source", "s", "--format", "nuscenes", "--out", "o", *bad])
+        assert e.value.code == 2
+    assert main(["synth", "--out", str(tmp_path), "--scenes", "1", "--samples-per-scene", "2", "--image-size",
+                 "18x32", "--sweeps"]) == 0
+    assert "with 30 camera sweeps" in capsys.readouterr().out
+    assert len(list((tmp_path / "sweeps" / "CAM_FRONT").iterdir())) == SWEEPS_PER_INTERVAL

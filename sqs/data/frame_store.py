@@ -9,8 +9,9 @@ order, of every camera's own chain (nuScenes' cameras are not triggered together
 Arrays, F rows, N cameras (the order of the `cameras` attribute):
   `jpeg` uint8 (F,N,L) + `jpeg_length` int32 (F,N) + `jpeg_corner` int32 (F,N,2): each frame's JPEG as the
       shards store theirs (sqs/data/image_codec.py), length 0 = absent; or `images` uint8 (F,N,H,W,3) lossless;
-  `present` bool (F,N): the frame's source could be read (an absent frame is quarantined at ingest, and the
-      loader pads from the frames that exist, sqs/data/past_frames.py);
+  `present` bool (F,N): the frame's source could be read (an unreadable sweep is quarantined at ingest and the
+      loader pads from the frames that exist, sqs/data/past_frames.py; an unreadable keyframe costs its sample,
+      which the shard writer quarantines);
   `timestamps` int64 (F,N) microseconds; `intrinsics` float64 (F,N,3,3) after the resize/crop;
   `cam2global` float64 (F,N,4,4) OpenCV camera frame -> global, at the frame's own timestamp;
   `is_key_frame` bool (F,N).
