@@ -15,7 +15,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.frame_store import FRAME_SKIPPED, FRAMES_DIR, FrameStore
 from sqs.data.image_codec import ImageCodec, decode, encode
 from sqs.data.images import ResizeCrop, decode_jpeg, resize_crop
-from sqs.data.ingest import SKIPPED, SWEEP_SKIPPED, ingest
+from sqs.data.ingest import SWEEP_SKIPPED, ingest
 from sqs.data.nuscenes import read_samples
 from sqs.data.synthetic.rig import CAMERAS
 from sqs.data.synthetic.scene import SWEEPS_PER_INTERVAL, SyntheticScene

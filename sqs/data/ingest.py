@@ -14,7 +14,8 @@ MCAP recordings are first extracted into `out/mcap_cache/` (their keyframe JPEGs
 are written.
 
 A shard's key hashes its sample tokens and the parameters (a frame store's: its frames and the parameters), so a
-rerun skips the shards and stores that are complete and rewrites only what changed. Bad input never stops the run: it is quarantined with its reason and the rest lands.
+rerun skips the shards and stores that are complete and rewrites only what changed. Bad input never stops the
+run: it is quarantined with its reason and the rest lands.
 """
 
 from __future__ import annotations
@@ -537,7 +538,8 @@ def _write_samples_table(path: Path, rows: list[tuple[Sample, str, int, str]]) -
         b = s.boxes
         for name, value in [
             ("token", s.token), ("scene", s.scene), ("timestamp", s.timestamp), ("split", s.split),
-            ("shard", shard), ("row", row), ("frames", frames), ("box_center", b.centers.tolist()), ("box_size", b.sizes.tolist()),
+            ("shard", shard), ("row", row), ("frames", frames), ("box_center", b.centers.tolist()),
+            ("box_size", b.sizes.tolist()),
             ("box_yaw", b.yaws.tolist()), ("box_velocity", b.velocities.tolist()), ("box_label", b.labels),
             ("box_category", b.categories), ("box_num_lidar_pts", b.num_lidar_pts.tolist()),
             ("box_token", b.tokens),

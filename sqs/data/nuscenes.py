@@ -11,8 +11,8 @@ one sample is quarantined with its type. Only a table file that is missing or no
 Sweeps. With `sweeps`, each keyframe also carries its cameras' sweeps: the non-keyframe `sample_data` rows
 reached from its camera's keyframe row by `prev` until the previous keyframe, files under `sweeps/<CHANNEL>/`.
 A scene's first keyframe gets none, as in SparseBEV's info files (MCG-NJU/SparseBEV `gen_sweep_info.py`), so
-the frames before it are not read. A sweep row that is unusable (a dangling `prev`, a bad pose, a loop) ends that camera's walk
-and is noted on the sample (quarantined with "sweep skipped"); the keyframe is kept.
+the frames before it are not read. A sweep row that is unusable (a dangling `prev`, a bad pose, a loop) ends
+that camera's walk and is noted on the sample (quarantined with "sweep skipped"); the keyframe is kept.
 """
 
 from __future__ import annotations

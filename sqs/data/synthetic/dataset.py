@@ -189,13 +189,13 @@ class SceneWriter:
 
     def _sweeps_before(self, k: int, sample: str) -> None:
         """Render and record every camera's sweeps between keyframes k - 1 and k (rows in time order)."""
-        per = SWEEPS_PER_INTERVAL
-        jobs = {(channel, j): self.pool.submit(self._sweep, channel, int(self.scene.sweep_us(channel)[(k - 1) * per + j]))
-                for channel in rigs.CAMERAS for j in range(per)}
+        span = slice((k - 1) * SWEEPS_PER_INTERVAL, k * SWEEPS_PER_INTERVAL)
+        times = {channel: [int(t) for t in self.scene.sweep_us(channel)[span]] for channel in rigs.CAMERAS}
+        jobs = {(channel, t): self.pool.submit(self._sweep, channel, t) for channel in rigs.CAMERAS
+                for t in times[channel]}
         for channel in rigs.CAMERAS:
-            for j in range(per):
-                timestamp = int(self.scene.sweep_us(channel)[(k - 1) * per + j])
-                filename, width, height = jobs[channel, j].result()
+            for timestamp in times[channel]:
+                filename, width, height = jobs[channel, timestamp].result()
                 ego_token = self.tables.add("ego_pose", {"token": token("ego_pose", *self.key, "sweep", channel,
                                                                         timestamp),
                                                          "timestamp": timestamp,
