@@ -23,6 +23,8 @@ decodes as many bytes as it would. Lines:
                7 past frames (8 frames, SparseBEV's test rule), beside decoding the source JPEGs those items need
                (full size; and at 256x704 also libjpeg's reduced decode and the resize, the cheapest way to read
                them from the source); targets: >= 3/s at 864x1600 and >= 2/s at 256x704 x 8 frames
+  frame_store_write  frames/s one core writes into a frame store (read, decode, resize/crop, encode), medians of
+               `--runs` // 2 runs: the sweep part of ingest's core-hours
 Rates are medians of `--runs` runs of `--loads` items each.
 """
 
@@ -272,6 +274,24 @@ def loader_rows(outs: dict, runs: int, loads: int) -> None:
         emit(**row)
 
 
+def frame_store_write_rows(pkl_sweeps: Path, work: Path, runs: int) -> None:
+    """Frames/s one core writes into a frame store (read, decode, resize/crop, encode), for ingest core-hours."""
+    from sqs.data.frame_store import scene_frames, write_frame_store
+    from sqs.data.ingest import read_source
+
+    samples, _ = read_source(pkl_sweeps, "mmdet3d", sweeps=True)
+    frames = scene_frames(samples, [c.channel for c in samples[0].cameras])
+    count = sum(len(f) for f in frames.values())
+    for size in (PAPER, SMALL):
+        rates = []
+        for r in range(runs):
+            t = time.perf_counter()
+            write_frame_store(work / f"write_{size[0]}_{r}.zarr", "bench", frames, size, ImageCodec())
+            rates.append(count / (time.perf_counter() - t))
+        emit(bench="frame_store_write", size=list(size), frames=count, frames_per_s=round(statistics.median(rates), 1),
+             runs=[round(x, 1) for x in rates])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=5)
@@ -294,6 +314,7 @@ def main() -> None:
         plain, sweeps = make_source(work / "plain", 0), make_source(work / "sweeps", 48)
         outs = storage_rows(work, plain, sweeps, occupancy_bytes(work))
         loader_rows(outs, args.runs, args.loads)
+        frame_store_write_rows(sweeps, work, max(1, args.runs // 2))
     finally:
         ray.shutdown()
         shutil.rmtree(work, ignore_errors=True)
