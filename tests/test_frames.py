@@ -86,6 +86,9 @@ def test_jpeg_shards_read_back_like_lossless_ones(ray_session, sweeps_root, tmp_
         assert x["images"].shape == y["images"].shape == (6, *SMALL, 3)
         assert psnr(x["images"].numpy(), y["images"].numpy()) > 35
         assert torch.equal(x["depth"], y["depth"]) and torch.equal(x["intrinsics"], y["intrinsics"])
+    table = pq.read_table(tmp_path / "l" / "samples.parquet")  # a format-1 output: no `frames` column
+    pq.write_table(table.drop_columns(["frames"]), tmp_path / "l" / "samples.parquet")
+    assert torch.equal(ShardDataset(tmp_path / "l")[0]["images"], b[0]["images"])
     with pytest.raises(ValueError, match="image codec"):
         ingest(sweeps_root, "nuscenes", tmp_path / "x", image_codec="png", progress=False)
 
