@@ -15,7 +15,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.frame_store import FRAME_SKIPPED, FRAMES_DIR, FrameStore
 from sqs.data.image_codec import ImageCodec, decode, encode
 from sqs.data.images import ResizeCrop, decode_jpeg, resize_crop
-from sqs.data.ingest import SKIPPED, SWEEP_SKIPPED, ingest
+from sqs.data.ingest import SWEEP_SKIPPED, ingest
 from sqs.data.nuscenes import read_samples
 from sqs.data.synthetic.rig import CAMERAS
 from sqs.data.synthetic.scene import SWEEPS_PER_INTERVAL, SyntheticScene
@@ -86,6 +86,9 @@ def test_jpeg_shards_read_back_like_lossless_ones(ray_session, sweeps_root, tmp_
         assert x["images"].shape == y["images"].shape == (6, *SMALL, 3)
         assert psnr(x["images"].numpy(), y["images"].numpy()) > 35
         assert torch.equal(x["depth"], y["depth"]) and torch.equal(x["intrinsics"], y["intrinsics"])
+    table = pq.read_table(tmp_path / "l" / "samples.parquet")  # a format-1 output: no `frames` column
+    pq.write_table(table.drop_columns(["frames"]), tmp_path / "l" / "samples.parquet")
+    assert torch.equal(ShardDataset(tmp_path / "l")[0]["images"], b[0]["images"])
     with pytest.raises(ValueError, match="image codec"):
         ingest(sweeps_root, "nuscenes", tmp_path / "x", image_codec="png", progress=False)
 
@@ -300,3 +303,19 @@ def test_sparsebev_sweep_entries_in_an_info_file_become_sweeps(ray_session, tmp_
     n = store.cameras.index("CAM_FRONT")
     assert item["past_back"].tolist() == [1, 1]  # CAM_BACK has only one frame before its keyframe
     assert item["past_timestamps"][0, n] == store.timestamps[1, n] == store.timestamps[2, n] - 83_000
+
+
+def test_the_command_line_takes_sweeps_and_the_codec(tmp_path, capsys):
+    from sqs.cli import build_parser, main
+
+    args = build_parser().parse_args(["ingest", "--source", "s", "--format", "nuscenes", "--out", "o", "--sweeps",
+                                      "--image-codec", "lossless", "--jpeg-quality", "80"])
+    assert (args.sweeps, args.image_codec, args.jpeg_quality) == (True, "lossless", 80)
+    for bad in (["--jpeg-quality", "101"], ["--image-codec", "png"]):
+        with pytest.raises(SystemExit) as e:
+            build_parser().parse_args(["ingest", "--source", "s", "--format", "nuscenes", "--out", "o", *bad])
+        assert e.value.code == 2
+    assert main(["synth", "--out", str(tmp_path), "--scenes", "1", "--samples-per-scene", "2", "--image-size",
+                 "18x32", "--sweeps"]) == 0
+    assert "with 30 camera sweeps" in capsys.readouterr().out
+    assert len(list((tmp_path / "sweeps" / "CAM_FRONT").iterdir())) == SWEEPS_PER_INTERVAL
