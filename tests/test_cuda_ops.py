@@ -155,6 +155,26 @@ def test_detection_training_and_prediction(interaction, precision):
     assert len(dets) == 2
 
 
+@PRECISIONS
+def test_temporal_detection_training(precision):
+    """Two frames of three cameras: the velocity warp, the per-frame projection and the frame-gap division."""
+    torch.manual_seed(0)
+    cfg = replace(DETECTOR_PRESETS["tiny"], num_frames=2)
+    model = SparseBEVDetector(cfg).train()
+    images = torch.randint(0, 256, (1, 6, H, W, 3), dtype=torch.uint8)
+    intrinsics, cam2lidar = ring_cameras(1, 3)
+    intrinsics, cam2lidar = intrinsics.repeat(1, 2, 1, 1), cam2lidar.repeat(1, 2, 1, 1)
+    cam2lidar[:, 3:, 0, 3] = -0.5  # the ego 0.5 m further back in the older frame
+    boxes = encode_boxes(torch.tensor([[10.0, 2, 0]]), torch.tensor([[2.0, 4.5, 1.6]]), torch.tensor([0.3]),
+                         torch.tensor([[3.0, 0]]))  # fmt: skip
+    targets = [{"labels": torch.tensor([0]), "boxes": boxes}]
+    with CudaKernels():
+        with autocast(precision):
+            out = model(images, intrinsics, cam2lidar, targets, time_diff=torch.tensor([[0.0, 0.5]]))
+            loss = DetectionLoss(cfg.num_classes)(out, targets)
+        backward_is_finite(model, loss["loss"])
+
+
 def test_the_interaction_and_its_neighbour_search_with_the_brute_force_fallback():
     torch.manual_seed(0)
     b, q, g = 2, 50, 90
