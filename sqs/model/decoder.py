@@ -135,7 +135,7 @@ class DecoderLayer(nn.Module):
                  scale_range: Sequence[float], strides: Sequence[int], self_encoding: bool, *, voxel_size: float,
                  kernel_size: int, sparse_pool: str, num_groups: int, fixed_points: Sequence[Sequence[float]],
                  num_learnable_points: int, attn_drop: float, ffn_dims: int, ffn_drop: float,
-                 unit_xyz: Sequence[float]):  # fmt: skip
+                 unit_xyz: Sequence[float], sampling_chunk: int = 0):  # fmt: skip
         super().__init__()
         self.layout, self.pc_range, self.scale_range = layout, tuple(pc_range), tuple(scale_range)
         self.self_encoding = (
@@ -143,7 +143,7 @@ class DecoderLayer(nn.Module):
         )
         self.self_encoding_norm = nn.LayerNorm(embed_dims) if self_encoding else None
         self.deformable = DeformableAggregation(embed_dims, strides, num_groups, fixed_points, num_learnable_points,
-                                                attn_drop)  # fmt: skip
+                                                attn_drop, sampling_chunk)  # fmt: skip
         self.ffn = AsymmetricFFN(2 * embed_dims, embed_dims, ffn_dims, ffn_drop)
         self.ffn_norm = nn.LayerNorm(embed_dims)
         self.head = GaussianHead(embed_dims, layout, pc_range, unit_xyz)

@@ -25,7 +25,9 @@ Departures, both deliberate:
 
 Memory: the samples of one level, (B, N, D, K, P) floats, are kept for backward, i.e. 4 N L D K P bytes per
 layer in total (2.8 GB for 6 cameras, 4 levels, D = 128, K = 25,600, P = 9); a fused kernel (GaussianFormer's
-DAF) avoids that.
+DAF) avoids that. `sampling_chunk` > 0 samples that many Gaussians at a time and, under autograd, recomputes
+each chunk's samples in backward (torch.utils.checkpoint) instead of keeping them: the step then holds one
+chunk's samples at a time, 4 N L D chunk P bytes, for one more sampling pass in backward.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 from torch import Tensor, nn
 
 from sqs.model.gaussians import Gaussians
@@ -97,13 +100,30 @@ def project(points: Tensor, lidar2img: Tensor, image_hw: Sequence[int], eps: flo
     return uv, valid
 
 
-def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor) -> Tensor:
+def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor,
+              chunk: int = 0) -> Tensor:  # fmt: skip
     """Weighted sum of bilinear samples over points, cameras and levels.
 
     feature_maps: L tensors (B, N, C, H_l, W_l); strides: L pixel strides; uv (B, N, K, P, 2) pixels;
     weights (B, K, P, N, L, G), zero where a projection is invalid. Returns (B, K, C); channel c uses group
-    c // (C / G)'s weights.
+    c // (C / G)'s weights. chunk > 0: `chunk` Gaussians at a time, each chunk recomputed in backward when
+    autograd records (the same values and gradients, up to summation order; see the module docstring).
     """
+    k = uv.shape[2]
+    if chunk <= 0 or chunk >= k:
+        return _aggregate(strides, uv, weights, *feature_maps)
+    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (uv, weights, *feature_maps))
+    parts = []
+    for start in range(0, k, chunk):
+        args = (strides, uv[:, :, start:start + chunk], weights[:, start:start + chunk], *feature_maps)
+        parts.append(checkpoint(_aggregate, *args, use_reentrant=False, preserve_rng_state=False) if recompute
+                     else _aggregate(*args))  # fmt: skip
+    return torch.cat(parts, 1)
+
+
+def _aggregate(strides: Sequence[int], uv: Tensor, weights: Tensor, *feature_maps: Tensor) -> Tensor:
+    """`aggregate` of all the Gaussians of uv / weights at once (feature maps last: checkpoint's positional
+    tensors)."""
     b, k, p, n, _, g = weights.shape
     out = None
     for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
@@ -128,6 +148,7 @@ class DeformableAggregation(nn.Module):
         fixed_points: fixed key-point offsets in units of the Gaussian's scales.
         num_learnable_points: learned offsets per Gaussian, each in [-0.5, 0.5] scale units (GaussianFormer: 2).
         attn_drop: training-time probability of dropping an attention entry (GaussianFormer: 0.15).
+        sampling_chunk: Gaussians sampled at a time, recomputed in backward (0 = all at once; see `aggregate`).
 
     forward(queries (B, K, D), anchor_embed (B, K, D), gaussians (means, quats, scales used),
             feature_maps [L x (B, N, D, H_l, W_l)], intrinsics (B, N, 3, 3), cam2lidar (B, N, 4, 4),
@@ -136,11 +157,12 @@ class DeformableAggregation(nn.Module):
 
     def __init__(self, embed_dims: int, strides: Sequence[int], num_groups: int = 4,
                  fixed_points: Sequence[Sequence[float]] = FIXED_KEY_POINTS, num_learnable_points: int = 2,
-                 attn_drop: float = 0.15):  # fmt: skip
+                 attn_drop: float = 0.15, sampling_chunk: int = 0):  # fmt: skip
         super().__init__()
         if embed_dims % num_groups:
             raise ValueError(f"embed_dims ({embed_dims}) must divide by num_groups ({num_groups})")
         self.strides, self.num_groups, self.attn_drop = tuple(strides), num_groups, attn_drop
+        self.sampling_chunk = sampling_chunk
         self.register_buffer("fixed_points", torch.tensor(fixed_points, dtype=torch.float32), persistent=False)
         self.num_learnable_points = num_learnable_points
         self.num_points = len(fixed_points) + num_learnable_points
@@ -199,5 +221,5 @@ class DeformableAggregation(nn.Module):
         lidar2img = lidar_to_image(intrinsics, cam2lidar)
         uv, valid = project(points, lidar2img, image_hw)
         weights = self.attention_weights(queries, anchor_embed, lidar2img, valid)
-        sampled = aggregate(feature_maps, self.strides, uv, weights)
+        sampled = aggregate(feature_maps, self.strides, uv, weights, self.sampling_chunk)
         return torch.cat([self.output_proj(sampled), queries], dim=-1)

@@ -36,6 +36,8 @@ class ModelConfig:
         voxel_size, conv_kernel: the self-encoding's voxels (0.5 m) and kernel (5).
         sparse_pool: how Gaussians sharing a voxel feed the sparse conv: "first" (GaussianFormer-like) or "mean".
         num_groups, fixed_points, num_learnable_points, attn_drop: the deformable attention (4, 7, 2, 0.15).
+        sampling_chunk: Gaussians the deformable attention samples at a time, recomputed in backward (0 = all at
+            once); bounds its kept samples to one chunk's (sqs/model/deformable.py; bench/memory.py measures it).
         ffn_dims, ffn_drop: FFN hidden width (512) and dropout (0.1).
         unit_xyz: the largest position step per layer, metres per axis ((4, 4, 1) in gs25600).
     Input:
@@ -66,6 +68,7 @@ class ModelConfig:
         (0.0, 0.0, -0.45))  # fmt: skip
     num_learnable_points: Annotated[int, NON_NEGATIVE] = 2
     attn_drop: Annotated[float, PROBABILITY] = 0.15
+    sampling_chunk: Annotated[int, NON_NEGATIVE] = 0
     ffn_dims: Annotated[int, POSITIVE] = 512
     ffn_drop: Annotated[float, PROBABILITY] = 0.1
     unit_xyz: Annotated[tuple[float, float, float], POSITIVE] = (4.0, 4.0, 1.0)
