@@ -15,24 +15,34 @@ Arrays of one store (S samples, V views, K = the pre-trained model's Gaussian co
     count      int32   (S, V)           Gaussians kept (opacity >= α_thresh)
     index      int32   (S, V, K)        their anchor index in the pre-trained model, ascending
     means      float32 (S, V, K, 3)     metres, the sample's LiDAR frame (of that view)
-    scales     float32 (S, V, K, 3)     metres
-    quats      float32 (S, V, K, 4)     unit, w x y z, Σ = R S² Rᵀ
-    opacities  float32 (S, V, K)
+    scales     float16 (S, V, K, 3)     metres
+    quats      float16 (S, V, K, 4)     unit, w x y z, Σ = R S² Rᵀ
+    opacities  float16 (S, V, K)
     colors     float16 (S, V, K, C)     C = 3 (RGB) or 3 x SH coefficients, coefficient-major
     feats      float16 (S, V, K, D)     the last decoder layer's query features
 Padding: a sample keeps a variable number of Gaussians, so each row holds its `count` kept Gaussians first and
 zeros after them (pad + count rather than CSR offsets: a row is one fixed-shape chunk, so a reader fetches one
 sample with one chunk read and batches pad to the batch's largest count without re-indexing; the zero padding
-costs almost nothing after zstd). Chunks: one per sample (all views). float16 features and colours: half the
-bytes, well inside the precision a frozen input of an MLP / attention needs. Size at paper scale (K = 25,600,
-D = 128, SH degree 3, both views), before compression and filtering: about 20 MB per sample, so the opacity
-filter and `flip_views` are the levers on disk use.
+costs almost nothing after zstd). Chunks: one per sample (all views).
+
+Precision (FLOAT16_FIELDS, measured by sqs/infer/export_precision.py at the paper's density, 25,600 Gaussians in
+100 x 100 x 8 m, on the query interaction's output): float16 features change the output by at most 8e-4 (RMS
+1.4e-4, outputs of RMS 1); float16 scales, quaternions or opacities by less (at most 3e-4 each), so they are
+float16 too. float16 means are not: at 50 m float16 steps by 3 cm, which changes the k-neighbour set of 4.4 % of
+the task queries and the output by up to 1.4, so means stay float32. Readers get float32 either way
+(sqs/infer/exported_queries.py). Size at paper scale (K = 25,600, D = 128, SH degree 3), before compression and
+filtering: 384 bytes per Gaussian and view, about 9.8 MB per view and sample, so the opacity filter and
+`flip_views` are the levers on disk use; `bytes_per_sample` in the summary (the stage's manifest metrics) is
+what the stores take on disk.
 
 Views: view 0 is the sample as ingested; with `flip_views`, view 1 is the horizontally flipped sample
 (sqs.data.dataset.flip_sample: the mirrored world through mirrored cameras), so that fine-tuning with flip
 augmentation reads what the frozen model sees in the flipped images, as running it online would give. Without
 it, a flipped fine-tuning sample gets view 0 mirrored (y -> -y, quaternion (w, -x, y, -z)) with unchanged
-features, an approximation.
+features, an approximation. Which to store is known where the fine-tunings that read the export are:
+`flip_views` left unset in a pipeline is decided by the graph (sqs/pipeline/graph.py `decide_flip_views`): on
+when a fine-tuning that reads the queries flips (flip_prob > 0), off when none does; an export run without a
+pipeline keeps both.
 
 Each store is written by one Ray task, sample by sample, into a temporary name and renamed into place (the
 shards' rule, sqs.data.shard); a rerun skips the stores that exist, so an interrupted export resumes shard by
@@ -109,12 +119,26 @@ def _samples_by_shard(dataset_dir: Path) -> dict[str, list[int]]:
 
 
 
+FLOAT16_FIELDS = ("scales", "quats", "opacities", "colors", "feats")  # see "Precision" in the module docstring
+
+
 def _store_arrays(views: int, k: int, num_colors: int, dims: int) -> dict[str, tuple[tuple[int, ...], str]]:
     """Per-sample shape and dtype of each array (see the module docstring)."""
-    return {"count": ((views,), "int32"), "index": ((views, k), "int32"), "means": ((views, k, 3), "float32"),
-            "scales": ((views, k, 3), "float32"), "quats": ((views, k, 4), "float32"),
-            "opacities": ((views, k), "float32"), "colors": ((views, k, num_colors), "float16"),
-            "feats": ((views, k, dims), "float16")}  # fmt: skip
+    shapes = {"count": (views,), "index": (views, k), "means": (views, k, 3), "scales": (views, k, 3),
+              "quats": (views, k, 4), "opacities": (views, k), "colors": (views, k, num_colors),
+              "feats": (views, k, dims)}  # fmt: skip
+    return {name: (shape, "float16" if name in FLOAT16_FIELDS else "float32" if name == "means" else "int32")
+            for name, shape in shapes.items()}  # fmt: skip
+
+
+def flip_views(cfg: ExportConfig) -> bool:
+    """Whether to export the flipped view: cfg.flip_views, or True where no pipeline decided it (None)."""
+    return True if cfg.flip_views is None else cfg.flip_views
+
+
+def store_bytes(path: Path) -> int:
+    """Bytes of the files under a store folder (what it takes on disk, before the file system's rounding)."""
+    return sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
 
 
 @torch.no_grad()
@@ -123,13 +147,13 @@ def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: s
     """Run the frozen model over one shard's samples (all views of a sample in one batch) and write its query
     store at `out_path`, sample by sample into a temporary store that is renamed into place at the end (so a
     task never holds a whole shard's queries in memory, and a reader never sees a partial store).
-    Returns {"samples", "kept_mean", "kept_min", "kept_max", "seconds"}."""
+    Returns {"samples", "kept_mean", "kept_min", "kept_max", "bytes" (the store's, on disk), "seconds"}."""
     start = time.perf_counter()
     device = torch.device("cuda" if cfg.num_gpus > 0 and torch.cuda.is_available() else "cpu")
     model = SQSPretrainer(model_cfg)
     model.load_state_dict(state)
     model.to(device).eval()
-    views = [ShardDataset(dataset_dir)] + ([ShardDataset(dataset_dir, flip_prob=1.0)] if cfg.flip_views else [])
+    views = [ShardDataset(dataset_dir)] + ([ShardDataset(dataset_dir, flip_prob=1.0)] if flip_views(cfg) else [])
     k = model_cfg.num_gaussians
     specs = _store_arrays(len(views), k, 3 * model_cfg.layout.num_sh, model_cfg.embed_dims)
     path = Path(out_path)
@@ -171,7 +195,7 @@ def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: s
         shutil.rmtree(path)
     os.rename(tmp, path)
     return {"samples": len(positions), "kept_mean": float(np.mean(counts)), "kept_min": int(min(counts)),
-            "kept_max": int(max(counts)), "seconds": time.perf_counter() - start}  # fmt: skip
+            "kept_max": int(max(counts)), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}  # fmt: skip
 
 
 def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, cfg: ExportConfig,
@@ -180,7 +204,8 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
 
     One Ray task per shard (num_cpus 1, or cfg.num_gpus GPUs), at most `cfg.workers` in flight; the model's
     weights travel once through the object store. Stores already complete are kept. Returns the summary
-    metrics (samples, shards, views, kept Gaussians per sample: mean / min / max, of K, seconds).
+    metrics (samples, shards, views, kept Gaussians per sample: mean / min / max, of K, the stores' bytes and
+    bytes per sample on disk, seconds).
     """
     import ray
 
@@ -197,7 +222,7 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
     (out / CONFIG).write_text(json.dumps({
         "format_version": FORMAT_VERSION, "model": dataclasses.asdict(model_cfg),
         "input_size": list(input_size) if input_size else None, "alpha_thresh": cfg.alpha_thresh,
-        "views": list(VIEWS[:1 + cfg.flip_views]), "feature_dims": model_cfg.embed_dims,
+        "views": list(VIEWS[:1 + flip_views(cfg)]), "feature_dims": model_cfg.embed_dims,
         "param_dims": 11 + 3 * model_cfg.layout.num_sh, "max_gaussians": model_cfg.num_gaussians,
         "pc_range": list(model_cfg.pc_range), "shards": sorted(shards),
     }, indent=2))  # fmt: skip
@@ -226,13 +251,15 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
                      f"{results[name]['kept_mean']:.0f} Gaussians kept on average")  # fmt: skip
     samples = sum(r["samples"] for r in results.values())
     kept_mean = sum(r["kept_mean"] * r["samples"] for r in results.values()) / max(1, samples)
-    return {"samples": samples, "shards": len(shards), "views": 1 + cfg.flip_views, "alpha_thresh": cfg.alpha_thresh,
+    stored = sum(r["bytes"] for r in results.values())
+    return {"samples": samples, "shards": len(shards), "views": 1 + flip_views(cfg), "alpha_thresh": cfg.alpha_thresh,
             "kept_mean": round(kept_mean, 2), "kept_min": min((r["kept_min"] for r in results.values()), default=0),
             "kept_max": max((r["kept_max"] for r in results.values()), default=0),
-            "max_gaussians": model_cfg.num_gaussians, "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip
+            "max_gaussians": model_cfg.num_gaussians, "bytes": stored,
+            "bytes_per_sample": round(stored / max(1, samples)), "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip
 
 
 def _existing_summary(path: Path) -> dict:
     counts = zarr.open_group(str(path), mode="r")["count"][...].astype(np.float64)
     return {"samples": counts.shape[0], "kept_mean": float(counts.mean()), "kept_min": int(counts.min()),
-            "kept_max": int(counts.max())}  # fmt: skip
+            "kept_max": int(counts.max()), "bytes": store_bytes(path)}  # fmt: skip

@@ -15,7 +15,9 @@ class ExportConfig:
     alpha_thresh: keep Gaussians with opacity >= this. The paper filters "anchors with low opacity" and gives
         no value; 0.05 drops the Gaussians pre-training switched off (they add under 5% of a ray's colour at
         their centre) and keeps faint ones that still shape depth. 0 keeps all K.
-    flip_views: also export the flipped view (see the module docstring).
+    flip_views: also export the flipped view (sqs/infer/export.py, "Views"); None (the default) = as the
+        pipeline's fine-tunings that read the queries need: on when one flips, off when none does (decided by
+        sqs/pipeline/graph.py); without a pipeline, on.
     input_size: (H, W) the images are resized to before the network; None = the pre-training's input_size
         (what the frozen model was trained on), else the shards' size.
     workers: shard tasks in flight (0: one per CPU of the cluster).
@@ -23,7 +25,7 @@ class ExportConfig:
     """
 
     alpha_thresh: Annotated[float, PROBABILITY] = 0.05
-    flip_views: bool = True
+    flip_views: bool | None = None
     input_size: Annotated[tuple[int, int], POSITIVE] | None = None
     workers: Annotated[int, NON_NEGATIVE] = 0
     num_gpus: Annotated[float, NON_NEGATIVE] = 0.0

@@ -20,7 +20,7 @@ import zarr
 
 from sqs.model.interaction import PretrainedQueries, gaussian_params
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: scales, quats, opacities stored float16 (sqs/infer/export.py, "Precision")
 QUERIES_DIR = "queries"
 BACKBONE = "backbone.pt"
 CONFIG = "config.json"

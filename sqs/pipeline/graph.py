@@ -161,16 +161,40 @@ def resolve(raw: dict, where: str = "<pipeline>", stages=None, code: CodeIndex |
     nodes, by_stage = {}, {}
     for stage in _dependency_order(tables, where):
         nodes_of_stage = _expand(stage, tables[stage], by_stage, stages, f"{where}: stages.{stage}")
-        for node in nodes_of_stage:
-            fn = stages[node.kind]
-            bind(fn, {n: nodes[up].kind for n, up in node.inputs.items()}, f"{where}: stages.{node.id}")
-            node.code, node.data = code_fingerprint(fn, code), data
-            node.key = stage_key(node.stage, node.kind, node.params, node.variant,
-                                 {n: nodes[up].key for n, up in node.inputs.items()}, card_dict, node.code, data)
-            nodes[node.id] = node
+        nodes.update((node.id, node) for node in nodes_of_stage)
         by_stage[stage] = nodes_of_stage
+    decide_flip_views(nodes)  # parameters that depend on downstream nodes, before any key hashes them
+    for node in nodes.values():  # dependency order: an input's key exists before its reader's
+        fn = stages[node.kind]
+        bind(fn, {n: nodes[up].kind for n, up in node.inputs.items()}, f"{where}: stages.{node.id}")
+        node.code, node.data = code_fingerprint(fn, code), data
+        node.key = stage_key(node.stage, node.kind, node.params, node.variant,
+                             {n: nodes[up].key for n, up in node.inputs.items()}, card_dict, node.code, data)
     return Graph(name=name, root=raw.get("root") or f"runs/{name}", nodes=nodes, card=card,
                  card_path=card_path, path=where, stages=dict(stages))
+
+
+FINETUNING_KINDS = ("finetune_occupancy", "finetune_detection")
+
+
+def decide_flip_views(nodes: dict) -> None:
+    """Each export node whose `flip_views` is unset (None) gets it from the fine-tunings that read it: True when
+    one of them reads the queries (its mode, or its branch label where the mode is empty, is queries | sqs) and
+    flips (flip_prob > 0), False when none does; True when no fine-tuning in the pipeline reads it. The flipped
+    view doubles the export (sqs/infer/export.py, "Views")."""
+    from sqs.train.modes import uses_queries
+
+    readers: dict = {}
+    for node in nodes.values():
+        for up in node.inputs.values():
+            readers.setdefault(up, []).append(node)
+    for node in nodes.values():
+        if node.kind != "export" or node.params.get("flip_views") is not None:
+            continue
+        tunings = [r for r in readers.get(node.id, []) if r.kind in FINETUNING_KINDS]
+        flips = any((r.params.get("flip_prob") or 0) > 0
+                    and uses_queries(r.params.get("mode") or r.variant.get(r.stage, "")) for r in tunings)  # fmt: skip
+        node.params = {**node.params, "flip_views": flips if tunings else True}  # own dict: branches share one
 
 
 def _load_card(dataset: str, where: str):
