@@ -353,10 +353,11 @@ def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
             keep = (ref.gaussians.opacities[0] >= config["alpha_thresh"]).nonzero().squeeze(1)
             got = reader.sample(row["shard"], row["row"], flipped, row["token"])
             assert got["index"].tolist() == keep.tolist()
-            # The export runs both views in one batch, this one at a time: equal up to float32 rounding; features
-            # and colours are stored as float16.
+            # The export runs both views in one batch, this one at a time: equal up to float32 rounding; opacities,
+            # features and colours are stored as float16 (11 significant bits).
             np.testing.assert_allclose(got["means"], ref.gaussians.means[0, keep].numpy(), atol=1e-4)
-            np.testing.assert_allclose(got["opacities"], ref.gaussians.opacities[0, keep].numpy(), atol=1e-5)
+            np.testing.assert_allclose(got["opacities"], ref.gaussians.opacities[0, keep].numpy(), rtol=2**-11,
+                                       atol=1e-5)  # fmt: skip
             np.testing.assert_allclose(got["feats"], ref.queries[0, keep].numpy(), atol=2e-3, rtol=2e-3)
             np.testing.assert_allclose(got["colors"], ref.gaussians.colors[0, keep].numpy(), atol=1e-3)
             kept.append(len(keep))
