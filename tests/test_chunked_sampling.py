@@ -68,3 +68,38 @@ def test_module_with_sampling_chunk_matches_module_without():
         out.square().sum().backward()
     for (name, p0), p1 in zip(plain.named_parameters(), chunked.parameters()):
         torch.testing.assert_close(p1.grad, p0.grad, rtol=1e-12, atol=1e-12, msg=name)
+
+
+def test_pretrainer_with_the_memory_savers_has_the_same_loss_and_gradients():
+    """grad_checkpoint + sampling_chunk through ModelConfig: one training forward (dropouts on, same seed) and
+    backward give the same loss and gradients as the model without them."""
+    from dataclasses import replace
+
+    from sqs.model.pretrainer import SQSPretrainer
+    from sqs.model.pretrainer_config import PRESETS
+
+    cfg = replace(PRESETS["demo"], backbone_norm="frozen", embed_dims=32, ffn_dims=64, num_gaussians=50)
+    torch.manual_seed(0)
+    plain = SQSPretrainer(cfg)
+    saver = SQSPretrainer(replace(cfg, grad_checkpoint=True, sampling_chunk=16))
+    saver.load_state_dict(plain.state_dict())
+    assert saver.decoder.layers[0].deformable.sampling_chunk == 16 and saver.backbone.grad_checkpoint
+    g = torch.Generator().manual_seed(1)
+    images = torch.randint(0, 256, (1, 2, 32, 88, 3), dtype=torch.uint8, generator=g)
+    intrinsics = torch.tensor([[40.0, 0, 44], [0, 40, 16], [0, 0, 1]]).repeat(1, 2, 1, 1)
+    cam2lidar = torch.eye(4).repeat(1, 2, 1, 1)
+    cam2lidar[:, :, :3, :3] = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    losses = []
+    for model in (plain, saver):
+        torch.manual_seed(2)
+        out = model.train()(images, intrinsics, cam2lidar)
+        loss = out.queries.square().mean() + out.gaussians.means.square().mean()
+        loss.backward()
+        losses.append(loss.detach())
+    torch.testing.assert_close(losses[1], losses[0], rtol=1e-6, atol=0)
+    for (name, p0), p1 in zip(plain.named_parameters(), saver.parameters()):
+        if p0.grad is None:
+            assert p1.grad is None, name
+            continue
+        torch.testing.assert_close(p1.grad, p0.grad, rtol=1e-4, atol=1e-6, msg=name)
+    assert plain.backbone.conv1.weight.grad.abs().sum() > 0  # the checkpointed backbone got its gradients
