@@ -270,7 +270,8 @@ def measure(case: Case, variant: str) -> dict:
     return {"bench": "memory", "preset": case.label, "variant": variant, "image_hw": list(image_size(case)),
             "gaussians": getattr(m, "num_gaussians", None), "queries": getattr(m, "num_queries", None),
             "params": sum(p.numel() for p in model.parameters()), "trainable": trainable,
-            "saved_gib": round(saved / GIB, 2), "saved_at_loss_gib": round(counter.live / GIB, 2), "state_gib": round(state / GIB, 2),
+            "saved_gib": round(saved / GIB, 2), "saved_at_loss_gib": round(counter.live / GIB, 2),
+            "state_gib": round(state / GIB, 2),
             "recompute_gib": round(again / GIB, 2), "estimate_gib": round((saved + state + again) / GIB, 2),
             "forward_rss_gib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1 << 20), 2),
             "seconds": round(seconds, 1)}  # fmt: skip

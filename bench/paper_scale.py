@@ -15,7 +15,8 @@ so its peak resident memory (ru_maxrss) is its own.
 - step (`bench: paper_step`): forward, loss, backward and one AdamW step (sqs.train.optim.build_optimizer, the
   preset's LR groups) on the full-size synthetic sample; `seconds` is the median over `--repeats` steps after
   none (a full-size step takes minutes here: no warm-up), `peak_rss_gib` the process's peak, `params` and
-  `trainable` the counts. The baseline in the same run is the stage's `demo` preset at its own size, and
+  `trainable` the counts, `encoder_forward_tflop` the image encoder's forward FLOPs (`encoder_tflop`, for
+  extrapolating to GPUs). The baseline in the same run is the stage's `demo` preset at its own size, and
   `ratio` = paper seconds / demo seconds.
 - export (`bench: paper_export_bytes`): one sample's query store at the paper's settings (K = 25,600, D = 128,
   SH degree 3), written with the export's layout, dtypes and codec (sqs/infer/export.py) from synthetic values
@@ -83,6 +84,26 @@ def step_seconds(case: memory.Case, repeats: int) -> dict:
             "trainable": sum(p.numel() for p in model.parameters() if p.requires_grad)}  # fmt: skip
 
 
+def encoder_tflop(case: memory.Case) -> float:
+    """Forward TFLOP (2 x multiply-adds, torch.utils.flop_counter) of the image encoder (ResNet + FPN) on one
+    sample's six cameras, counted on the `meta` device (the encoder's shapes do not depend on values); the
+    decoder, the interaction and the renderer are not in it."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from sqs.model.image_encoder import ImageEncoder
+
+    m = case.cfg.model
+    with torch.device("meta"):
+        encoder = ImageEncoder(m.depth, m.embed_dims, m.fpn_strides, m.backbone_norm, m.frozen_stages,
+                               getattr(m, "backbone_style", "pytorch"))  # fmt: skip
+        images = torch.zeros(1, memory.CAMERAS, *memory.image_size(case), 3, dtype=torch.uint8)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        encoder.encode_images(images)
+    return round(counter.get_total_flops() / 1e12, 3)
+
+
 def child(args: list[str]) -> dict:
     """Run this file with `args` in a fresh process; its one JSON line, or an error line."""
     run = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
@@ -108,7 +129,8 @@ def export_bytes() -> list[dict]:
         for layout in ("format 2", "format 1 (float32 geometry)"):
             specs = _store_arrays(views, PAPER_COUNT, sample["colors"].shape[1], sample["feats"].shape[1])
             if layout != "format 2":
-                specs = {k: (s, "float32" if k in ("scales", "quats", "opacities") else d) for k, (s, d) in specs.items()}
+                wide = ("scales", "quats", "opacities")
+                specs = {k: (s, "float32" if k in wide else d) for k, (s, d) in specs.items()}
             with tempfile.TemporaryDirectory() as tmp:
                 group = zarr.open_group(f"{tmp}/s.zarr", mode="w", zarr_format=3)
                 raw = 0
@@ -137,7 +159,8 @@ def main() -> None:
     cases = {c.label: c for c in memory.paper_cases()}
     if args.step:  # child process: one measured step
         label, variant, repeats = args.step
-        case = demo_case(cases[label]) if variant == "demo" else dict(memory.variants_of(cases[label], [variant]))[variant]
+        base = cases[label]
+        case = demo_case(base) if variant == "demo" else dict(memory.variants_of(base, [variant]))[variant]
         print(json.dumps(step_seconds(case, int(repeats))), flush=True)
         return
     known = {}
@@ -154,7 +177,8 @@ def main() -> None:
             est = known.get((label, variant)) or child_memory(label, variant)
             line = {"bench": "paper_step", "preset": label, "variant": variant, "image_hw": est.get("image_hw"),
                     "estimate_gib": est.get("estimate_gib"), "forward_rss_gib": est.get("forward_rss_gib"),
-                    "params": est.get("params"), "trainable": est.get("trainable")}  # fmt: skip
+                    "params": est.get("params"), "trainable": est.get("trainable"),
+                    "encoder_forward_tflop": encoder_tflop(case)}  # fmt: skip
             needed = (est.get("estimate_gib") or 0) + (est.get("forward_rss_gib") or 0)
             if "error" in est or needed > args.limit_gib:
                 line.update(run=False, reason=est.get("error") or f"estimate {est['estimate_gib']} GiB + forward "

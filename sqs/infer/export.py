@@ -195,7 +195,8 @@ def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: s
         shutil.rmtree(path)
     os.rename(tmp, path)
     return {"samples": len(positions), "kept_mean": float(np.mean(counts)), "kept_min": int(min(counts)),
-            "kept_max": int(max(counts)), "bytes": store_bytes(path), "seconds": time.perf_counter() - start}  # fmt: skip
+            "kept_max": int(max(counts)), "bytes": store_bytes(path),
+            "seconds": time.perf_counter() - start}  # fmt: skip
 
 
 def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, cfg: ExportConfig,
@@ -256,7 +257,8 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
             "kept_mean": round(kept_mean, 2), "kept_min": min((r["kept_min"] for r in results.values()), default=0),
             "kept_max": max((r["kept_max"] for r in results.values()), default=0),
             "max_gaussians": model_cfg.num_gaussians, "bytes": stored,
-            "bytes_per_sample": round(stored / max(1, samples)), "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip
+            "bytes_per_sample": round(stored / max(1, samples)),
+            "seconds": round(time.perf_counter() - start, 3)}  # fmt: skip
 
 
 def _existing_summary(path: Path) -> dict:
