@@ -17,15 +17,19 @@ recomputed in backward), on models that have them.
 
 How it measures. The `meta` device cannot run these models (the neighbour search, the sparse convolution's
 voxel hashing and the renderer's tile lists depend on the values), so the step runs on CPU at full size with
-real tensors under `torch.autograd.graph.saved_tensors_hooks`: the pack hook adds the bytes of every distinct
-storage autograd keeps for backward (parameters excluded; a storage counted once while it lives, found by
-address and a weak reference) and then lets the tensor go, so the forward never holds what it saves and a step
-whose saved tensors would fill 30 GiB runs in a few. Backward does not run. Inputs of checkpointed regions are
-saved through the hook (torch.utils.checkpoint saves them with an autograd function), so the `fitted` figure
-counts them; what a region recomputes in backward lives one region at a time and is given separately where it
-is large (one sampling chunk: `recompute_gib`).
+real tensors under `torch.autograd.graph.saved_tensors_hooks` (`SavedBytes`): the pack hook counts the bytes of
+each distinct storage autograd saves (parameters and buffers excluded) and hands the graph a token instead of
+the tensor, so the forward never holds what it saves (a step whose saved tensors would fill 30 GiB runs in a
+few) while the count follows the graph: a token dies with the graph node that holds it, exactly when the tensor
+would have been freed. Backward does not run. Inputs of checkpointed regions are saved through the hook
+(torch.utils.checkpoint saves them with an autograd function), so the `fitted` figure counts them; what a region
+recomputes in backward lives one region at a time and is given separately where it is large (one sampling
+chunk: `recompute_gib`). A checkpointed backbone block's recomputation is not counted: at 864 x 1600 on six
+cameras the largest (a layer2 bottleneck of ResNet-101; layer1 is frozen and saves nothing) holds about
+0.6 GiB while backward passes through it.
 
-Fields: saved_gib (the activations at the end of forward), state_gib (weights, gradients and AdamW's two
+Fields: saved_gib (the largest count during the forward, loss included; saved_at_loss_gib: the count when the
+loss is ready, what backward starts from), state_gib (weights, gradients and AdamW's two
 moments: 16 bytes per trainable parameter, 4 per frozen one), estimate_gib = saved + state + recompute, the
 GPU peak before allocator slack and the backward's transient gradients; forward_rss_gib (this process's peak
 resident memory during the hooked forward: the forward's own transient tensors, weights and inputs);

@@ -55,12 +55,14 @@ _DEMO_NET = ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_
 PRESETS.update({
     # GaussianFormer-25600's recipe (4 decoder layers, 25,600 Gaussians of 0.08-0.64 m, D = 128) on the paper's
     # image encoder (ResNet-101, FPN strides 4-32), so the paper pre-training's backbone loads as it is; batch 8
-    # over the GPUs (1 per GPU in its config).
+    # over the GPUs (1 per GPU in its config). Backbone checkpointing and chunked sampling (GaussianFormer's
+    # with_cp): without them a step keeps 25 GiB for backward, over a 24 GB GPU; with them 13 GiB (bench/memory.py,
+    # docs/scale.md).
     "paper": OccupancyFinetuneConfig(
         preset="paper", split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=8,
         lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
         backbone_lr_mult=0.1, backbone_weights="", checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
-        loader_workers=2, fail_at_step=0, skip_nonfinite=0, model=ModelConfig(num_layers=4, **LAYOUT),
+        loader_workers=2, fail_at_step=0, skip_nonfinite=0, model=ModelConfig(num_layers=4, grad_checkpoint=True, sampling_chunk=4096, **LAYOUT),
         interaction=InteractionConfig(), loss=OccupancyLossConfig(), input_size=(864, 1600),
     ),
     # Minutes on 2 CPU cores: the demo network with 1,000 Gaussians of 0.08-1.0 m on 128 x 352 inputs, 300 steps
