@@ -16,6 +16,7 @@ rewrites only what changed. Bad input never stops the run: it is quarantined wit
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
@@ -64,6 +65,7 @@ class IngestSummary:
     seconds: float
     out: str
     quarantine: list[dict] = field(default_factory=list)
+    task_nodes: dict = field(default_factory=dict)  # Ray node id -> shards written there by this call
 
     @property
     def samples_per_s(self) -> float:
@@ -159,6 +161,8 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
         ray.init()
     workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
     results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples))
+    # A shard task killed with its node mid-write (and retried elsewhere) leaves its temporary behind.
+    remove_stale_temporaries(shard_dir)
     _remove_other_shards(shard_dir, set(names))
 
     rows = []
@@ -171,6 +175,7 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     summary = IngestSummary(
         samples=len(rows), shards=len(names), quarantined=len(quarantine), skipped_shards=skipped,
         seconds=time.perf_counter() - start, out=str(out), quarantine=quarantine,
+        task_nodes=dict(collections.Counter(r["node"] for r in results if r.get("node"))),
     )
     _write_manifest(out / "manifest.json", source, params, shard_size, names, summary)
     shutil.rmtree(out / MCAP_CACHE, ignore_errors=True)  # every shard that needed it is written
@@ -322,7 +327,10 @@ def _write_one_shard(group: list[Sample], path: str, params: IngestParams, count
     if converted:
         stacked = {k: np.stack([c[k] for c in converted]) for k in converted[0]}
         write_shard(path, stacked, _attrs(params, kept, quarantine))
-    return {"tokens": kept, "quarantine": quarantine, "skipped": False}
+    import ray
+
+    node = ray.get_runtime_context().get_node_id()  # where it ran, for the run's event log (task_nodes)
+    return {"tokens": kept, "quarantine": quarantine, "skipped": False, "node": node}
 
 
 def _attrs(params: IngestParams, tokens: list[str], quarantine: list[dict]) -> dict:

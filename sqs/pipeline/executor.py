@@ -22,6 +22,7 @@ from ray.util.queue import Queue
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
 from sqs.pipeline.graph import Graph
+from sqs.pipeline.resources import current_node, worker_resource_in_use
 from sqs.pipeline.runner import LOCK_TIMEOUT_S, reusable, run_stage
 
 
@@ -91,6 +92,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     run_id = log.run_id
     # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none.
     queue = Queue(actor_options={"num_cpus": 0}) if None in steps.values() else None
+    worker = worker_resource_in_use(ray.cluster_resources()) if queue is not None else ""
     refs, manifests, states = {}, {}, {}
     for node_id, manifest in steps.items():
         node = graph.nodes[node_id]
@@ -99,7 +101,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             states[node_id] = "cached"
             _log_cached(log, node, manifest)
             continue
-        task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None))
+        task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None, worker))
         refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
                                     node.id not in forced, lock_timeout_s, list(node.inputs),
                                     *[refs[up] for up in node.inputs.values()])
@@ -133,8 +135,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
                         "key": node.key, "seconds": manifest["timings"]["seconds"], "from_run": manifest["run"]}))
                     continue
                 states[node.id] = "finished"
-                news.append((manifest["timings"]["finished"], "finished", node.id,
-                             {"key": node.key, "build": manifest["build"], **manifest["timings"]}))
+                news.append((manifest["timings"]["finished"], "finished", node.id, _finished(node, manifest)))
             for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
                 log.emit(event, node_id, **fields)
     except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
@@ -189,8 +190,7 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
             if manifests[node_id]["run"] != run_id:  # another run published it while this one waited
                 _log_cached(log, node, manifests[node_id])
                 continue
-            log.emit("finished", node_id, key=node.key, build=manifests[node_id]["build"],
-                     **manifests[node_id]["timings"])
+            log.emit("finished", node_id, **_finished(node, manifests[node_id]))
         log.emit("run_finished", seconds=round(time.time() - log.t0, 3))
     finally:
         log.show(final=True)
@@ -202,9 +202,12 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
 def _stage_task(node, fn, store, card, card_path, run_id, queue, reuse, lock_timeout_s, names, *upstream):
     """One stage as a Ray task: its upstream manifests arrive resolved from their ObjectRefs."""
 
+    ray_node = current_node()
+
     def report(event, **fields):
         try:
-            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()), **fields})
+            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()),
+                              "ray_node": ray_node, **fields})
         except Exception:  # progress reporting must never fail a stage
             pass
 
@@ -221,6 +224,16 @@ def _open_log(graph: Graph, store: Store, steps: dict, stream, **fields) -> Even
 
 def _log_cached(log: EventLog, node, manifest: dict) -> None:
     log.emit("cached", node.id, key=node.key, seconds=manifest["timings"]["seconds"], from_run=manifest["run"])
+
+
+def _finished(node, manifest: dict) -> dict:
+    """The fields of a `finished` event: where the stage ran (`ray_node`), and where its own tasks ran
+    (`task_nodes`, Ray node id -> tasks, for stages that fan out and report it in their metrics: ingest)."""
+    fields = {"key": node.key, "build": manifest["build"], "ray_node": manifest.get("ray_node", ""),
+              **manifest["timings"]}
+    if isinstance(manifest.get("metrics", {}).get("task_nodes"), dict):
+        fields["task_nodes"] = manifest["metrics"]["task_nodes"]
+    return fields
 
 
 def _drain(queue: Queue) -> list:
