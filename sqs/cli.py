@@ -19,6 +19,7 @@ stop`, a pod eviction; handled like Ctrl-C, the event log is finished and upload
 
 import argparse
 import json
+import shutil
 import signal
 import sys
 
@@ -67,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "samples.parquet, quarantine.parquet and manifest.json under --out.")
     p.add_argument("--source", required=True, help="dataset root (mcap: a folder of .mcap files, or one)")
     p.add_argument("--format", required=True, choices=["nuscenes", "mmdet3d", "mcap"])
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder, or a URI such as s3://BUCKET/dataset (written "
+                   "under $SQS_SCRATCH, then uploaded with manifest.json last)")
     p.add_argument("--image-size", type=image_size, default=(256, 704), metavar="HxW", help="shard images (256x704)")
     p.add_argument("--shard-size", type=positive_int, default=32, help="samples per shard (32)")
     p.add_argument("--workers", type=positive_int, default=None, help="shard tasks at once (default: the CPUs)")
@@ -196,26 +198,65 @@ def cmd_synth(args, stages=None) -> int:
 
 
 def cmd_ingest(args, stages=None) -> int:
+    """`--out DIR` writes in place; `--out s3://BUCKET/x` (any URI a run root takes) writes into a local folder
+    under $SQS_SCRATCH, then uploads it with manifest.json last (cache.Store.upload_folder)."""
+    import hashlib
     from pathlib import Path
 
     from sqs.data.ingest import ingest
+    from sqs.pipeline.cache import scratch_root
     from sqs.pipeline.lock import FileLock, describe
 
+    store = None
+    if "://" in args.out:
+        store = _store_for_out(args.out)
+        local = scratch_root() / "ingest-out" / hashlib.sha256(args.out.encode()).hexdigest()[:16]
+    else:
+        local = Path(args.out)
     # One writer per output folder: a second `sqs ingest --out` on it waits (the pipeline's ingest stage takes
-    # its key's lock the same way).
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    lock = FileLock.at(Path(args.out) / ".lock", run_id=f"sqs-ingest-{args.format}")
+    # its key's lock the same way). For a URI the lock is on this machine's folder: one machine per URI.
+    local.mkdir(parents=True, exist_ok=True)
+    lock = FileLock.at(local / ".lock", run_id=f"sqs-ingest-{args.format}")
     lock.acquire(on_wait=lambda h: print(f"sqs ingest: {args.out} is being written by {describe(h)}; waiting",
                                          file=sys.stderr, flush=True))
     try:
         # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
         # --strict once everything is written if anything was quarantined.
         _init_ray()
-        ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
-               workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version)
+        ingest(args.source, args.format, local / "out" if store else local, image_size=args.image_size,
+               shard_size=args.shard_size, workers=args.workers, strict=args.strict,
+               occupancy_root=args.occupancy_root, version=args.version)
+        if store is not None:
+            store.upload_folder(local / "out", store.base)
+            print(f"sqs ingest: uploaded to {args.out} (manifest.json last)", file=sys.stderr)
     finally:
         lock.release()
+    if store is not None:
+        shutil.rmtree(local, ignore_errors=True)  # kept on failure: a rerun writes only the missing shards
     return 0
+
+
+def _store_for_out(uri: str):
+    """The Store of an `--out` URI, or a PipelineError (exit 2) saying why it cannot be written."""
+    import pyarrow.fs as pafs
+
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.graph import PipelineError
+
+    try:
+        store = Store.from_uri(uri)
+    except Exception as e:  # an unknown protocol, a malformed URI, a missing fsspec backend
+        raise PipelineError(f"--out {uri}: not a filesystem this machine can write ({type(e).__name__}: {e})")
+    if "/" not in store.base.strip("/"):  # replacing a bucket's root would delete the whole bucket
+        raise PipelineError(f"--out {uri}: name a folder inside the bucket, e.g. {uri.rstrip('/')}/dataset")
+    bucket = store.base.strip("/").split("/")[0]
+    try:  # before the ingest, not after it: a missing bucket, missing credentials, no network
+        found = store.fs.get_file_info(bucket).type != pafs.FileType.NotFound
+    except OSError as e:
+        raise RuntimeError(f"--out {uri}: cannot reach the store ({e})") from e
+    if not found and not store.is_local:
+        raise RuntimeError(f"--out {uri}: cannot reach the store: there is no bucket {bucket!r}")
+    return store
 
 
 def cmd_convert_mcap(args, stages=None) -> int:
@@ -239,13 +280,14 @@ def cmd_export_mcap(args, stages=None) -> int:
 
 def cmd_run(args, stages=None) -> int:
     from sqs.pipeline.cache import Store
-    from sqs.pipeline.executor import run_pipeline
+    from sqs.pipeline.executor import plan, run_pipeline
     from sqs.pipeline.graph import load
 
     graph = load(args.pipeline, args.set, stages, root=args.root)
     store = Store.from_uri(graph.root)
     graph.select(args.only + args.force)  # a wrong stage name is bad usage, before Ray starts
-    _init_ray()
+    if None in plan(graph, store, args.only, args.force).values():  # a run of cache hits needs no Ray
+        _init_ray()
     signal.signal(signal.SIGTERM, _on_sigterm)
     result = run_pipeline(graph, store, stages=stages, only=args.only, force=args.force,
                           lock_timeout_s=args.lock_timeout)

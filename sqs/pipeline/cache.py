@@ -107,6 +107,12 @@ class Store:
         """Human- and tool-readable address of a stage output (a local path or a URI)."""
         return f"{self.uri.rstrip('/')}/{stage}/{key}"
 
+    def address(self, path: str) -> str:
+        """A path in `self.fs` under the root as users name it: `s3://bucket/runs/...` for `bucket/runs/...`."""
+        if self.is_local or not path.startswith(self.base):
+            return path
+        return self.uri.rstrip("/") + path[len(self.base):]
+
     def run_path(self, run_id: str, *parts: str) -> str:
         """`<root>/_runs/<run_id>/...`: a run's event log and its stages' logs."""
         return self.path(RUNS, run_id, *parts)
@@ -206,16 +212,9 @@ class Store:
             (folder / MANIFEST).write_text(text)
             _replace_dir(folder, Path(self.path(stage, key)))
         else:
-            dest = self.path(stage, key)
-            if self.exists(dest):  # a forced rerun or a half-uploaded folder: the old manifest goes first
-                if self.exists(self.path(stage, key, MANIFEST)):
-                    self.fs.delete_file(self.path(stage, key, MANIFEST))
-                self.fs.delete_dir(dest)
-            self.fs.create_dir(dest, recursive=True)
-            pafs.copy_files(str(folder), dest, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs)
-            self.write_text(self.path(stage, key, MANIFEST), text)
-            # Keep the local copy as this machine's input cache for the stages downstream.
             (folder / MANIFEST).write_text(text)
+            self.upload_folder(folder, self.path(stage, key))
+            # Keep the local copy as this machine's input cache for the stages downstream.
             _replace_dir(folder, self.scratch / "inputs" / stage / key)
         work = self.work_path(stage, key)
         if self.exists(work):
@@ -228,6 +227,28 @@ class Store:
         self.fs.create_dir(parent, recursive=True)
         with self.fs.open_output_stream(path) as f:
             f.write(text.encode())
+
+    def upload_folder(self, folder: Path, dest: str, last: str = MANIFEST) -> None:
+        """Copy local `folder` to `dest` in the root, replacing what is there, with `folder/last` uploaded after
+        everything else: a reader that finds `last` finds every other file too. The old `last` is deleted
+        first, so a half-replaced folder never carries a manifest."""
+        if self.exists(dest):
+            if self.exists(f"{dest}/{last}"):
+                self.fs.delete_file(f"{dest}/{last}")
+            self.fs.delete_dir(dest)
+        self.fs.create_dir(dest, recursive=True)
+        held = folder / last
+        aside = folder.with_name(f".{folder.name}-{last}-{uuid.uuid4().hex[:8]}")
+        if held.exists():
+            os.rename(held, aside)  # out of the tree copied in bulk
+        try:
+            pafs.copy_files(str(folder), dest, source_filesystem=pafs.LocalFileSystem(),
+                            destination_filesystem=self.fs)
+            if aside.exists():
+                self.upload(aside, f"{dest}/{last}")
+        finally:
+            if aside.exists():
+                os.rename(aside, held)
 
     def upload(self, local: Path, path: str) -> None:
         """Copy one local file to `path` in the root (logs, event logs)."""

@@ -31,7 +31,7 @@ class RunResult:
     run_id: str
     manifests: dict  # node id -> manifest, for every node the run needed
     states: dict  # node id -> "cached" | "finished"
-    events: str  # the event log, in the run root
+    events: str  # the event log, in the run root (a local path, or a URI such as s3://bucket/runs/_runs/...)
 
 
 class StageFailed(RuntimeError):
@@ -155,7 +155,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
         store.upload(log.path, store.run_path(run_id, "events.jsonl"))
     if errors:
         raise StageFailed(errors, {n: store.run_path(run_id, "logs", f"{n}.log") for n in errors}, run_id)
-    return RunResult(run_id, manifests, states, store.run_path(run_id, "events.jsonl"))
+    return RunResult(run_id, manifests, states, store.address(store.run_path(run_id, "events.jsonl")))
 
 
 def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None,
