@@ -1,11 +1,16 @@
 # The image of every node of the KubeRay cluster: Ray 2.61 (Python 3.11, CUDA) with sqs installed, its
 # pipelines and dataset cards at /home/ray/sqs.
 #   docker build -f cluster/Dockerfile -t REGISTRY/sqs:0.1.0 .
-#   docker push REGISTRY/sqs:0.1.0      # then put that name in cluster/raycluster.yaml and cluster/rayjob.yaml
+#   docker push REGISTRY/sqs:0.1.0      # prints the digest: put REGISTRY/sqs@sha256:<digest> in
+#                                       # cluster/raycluster.yaml and cluster/rayjob.yaml (cluster/README.md)
+# The dependencies are installed at the versions in cluster/constraints.txt (those the tests passed with); the
+# image runs as the base image's non-root `ray` user (uid 1000, group 100), as the manifests' securityContext asks.
 FROM rayproject/ray:2.61.0-py311-gpu
 WORKDIR /home/ray/sqs
 COPY --chown=ray:users pyproject.toml README.md ./
+COPY --chown=ray:users cluster/constraints.txt ./cluster/
 COPY --chown=ray:users sqs ./sqs
 COPY --chown=ray:users pipelines ./pipelines
 COPY --chown=ray:users datasets ./datasets
-RUN pip install --no-cache-dir -e .
+RUN pip install --no-cache-dir -c cluster/constraints.txt -e .
+USER ray

@@ -29,15 +29,25 @@ docker:
     - --shm-size=16g
     - -v /mnt/shared:/mnt/shared
 
-setup_commands:
-  - pip install -q "zarr>=3.0" "opencv-python-headless>=4.9" "mcap>=1.2" "torch>=2.4" "pyarrow>=15"
-  - mkdir -p /mnt/shared/runs /mnt/shared/scratch
+# The checkout `ray up` runs from, copied to every node and installed with the pinned versions.
+file_mounts:
+  /home/ray/sqs: .
+rsync_exclude: [".git", ".venv*", "runs", "out", "**/*.zarr", "**/__pycache__"]
 
-# The head only schedules (0 CPUs), as on AWS; drop --num-cpus=0 to let it run stages too.
+# The shared filesystem must be writable by group 100 (`users`, the group of the image's `ray` user), not by
+# everyone: `chgrp 100 /mnt/shared && chmod 2775 /mnt/shared` once, on the file server.
+setup_commands:
+  - pip install -q -c /home/ray/sqs/cluster/constraints.txt /home/ray/sqs
+  - umask 0002 && mkdir -p /mnt/shared/runs /mnt/shared/scratch
+
+# The head only schedules (0 CPUs), as on AWS; drop --num-cpus=0 to let it run stages too. Workers advertise
+# `sqs_worker`, which 0-CPU stage tasks ask for (sqs/pipeline/resources.py), so those stay off the head.
 head_start_ray_commands:
   - ray stop
-  - ulimit -n 65536; SQS_SCRATCH=/mnt/shared/scratch ray start --head --port=6379 --num-cpus=0 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=0.0.0.0
+  - ulimit -n 65536; umask 0002; SQS_SCRATCH=/mnt/shared/scratch SQS_WORKER_RESOURCE=sqs_worker ray start --head --port=6379 --num-cpus=0 --autoscaling-config=~/ray_bootstrap_config.yaml --dashboard-host=0.0.0.0
 
 worker_start_ray_commands:
   - ray stop
-  - ulimit -n 65536; SQS_SCRATCH=/mnt/shared/scratch ray start --address=$RAY_HEAD_IP:6379
+  - >-
+    ulimit -n 65536; umask 0002; SQS_SCRATCH=/mnt/shared/scratch SQS_WORKER_RESOURCE=sqs_worker
+    ray start --address=$RAY_HEAD_IP:6379 --resources='{"sqs_worker": 1000}'

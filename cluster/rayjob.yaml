@@ -16,6 +16,7 @@ spec:
   runtimeEnvYAML: |
     env_vars:
       SQS_SCRATCH: /mnt/shared/scratch
+      SQS_WORKER_RESOURCE: sqs_worker
   shutdownAfterJobFinishes: true
   ttlSecondsAfterFinished: 3600
   activeDeadlineSeconds: 259200  # 3 days
@@ -32,15 +33,17 @@ spec:
           dashboard-host: "0.0.0.0"
         template:
           spec:
+            securityContext: {runAsNonRoot: true, runAsUser: 1000, runAsGroup: 100, fsGroup: 100}  # the image's `ray` user, group `users`
             containers:
               - name: ray-head
-                image: REGISTRY/sqs:0.1.0  # built from cluster/Dockerfile
-                ports:
+                image: REGISTRY/sqs@sha256:0000000000000000000000000000000000000000000000000000000000000000  # cluster/README.md: pin by digest
+                securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
+                ports:  # the GCS and the dashboard (job submission); no Ray Client port (10001): nothing here uses it
                   - {containerPort: 6379, name: gcs-server}
                   - {containerPort: 8265, name: dashboard}
-                  - {containerPort: 10001, name: client}
                 env:
                   - {name: SQS_SCRATCH, value: /mnt/shared/scratch}
+                  - {name: SQS_WORKER_RESOURCE, value: sqs_worker}  # the driver asks it before any worker has started
                 resources:
                   requests: {cpu: "4", memory: 16Gi}
                   limits: {cpu: "4", memory: 16Gi}
@@ -49,19 +52,25 @@ spec:
             volumes:
               - name: shared
                 persistentVolumeClaim: {claimName: sqs-shared}
+      # Workers advertise `sqs_worker`, which stage tasks that ask no CPU (ingest, export, the Ray Train launchers)
+      # ask for, so those never land on the head (sqs/pipeline/resources.py).
       workerGroupSpecs:
         - groupName: cpu  # ingest: one shard task per core
           replicas: 0
           minReplicas: 0
           maxReplicas: 8
-          rayStartParams: {}
+          rayStartParams:
+            resources: '"{\"sqs_worker\": 1000}"'
           template:
             spec:
+              securityContext: {runAsNonRoot: true, runAsUser: 1000, runAsGroup: 100, fsGroup: 100}
               containers:
                 - name: ray-worker
-                  image: REGISTRY/sqs:0.1.0
+                  image: REGISTRY/sqs@sha256:0000000000000000000000000000000000000000000000000000000000000000
+                  securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
                   env:
                     - {name: SQS_SCRATCH, value: /mnt/shared/scratch}
+                    - {name: SQS_WORKER_RESOURCE, value: sqs_worker}
                   resources:
                     requests: {cpu: "16", memory: 64Gi}
                     limits: {cpu: "16", memory: 64Gi}
@@ -73,18 +82,24 @@ spec:
                   persistentVolumeClaim: {claimName: sqs-shared}
                 - name: dshm
                   emptyDir: {medium: Memory}
-        - groupName: gpu  # pre-training and fine-tuning: one Ray Train worker per GPU
+        # Pre-training and fine-tuning: one Ray Train worker per GPU pod. The nuScenes pipelines train on 8 GPUs
+        # (num_workers = 8, 4 CPUs each): 8 pods hold one run, 16 let the scratch and sqs branches train side by side.
+        - groupName: gpu
           replicas: 0
           minReplicas: 0
-          maxReplicas: 4
-          rayStartParams: {}
+          maxReplicas: 16
+          rayStartParams:
+            resources: '"{\"sqs_worker\": 1000}"'
           template:
             spec:
+              securityContext: {runAsNonRoot: true, runAsUser: 1000, runAsGroup: 100, fsGroup: 100}
               containers:
                 - name: ray-worker
-                  image: REGISTRY/sqs:0.1.0
+                  image: REGISTRY/sqs@sha256:0000000000000000000000000000000000000000000000000000000000000000
+                  securityContext: {allowPrivilegeEscalation: false, capabilities: {drop: [ALL]}}
                   env:
                     - {name: SQS_SCRATCH, value: /mnt/shared/scratch}
+                    - {name: SQS_WORKER_RESOURCE, value: sqs_worker}
                   resources:
                     requests: {cpu: "8", memory: 64Gi, nvidia.com/gpu: "1"}
                     limits: {cpu: "8", memory: 64Gi, nvidia.com/gpu: "1"}
