@@ -2,7 +2,8 @@
 # Submit `sqs run PIPELINE.toml ...` to a running Ray cluster as a Ray job, shipping this checkout as the
 # job's working directory (so the cluster runs exactly the code you have here).
 #
-#   cluster/submit.sh [--address URL] [--k8s-secret NAME] [--no-wait] [--dry-run] PIPELINE.toml [sqs run options]
+#   cluster/submit.sh [--address URL] [--k8s-secret NAME] [--cluster-file FILE] [--no-check] [--no-wait] [--dry-run]
+#                     PIPELINE.toml [sqs run options]
 #   cluster/submit.sh pipelines/smoke.toml --root /mnt/shared/runs --set ingest.shard_size=16
 #
 # Address: --address, else $RAY_API_SERVER_ADDRESS, else $RAY_ADDRESS, else http://127.0.0.1:8265 (the
@@ -12,20 +13,30 @@
 # else the file $RAY_AUTH_TOKEN_PATH, else ~/.ray/auth_token. A cluster started with `ray up` has this machine's
 # ~/.ray/auth_token (the launcher ships it), so nothing more is needed. For KubeRay, --k8s-secret NAME reads the
 # token from the cluster's secret (key auth_token). A cluster started with RAY_AUTH_MODE=disabled needs
-# RAY_AUTH_MODE=disabled here too.
+# RAY_AUTH_MODE=disabled here too. A cluster that refuses the token is reported as
+#   submit.sh: the cluster at URL refused the auth token; run 'ray get-auth-token' on its head ...
+# with exit status 3, before anything is submitted.
 #
-# Needs `ray[default]` on this machine (the job client). Exit status: ray job submit's; 2 on bad usage.
+# Resources: before submitting, `sqs capacity` checks what the pipeline asks (with these sqs run options: stage
+# tasks, Ray Train workers) against the cluster's live nodes, or with --cluster-file FILE (cluster/aws.yaml,
+# cluster/raycluster.yaml) against the most an autoscaling cluster can start; it names every ask that does not
+# fit and exits 4 without submitting. --no-check skips it.
+#
+# Needs `ray[default]` on this machine (the job client) and the project's dependencies (pip install -e .) for
+# the check. Exit status: ray job submit's; 2 on bad usage, 3 token refused, 4 resources missing.
 set -euo pipefail
 
 usage() { awk 'NR == 1 { next } /^#/ { sub(/^# ?/, ""); print; next } { exit }' "$0"; }
 die() { echo "submit.sh: $*" >&2; exit 2; }
 
 address="${RAY_API_SERVER_ADDRESS:-${RAY_ADDRESS:-http://127.0.0.1:8265}}"
-secret="" wait_flag="" dry_run=0
+secret="" wait_flag="" dry_run=0 check=1 cluster_file=""
 while [[ $# -gt 0 ]]; do
   case "$1" in
     --address) [[ $# -ge 2 ]] || die "--address needs a URL"; address="$2"; shift 2 ;;
     --k8s-secret) [[ $# -ge 2 ]] || die "--k8s-secret needs a secret name"; secret="$2"; shift 2 ;;
+    --cluster-file) [[ $# -ge 2 ]] || die "--cluster-file needs a file"; cluster_file="$(cd "$(dirname "$2")" && pwd -P)/$(basename "$2")"; shift 2 ;;
+    --no-check) check=0; shift ;;
     --no-wait) wait_flag="--no-wait"; shift ;;
     --dry-run) dry_run=1; shift ;;
     -h|--help) usage; exit 0 ;;
@@ -76,9 +87,30 @@ cmd=(ray job submit --address "$address" --working-dir . --submission-id "$submi
 [[ -n "$wait_flag" ]] && cmd+=("$wait_flag")
 cmd+=(-- python -m sqs.cli run "$pipeline" "$@")
 
+check_cmd=("${PYTHON:-python}" -m sqs.cli capacity --address "$address" "$pipeline" "$@")
+[[ -n "$cluster_file" ]] && check_cmd+=(--cluster-file "$cluster_file")
+
 if [[ $dry_run -eq 1 ]]; then
+  [[ $check -eq 1 ]] && { printf '# check: '; printf '%q ' "${check_cmd[@]}"; echo; }
   printf '%q ' "${cmd[@]}"; echo
   exit 0
+fi
+if [[ $check -eq 1 ]]; then
+  set +e
+  "${check_cmd[@]}"
+  rc=$?
+  set -e
+  case $rc in
+    0) ;;
+    3) echo "submit.sh: the cluster at $address refused the auth token; run 'ray get-auth-token' on its head and" \
+            "put the token in RAY_AUTH_TOKEN, RAY_AUTH_TOKEN_PATH or ~/.ray/auth_token (KubeRay: --k8s-secret NAME)" >&2
+       exit 3 ;;
+    4) echo "submit.sh: not submitted: the cluster lacks what the pipeline asks (above); --cluster-file FILE checks" \
+            "an autoscaling cluster against the most it can start, --no-check submits anyway" >&2
+       exit 4 ;;
+    *) echo "submit.sh: could not check the cluster's resources (above); --no-check submits without the check" >&2
+       exit 1 ;;
+  esac
 fi
 echo "submit.sh: job $submission_id to $address; follow: ray job logs -f --address $address $submission_id" >&2
 exec "${cmd[@]}"

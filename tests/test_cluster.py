@@ -1,5 +1,7 @@
 """cluster/: launcher YAMLs against the schema inside Ray, KubeRay manifests against the operator's required
-fields, and the submit wrapper's command line (dry run: no cluster here)."""
+fields, what the deployable files promise (pinned installs, capacity for the nuScenes pipelines, pods that run
+as non-root, a root no one but the group writes, images by digest), and the submit wrapper's command line
+(dry run; tests/test_cluster_submit.py submits for real)."""
 
 import copy
 import os
@@ -12,6 +14,11 @@ import pytest
 import ray
 import yaml
 from ray.autoscaler._private.util import prepare_config, validate_config
+
+from sqs.pipeline.capacity import check, file_nodes
+from sqs.pipeline.constraints import closure
+from sqs.pipeline.graph import load
+from sqs.pipeline.resources import WORKER_RESOURCE
 
 CLUSTER = Path(__file__).resolve().parents[1] / "cluster"
 REPO = CLUSTER.parent
@@ -78,7 +85,7 @@ def test_kuberay_manifests_carry_the_fields_the_operator_requires(name, kind):
     assert spec["authOptions"]["mode"] == "token"
     assert spec["headGroupSpec"]["rayStartParams"]["num-cpus"] == "0"
     head = spec["headGroupSpec"]["template"]["spec"]["containers"]
-    assert head and head[0]["image"] and {p["containerPort"] for p in head[0]["ports"]} >= {6379, 8265, 10001}
+    assert head and head[0]["image"] and {p["containerPort"] for p in head[0]["ports"]} == {6379, 8265}
     groups = spec["workerGroupSpecs"]
     assert all(set(g) <= WORKER_GROUP and g["groupName"] for g in groups)
     assert all(g["minReplicas"] <= g["replicas"] <= g["maxReplicas"] for g in groups)
@@ -140,3 +147,87 @@ def test_submit_takes_the_address_from_the_environment_and_checks_its_arguments(
     assert submit("--dry-run", "/etc/hostname").returncode == 2  # outside the working dir the job ships
     assert submit("--frobnicate", "x.toml").returncode == 2
     assert submit("--help").returncode == 0
+
+
+def pods(spec):
+    return [spec["headGroupSpec"], *spec["workerGroupSpecs"]]
+
+
+@pytest.mark.parametrize("name", ["raycluster.yaml", "rayjob.yaml"])
+def test_kuberay_pods_run_as_non_root_without_privilege_escalation_on_an_image_pinned_by_digest(name):
+    (doc,) = kube(name)
+    for pod in pods(cluster_spec(doc)):
+        spec = pod["template"]["spec"]
+        assert spec["securityContext"]["runAsNonRoot"] is True and spec["securityContext"]["runAsUser"] != 0
+        assert spec["securityContext"]["fsGroup"] == spec["securityContext"]["runAsGroup"]  # the shared volume
+        for container in spec["containers"]:
+            assert container["securityContext"]["allowPrivilegeEscalation"] is False
+            assert container["securityContext"]["capabilities"]["drop"] == ["ALL"]
+            assert re.fullmatch(r"\S+@sha256:[0-9a-f]{64}", container["image"]), container["image"]
+
+
+@pytest.mark.parametrize("name", ["aws.yaml", "raycluster.yaml", "rayjob.yaml"])
+@pytest.mark.parametrize("pipeline", ["nuscenes-occupancy.toml", "nuscenes-detection.toml", "smoke.toml"])
+def test_the_cluster_files_can_hold_what_the_pipelines_ask(name, pipeline):
+    nodes = file_nodes(CLUSTER / name)
+    assert check(load(REPO / "pipelines" / pipeline), nodes) == []
+    # ... with the GPUs for one 8-GPU training run, and only on workers: the worker-only resource too.
+    assert sum(n.get("GPU", 0) for n in nodes) >= 8
+    assert WORKER_RESOURCE not in nodes[0] and all(WORKER_RESOURCE in n for n in nodes[1:])
+
+
+def test_the_capacity_check_names_what_a_smaller_cluster_lacks(tmp_path):
+    raw = launcher("aws.yaml")
+    raw["available_node_types"]["gpu"]["max_workers"] = 1  # 4 GPUs
+    (tmp_path / "small.yaml").write_text(yaml.safe_dump(raw))
+    lines = check(load(REPO / "pipelines" / "nuscenes-occupancy.toml"), file_nodes(tmp_path / "small.yaml"))
+    assert [line.split(":")[0] for line in lines] == ["pretrain", "finetune_occupancy[scratch]",
+                                                      "finetune_occupancy[sqs]"]
+    assert all("8 x {CPU 4, GPU 1} (Ray Train workers): room for 4; the cluster has CPU 304, GPU 4 in all, "
+               "at most CPU 48, GPU 4 on one node" in line for line in lines), lines
+
+
+def test_nodes_install_the_project_with_the_pinned_constraints_and_keep_the_root_group_writable():
+    pins = dict(line.split("==") for line in (CLUSTER / "constraints.txt").read_text().splitlines()
+                if line and not line.startswith("#"))
+    import tomllib
+
+    needed = closure(tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"])
+    assert set(needed) <= set(pins), set(needed) - set(pins)  # every package the project needs is pinned
+    assert {"mcap-protobuf-support", "foxglove-schemas-protobuf", "ray", "torch"} <= set(pins)
+    assert pins["ray"] == ray.__version__
+    for name in ("aws.yaml", "local.yaml"):
+        raw = launcher(name)
+        setup = " ".join(raw["setup_commands"])
+        assert "pip install -q -c /home/ray/sqs/cluster/constraints.txt /home/ray/sqs" in setup
+        assert raw["file_mounts"]["/home/ray/sqs"] == "."
+        everything = yaml.safe_dump(raw)
+        assert "1777" not in everything and "a+w" not in everything
+    assert "chmod 2775 /mnt/shared" in " ".join(launcher("aws.yaml")["initialization_commands"])
+    docker = (CLUSTER / "Dockerfile").read_text()
+    assert "COPY --chown=ray:users cluster/constraints.txt" in docker
+    assert "pip install --no-cache-dir -c cluster/constraints.txt -e ." in docker and "\nUSER ray" in docker
+
+
+def test_workers_and_only_workers_advertise_the_worker_resource_in_the_local_launcher():
+    raw = launcher("local.yaml")
+    assert "--resources" not in " ".join(raw["head_start_ray_commands"])
+    assert f'--resources=\'{{"{WORKER_RESOURCE}": 1000}}\'' in " ".join(raw["worker_start_ray_commands"])
+    assert all(f"SQS_WORKER_RESOURCE={WORKER_RESOURCE}" in c for c in raw["head_start_ray_commands"][1:])
+
+
+def test_zero_cpu_stage_tasks_ask_the_worker_resource_only_where_the_cluster_uses_it(monkeypatch):
+    from sqs.pipeline.resources import TaskResources, worker_resource_in_use
+
+    monkeypatch.delenv("SQS_WORKER_RESOURCE", raising=False)
+    assert worker_resource_in_use({"CPU": 2.0}) == ""  # a laptop, the test suite's one-node Ray
+    assert worker_resource_in_use({"CPU": 2.0, WORKER_RESOURCE: 2000.0}) == WORKER_RESOURCE
+    monkeypatch.setenv("SQS_WORKER_RESOURCE", WORKER_RESOURCE)  # the head of an autoscaler with no worker yet
+    assert worker_resource_in_use({"CPU": 0.0}) == WORKER_RESOURCE
+    monkeypatch.setenv("SQS_WORKER_RESOURCE", "")  # turned off
+    assert worker_resource_in_use({WORKER_RESOURCE: 1000.0}) == ""
+    ingest = TaskResources(num_cpus=0, resources={"big_disk": 1})
+    assert ingest.task_options(False, WORKER_RESOURCE)["resources"] == {"big_disk": 1, WORKER_RESOURCE: 0.001}
+    assert TaskResources().task_options(True, WORKER_RESOURCE)["resources"] == {WORKER_RESOURCE: 0.001}
+    assert "resources" not in TaskResources().task_options(False, WORKER_RESOURCE)  # 1 CPU: never on a 0-CPU head
+    assert "resources" not in TaskResources(num_cpus=0).task_options(False, "")
