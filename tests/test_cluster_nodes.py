@@ -9,6 +9,7 @@ would clash with the session's `ray_session`. The script is the run's driver and
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -110,6 +111,7 @@ def main(out: Path) -> None:
     finally:
         ray.shutdown()
         cluster.shutdown()
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def placement_run(root: Path) -> dict:
