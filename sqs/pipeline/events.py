@@ -5,8 +5,10 @@ Every event is one JSON object per line in `<root>/_runs/<run_id>/events.jsonl`:
 `from_run`: also an output another run published while this one waited for its lock), `waiting` (with `holder`
 and `holder_run`: the stage's lock is held by another run), `started`, `finished` (with `started`, `finished`,
 `seconds`, `key`, `build`), `failed` (with `error`), `skipped` (an upstream failed), and `run_finished` /
-`run_failed` / `run_interrupted` (Ctrl-C or SIGTERM, with `pending`). Only the driver writes the file; stage
-tasks report `started` and `waiting` through the executor.
+`run_failed` / `run_interrupted` (Ctrl-C or SIGTERM, with `pending`). `started`, `waiting` and `finished` name
+the Ray node the stage task ran on (`ray_node`, hex id; "" outside Ray), and `finished` of a stage that fans out
+into its own tasks adds where those ran (`task_nodes`: Ray node id -> tasks; ingest's shard tasks). Only the
+driver writes the file; stage tasks report `started` and `waiting` through the executor.
 """
 
 import json
