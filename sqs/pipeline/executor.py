@@ -101,7 +101,8 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             states[node_id] = "cached"
             _log_cached(log, node, manifest)
             continue
-        task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None, worker))
+        options = node.resources.task_options(node.train is not None, worker)
+        task = _stage_task.options(name=f"sqs:{node_id}", **options)
         refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
                                     node.id not in forced, lock_timeout_s, list(node.inputs),
                                     *[refs[up] for up in node.inputs.values()])

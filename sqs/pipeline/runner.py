@@ -85,7 +85,8 @@ def _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, l
             "stage": node.stage, "node": node.id, "kind": node.kind, "key": node.key, "variant": node.variant,
             "params": node.params, "inputs": {name: m["key"] for name, m in inputs.items()},
             "input_builds": builds, "code": node.code, "data": node.data,
-            "metrics": metrics, "run": run_id, "host": socket.gethostname(), "ray_node": current_node(), "versions": package_versions(),
+            "metrics": metrics, "run": run_id, "host": socket.gethostname(), "ray_node": current_node(),
+            "versions": package_versions(),
             "timings": {"started": started, "finished": finished, "seconds": round(finished - started, 3)},
         }
         lock.check()  # taken over meanwhile (a heartbeat that looked stale): the new holder publishes
