@@ -115,6 +115,7 @@ def test_submit_runs_the_smoke_pipeline_as_a_job_and_its_outputs_read_back_from_
     url, env, tmp = head
     root = tmp / "runs"  # on this machine, which is the whole cluster: the "shared" root
     done = submit(env, url, str(REPO / "pipelines" / "smoke.toml"), "--root", str(root), *SMALL)
+    (tmp / "job.out").write_text(done.stdout + done.stderr)  # kept with pytest's temporary folders
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "smoke: fits the live nodes of" in done.stdout
     assert f"smoke: 2 stage(s) computed, 0 cached; outputs in {root}" in done.stdout  # the driver's last line
