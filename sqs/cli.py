@@ -332,6 +332,8 @@ def cmd_capacity(args, stages=None) -> int:
                       file=sys.stderr)
                 return 3
             raise RuntimeError(f"cannot read the resources of the cluster at {args.address}: {e}") from e
+        if not nodes:
+            raise RuntimeError(f"the cluster at {args.address} reports no live node yet (still starting?)")
     lines = check(graph, nodes, args.only)
     if lines:
         print(f"sqs capacity: {graph.name} asks more than {where} ({len(nodes)} nodes) hold:", file=sys.stderr)

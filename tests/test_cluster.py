@@ -231,3 +231,14 @@ def test_zero_cpu_stage_tasks_ask_the_worker_resource_only_where_the_cluster_use
     assert TaskResources().task_options(True, WORKER_RESOURCE)["resources"] == {WORKER_RESOURCE: 0.001}
     assert "resources" not in TaskResources().task_options(False, WORKER_RESOURCE)  # 1 CPU: never on a 0-CPU head
     assert "resources" not in TaskResources(num_cpus=0).task_options(False, "")
+
+
+def test_a_bundle_asking_nothing_fits_and_a_gang_must_fit_node_by_node():
+    from sqs.pipeline.capacity import Ask, missing, placeable
+
+    nodes = [{"CPU": 8, "GPU": 1}, {"CPU": 8, "GPU": 1}, {"CPU": 3, "GPU": 2}]
+    assert placeable({"CPU": 4, "GPU": 1}, nodes) == 2  # the third node has GPUs but too few CPUs for one
+    assert missing([Ask("x", "stage task", {}, 1)], nodes) == []
+    (line,) = missing([Ask("t", "Ray Train workers", {"CPU": 4, "GPU": 1}, 3)], nodes)
+    assert line == ("t: 3 x {CPU 4, GPU 1} (Ray Train workers): room for 2; the cluster has CPU 19, GPU 4 in all, "
+                    "at most CPU 8, GPU 2 on one node")

@@ -75,6 +75,7 @@ def head(tmp_path_factory):
     url = f"http://127.0.0.1:{dash}"
     try:
         _wait_for_dashboard(url, proc, tmp / "head.log")
+        _wait_for_the_node(url, env)
         yield url, env, tmp
     finally:
         proc.send_signal(signal.SIGTERM)  # `ray start --block` stops the processes it started
@@ -103,6 +104,16 @@ def _wait_for_dashboard(url: str, proc, log: Path, timeout: float = 180) -> None
         except OSError:
             time.sleep(0.5)
     raise TimeoutError(f"no dashboard at {url} after {timeout} s:\n{log.read_text()[-3000:]}")
+
+
+def _wait_for_the_node(url: str, env: dict, timeout: float = 120) -> None:
+    """The dashboard answers before the head's node is registered in it."""
+    probe = ("import sys; from ray.util.state import list_nodes; "
+             "sys.exit(0 if any(n.state == 'ALIVE' for n in list_nodes(address=sys.argv[1])) else 1)")
+    deadline = time.time() + timeout
+    while subprocess.run([sys.executable, "-c", probe, url], env=env, capture_output=True).returncode != 0:
+        assert time.time() < deadline, f"no live node at {url} after {timeout} s"
+        time.sleep(1)
 
 
 def submit(env, url, *args, extra_env=None, timeout=400):

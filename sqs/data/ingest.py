@@ -229,7 +229,11 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
                 results[i] = ray.get(ref)
             except Exception as e:
                 raise RuntimeError(f"ingest: writing shard {names[i]} failed: {e}") from e
-        tracker.update(done + ray.get(counter.value.remote()) if counter else done)
+        if counter is not None:
+            try:
+                tracker.update(done + ray.get(counter.value.remote()))
+            except ray.exceptions.RayError:  # lost with its node: progress lines stop, the shards go on
+                counter = None
     return results, sum(1 for r in results if r["skipped"])
 
 
@@ -297,9 +301,14 @@ class _LazyCounter:
     _cls = None
 
     def remote(self):
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
         if self._cls is None:
             type(self)._cls = _counter_class()
-        return self._cls.remote()
+        # Beside the task that reads it: a node running only shard tasks can die without taking it along.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
+        return self._cls.options(scheduling_strategy=here).remote()
 
 
 _Counter = _LazyCounter()

@@ -75,6 +75,8 @@ def missing(asks: list[Ask], nodes: list[dict]) -> list[str]:
     """One line per ask the nodes cannot hold, with what they offer instead; [] when everything fits."""
     lines = []
     for ask in asks:
+        if not ask.bundle:  # asks nothing (a 0-CPU task on a cluster without the worker resource): fits anywhere
+            continue
         room = placeable(ask.bundle, nodes)
         if room >= ask.count:
             continue
