@@ -34,7 +34,9 @@ def scenario(tmp_path_factory):
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
     done = subprocess.run([sys.executable, __file__, str(out)], env=env, capture_output=True, text=True,
                           timeout=420)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-6000:]
+    # A killed raylet's dying words (state dumps, log tails) would bury the traceback.
+    said = "\n".join(line for line in done.stderr.splitlines() if "(raylet)" not in line and "state-dump" not in line)
+    assert done.returncode == 0, done.stdout[-3000:] + said[-8000:]
     return json.loads((out / "report.json").read_text()), out
 
 
@@ -104,7 +106,7 @@ def main(out: Path) -> None:
         cluster.wait_for_nodes()
         ray.init(address=cluster.address, log_to_driver=False)
         report = {"head": cluster.head_node.node_id, "node_a": a.node_id, "node_b": b.node_id,
-                  "workers": [a.node_id, b.node_id]}
+                  "workers": [a.node_id, b.node_id], "driver": ray.get_runtime_context().get_node_id()}
         report["placement"] = placement_run(out / "placement")
         report["kill"] = kill_run(out / "kill", cluster, {a.node_id: a, b.node_id: b})
         (out / "report.json").write_text(json.dumps(report, indent=1))

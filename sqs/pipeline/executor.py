@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import ray
 from ray.util.queue import Queue
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
@@ -90,8 +91,10 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     forced |= graph.descendants(forced)
     log = _open_log(graph, store, steps, stream, only=list(only), force=list(force))
     run_id = log.run_id
-    # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none.
-    queue = Queue(actor_options={"num_cpus": 0}) if None in steps.values() else None
+    # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none. It lives on
+    # the driver's node, so that losing a worker node does not take the run's progress reports along.
+    queue = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": NodeAffinitySchedulingStrategy(
+        current_node(), soft=True)}) if None in steps.values() else None
     worker = worker_resource_in_use(ray.cluster_resources()) if queue is not None else ""
     refs, manifests, states = {}, {}, {}
     for node_id, manifest in steps.items():
@@ -113,7 +116,11 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
-            news = [(e.pop("t"), e.pop("event"), e.pop("node"), e) for e in _drain(queue)]
+            try:
+                reports = _drain(queue)
+            except ray.exceptions.RayActorError:  # lost with a node: later `started` events go unreported
+                reports, queue = [], None
+            news = [(e.pop("t"), e.pop("event"), e.pop("node"), e) for e in reports]
             for ref in sorted(ready, key=lambda r: order.index(pending[r])):  # upstream before downstream
                 node = graph.nodes[pending.pop(ref)]
                 try:
@@ -237,8 +244,10 @@ def _finished(node, manifest: dict) -> dict:
     return fields
 
 
-def _drain(queue: Queue) -> list:
+def _drain(queue: Queue | None) -> list:
     """The `started` and `waiting` reports the stage tasks have sent since the last call."""
+    if queue is None:
+        return []
     n = queue.qsize()
     return queue.get_nowait_batch(n) if n else []
 
