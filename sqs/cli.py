@@ -20,6 +20,7 @@ stop`, a pod eviction; handled like Ctrl-C, the event log is finished and upload
 
 import argparse
 import json
+import shutil
 import signal
 import sys
 
@@ -76,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
                                      "samples.parquet, quarantine.parquet and manifest.json under --out.")
     p.add_argument("--source", required=True, help="dataset root (mcap: a folder of .mcap files, or one)")
     p.add_argument("--format", required=True, choices=["nuscenes", "mmdet3d", "mcap"])
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder, or a URI such as s3://BUCKET/dataset (written "
+                   "under $SQS_SCRATCH, then uploaded with manifest.json last)")
     p.add_argument("--image-size", type=image_size, default=(256, 704), metavar="HxW", help="shard images (256x704)")
     p.add_argument("--shard-size", type=positive_int, default=32, help="samples per shard (32)")
     p.add_argument("--workers", type=positive_int, default=None, help="shard tasks at once (default: the CPUs)")
@@ -125,6 +127,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lock-timeout", type=float, default=120.0, metavar="SECONDS",
                    help="take over a stage lock whose heartbeat is older than this (120)")
     p.set_defaults(func=cmd_run)
+
+    p = verbs.add_parser("capacity", help="check a cluster's resources against a pipeline's asks",
+                         description="Compare what the pipeline (with these run options) asks, stage tasks and "
+                                     "Ray Train workers, with the live nodes of the cluster at --address, or "
+                                     "with the most nodes an autoscaling cluster file can start. Exit 0 when "
+                                     "everything fits, 3 when the cluster refuses the auth token, 4 when "
+                                     "something does not fit (each missing ask is named). cluster/submit.sh "
+                                     "runs it before submitting.")
+    pipeline_options(p, positional=True)
+    p.add_argument("--address", default=None, metavar="URL", help="the cluster's dashboard (http://HOST:8265)")
+    p.add_argument("--cluster-file", default=None, metavar="FILE",
+                   help="cluster/aws.yaml or cluster/raycluster.yaml: check against the most nodes it can start")
+    p.add_argument("--only", action="append", default=[], metavar="STAGE", help="as for run")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE", help="as for run (not used)")
+    p.add_argument("--lock-timeout", type=float, default=120.0, help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_capacity)
 
     p = verbs.add_parser("stage", help="run one stage locally, in this process",
                          description="Run one stage in this process (no Ray task for it) on its cached inputs, "
@@ -212,28 +230,72 @@ def cmd_synth(args, stages=None) -> int:
 
 
 def cmd_ingest(args, stages=None) -> int:
+    """`--out DIR` writes in place; `--out s3://BUCKET/x` (any URI a run root takes) writes into a local folder
+    under $SQS_SCRATCH, then uploads it with manifest.json last (cache.Store.upload_folder)."""
+    import hashlib
     from pathlib import Path
 
     from sqs.data.image_codec import DEFAULT_QUALITY
     from sqs.data.ingest import ingest
+    from sqs.pipeline.cache import scratch_root
     from sqs.pipeline.lock import FileLock, describe
 
+    store = None
+    if "://" in args.out:
+        store = _store_for_out(args.out)
+        local = scratch_root() / "ingest-out" / hashlib.sha256(args.out.encode()).hexdigest()[:16]
+    else:
+        local = Path(args.out)
     # One writer per output folder: a second `sqs ingest --out` on it waits (the pipeline's ingest stage takes
-    # its key's lock the same way).
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    lock = FileLock.at(Path(args.out) / ".lock", run_id=f"sqs-ingest-{args.format}")
+    # its key's lock the same way). For a URI the lock is on this machine's folder: one machine per URI.
+    local.mkdir(parents=True, exist_ok=True)
+    lock = FileLock.at(local / ".lock", run_id=f"sqs-ingest-{args.format}")
     lock.acquire(on_wait=lambda h: print(f"sqs ingest: {args.out} is being written by {describe(h)}; waiting",
                                          file=sys.stderr, flush=True))
     try:
         # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
         # --strict once everything is written if anything was quarantined.
         _init_ray()
+<<<<<<< HEAD
         ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
                workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version,
                sweeps=args.sweeps, image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY)
+=======
+        ingest(args.source, args.format, local / "out" if store else local, image_size=args.image_size,
+               shard_size=args.shard_size, workers=args.workers, strict=args.strict,
+               occupancy_root=args.occupancy_root, version=args.version)
+        if store is not None:
+            store.upload_folder(local / "out", store.base)
+            print(f"sqs ingest: uploaded to {args.out} (manifest.json last)", file=sys.stderr)
+>>>>>>> h-cluster
     finally:
         lock.release()
+    if store is not None:
+        shutil.rmtree(local, ignore_errors=True)  # kept on failure: a rerun writes only the missing shards
     return 0
+
+
+def _store_for_out(uri: str):
+    """The Store of an `--out` URI, or a PipelineError (exit 2) saying why it cannot be written."""
+    import pyarrow.fs as pafs
+
+    from sqs.pipeline.cache import Store
+    from sqs.pipeline.graph import PipelineError
+
+    try:
+        store = Store.from_uri(uri)
+    except Exception as e:  # an unknown protocol, a malformed URI, a missing fsspec backend
+        raise PipelineError(f"--out {uri}: not a filesystem this machine can write ({type(e).__name__}: {e})")
+    if "/" not in store.base.strip("/"):  # replacing a bucket's root would delete the whole bucket
+        raise PipelineError(f"--out {uri}: name a folder inside the bucket, e.g. {uri.rstrip('/')}/dataset")
+    bucket = store.base.strip("/").split("/")[0]
+    try:  # before the ingest, not after it: a missing bucket, missing credentials, no network
+        found = store.fs.get_file_info(bucket).type != pafs.FileType.NotFound
+    except OSError as e:
+        raise RuntimeError(f"--out {uri}: cannot reach the store ({e})") from e
+    if not found and not store.is_local:
+        raise RuntimeError(f"--out {uri}: cannot reach the store: there is no bucket {bucket!r}")
+    return store
 
 
 def cmd_convert_mcap(args, stages=None) -> int:
@@ -257,13 +319,14 @@ def cmd_export_mcap(args, stages=None) -> int:
 
 def cmd_run(args, stages=None) -> int:
     from sqs.pipeline.cache import Store
-    from sqs.pipeline.executor import run_pipeline
+    from sqs.pipeline.executor import plan, run_pipeline
     from sqs.pipeline.graph import load
 
     graph = load(args.pipeline, args.set, stages, root=args.root)
     store = Store.from_uri(graph.root)
     graph.select(args.only + args.force)  # a wrong stage name is bad usage, before Ray starts
-    _init_ray()
+    if None in plan(graph, store, args.only, args.force).values():  # a run of cache hits needs no Ray
+        _init_ray()
     signal.signal(signal.SIGTERM, _on_sigterm)
     result = run_pipeline(graph, store, stages=stages, only=args.only, force=args.force,
                           lock_timeout_s=args.lock_timeout)
@@ -271,6 +334,44 @@ def cmd_run(args, stages=None) -> int:
     print(f"{graph.name}: {len(ran)} stage(s) computed, {len(result.states) - len(ran)} cached; "
           f"outputs in {store.uri}; events: {result.events}")
     return 0
+
+
+def cmd_capacity(args, stages=None) -> int:
+    from sqs.pipeline.capacity import check, file_nodes, live_nodes
+    from sqs.pipeline.graph import PipelineError, load
+
+    if not args.address and not args.cluster_file:
+        raise PipelineError("capacity: give --address URL (a running cluster) or --cluster-file FILE")
+    graph = load(args.pipeline, args.set, stages, root=args.root)
+    graph.select(args.only)
+    if args.cluster_file:
+        nodes, where = file_nodes(args.cluster_file), f"the most {args.cluster_file} can start"
+    else:
+        try:
+            nodes, where = live_nodes(args.address), f"the live nodes of {args.address}"
+        except Exception as e:  # noqa: BLE001 - Ray's errors for a refused token vary by path
+            if "authenticat" in f"{type(e).__name__} {e}".lower():
+                print(f"sqs capacity: the cluster at {args.address} refused the auth token: {AUTH_HELP}",
+                      file=sys.stderr)
+                return 3
+            raise RuntimeError(f"cannot read the resources of the cluster at {args.address}: {e}") from e
+        if not nodes:
+            raise RuntimeError(f"the cluster at {args.address} reports no live node yet (still starting?)")
+    lines = check(graph, nodes, args.only)
+    if lines:
+        print(f"sqs capacity: {graph.name} asks more than {where} ({len(nodes)} nodes) hold:", file=sys.stderr)
+        for line in lines:
+            print(f"  {line}", file=sys.stderr)
+        if not args.cluster_file:
+            print("  (a cluster that autoscales from fewer workers: check with --cluster-file FILE instead)",
+                  file=sys.stderr)
+        return 4
+    print(f"{graph.name}: fits {where} ({len(nodes)} nodes)")
+    return 0
+
+
+AUTH_HELP = ("send the head's token: run `ray get-auth-token` on the head and put it in RAY_AUTH_TOKEN, in a file "
+             "named by RAY_AUTH_TOKEN_PATH, or in ~/.ray/auth_token (KubeRay: --k8s-secret NAME)")
 
 
 def cmd_stage(args, stages=None) -> int:

@@ -20,6 +20,7 @@ run: it is quarantined with its reason and the rest lands.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
@@ -80,6 +81,7 @@ class IngestSummary:
     seconds: float
     out: str
     quarantine: list[dict] = field(default_factory=list)
+    task_nodes: dict = field(default_factory=dict)  # Ray node id -> shards written there by this call
 
     @property
     def samples_per_s(self) -> float:
@@ -191,6 +193,8 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
         quarantine += _run_frame_stores(stores, out / frame_store.FRAMES_DIR, params, workers)
         index_of = {s.token: frame_store.keyframe_index(stores[store_of[s.token]][1], s) for s in samples}
     results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of)
+    # A shard task killed with its node mid-write (and retried elsewhere) leaves its temporary behind.
+    remove_stale_temporaries(shard_dir)
     _remove_other_shards(shard_dir, set(names))
 
     rows = []
@@ -203,6 +207,7 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     summary = IngestSummary(
         samples=len(rows), shards=len(names), quarantined=len(quarantine), skipped_shards=skipped,
         seconds=time.perf_counter() - start, out=str(out), quarantine=quarantine,
+        task_nodes=dict(collections.Counter(r["node"] for r in results if r.get("node"))),
     )
     _write_manifest(out / "manifest.json", source, params, shard_size, names, summary, sorted(stores))
     shutil.rmtree(out / MCAP_CACHE, ignore_errors=True)  # every shard that needed it is written
@@ -315,7 +320,11 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
                 results[i] = ray.get(ref)
             except Exception as e:
                 raise RuntimeError(f"ingest: writing shard {names[i]} failed: {e}") from e
-        tracker.update(done + ray.get(counter.value.remote()) if counter else done)
+        if counter is not None:
+            try:
+                tracker.update(done + ray.get(counter.value.remote()))
+            except ray.exceptions.RayError:  # lost with its node: progress lines stop, the shards go on
+                counter = None
     return results, sum(1 for r in results if r["skipped"])
 
 
@@ -383,9 +392,14 @@ class _LazyCounter:
     _cls = None
 
     def remote(self):
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
         if self._cls is None:
             type(self)._cls = _counter_class()
-        return self._cls.remote()
+        # Beside the task that reads it: a node running only shard tasks can die without taking it along.
+        here = NodeAffinitySchedulingStrategy(ray.get_runtime_context().get_node_id(), soft=True)
+        return self._cls.options(scheduling_strategy=here).remote()
 
 
 _Counter = _LazyCounter()
@@ -419,7 +433,10 @@ def _write_one_shard(group: list[Sample], path: str, params: IngestParams, count
         if "jpeg" in converted[0]:
             stacked["jpeg"], stacked["jpeg_length"] = jpeg_array.pack([c["jpeg"] for c in converted])
         write_shard(path, stacked, _attrs(params, kept, quarantine))
-    return {"tokens": kept, "quarantine": quarantine, "skipped": False}
+    import ray
+
+    node = ray.get_runtime_context().get_node_id()  # where it ran, for the run's event log (task_nodes)
+    return {"tokens": kept, "quarantine": quarantine, "skipped": False, "node": node}
 
 
 def _attrs(params: IngestParams, tokens: list[str], quarantine: list[dict]) -> dict:

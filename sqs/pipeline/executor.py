@@ -18,10 +18,12 @@ from dataclasses import dataclass
 
 import ray
 from ray.util.queue import Queue
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
 from sqs.pipeline.graph import Graph
+from sqs.pipeline.resources import current_node, worker_resource_in_use
 from sqs.pipeline.runner import LOCK_TIMEOUT_S, reusable, run_stage
 
 
@@ -30,7 +32,7 @@ class RunResult:
     run_id: str
     manifests: dict  # node id -> manifest, for every node the run needed
     states: dict  # node id -> "cached" | "finished"
-    events: str  # the event log, in the run root
+    events: str  # the event log, in the run root (a local path, or a URI such as s3://bucket/runs/_runs/...)
 
 
 class StageFailed(RuntimeError):
@@ -89,8 +91,11 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     forced |= graph.descendants(forced)
     log = _open_log(graph, store, steps, stream, only=list(only), force=list(force))
     run_id = log.run_id
-    # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none.
-    queue = Queue(actor_options={"num_cpus": 0}) if None in steps.values() else None
+    # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none. It lives on
+    # the driver's node, so that losing a worker node does not take the run's progress reports along.
+    queue = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": NodeAffinitySchedulingStrategy(
+        current_node(), soft=True)}) if None in steps.values() else None
+    worker = worker_resource_in_use(ray.cluster_resources()) if queue is not None else ""
     refs, manifests, states = {}, {}, {}
     for node_id, manifest in steps.items():
         node = graph.nodes[node_id]
@@ -99,7 +104,8 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             states[node_id] = "cached"
             _log_cached(log, node, manifest)
             continue
-        task = _stage_task.options(name=f"sqs:{node_id}", **node.resources.task_options(node.train is not None))
+        options = node.resources.task_options(node.train is not None, worker)
+        task = _stage_task.options(name=f"sqs:{node_id}", **options)
         refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
                                     node.id not in forced, lock_timeout_s, list(node.inputs),
                                     *[refs[up] for up in node.inputs.values()])
@@ -110,7 +116,11 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
-            news = [(e.pop("t"), e.pop("event"), e.pop("node"), e) for e in _drain(queue)]
+            try:
+                reports = _drain(queue)
+            except ray.exceptions.RayActorError:  # lost with a node: later `started` events go unreported
+                reports, queue = [], None
+            news = [(e.pop("t"), e.pop("event"), e.pop("node"), e) for e in reports]
             for ref in sorted(ready, key=lambda r: order.index(pending[r])):  # upstream before downstream
                 node = graph.nodes[pending.pop(ref)]
                 try:
@@ -133,8 +143,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
                         "key": node.key, "seconds": manifest["timings"]["seconds"], "from_run": manifest["run"]}))
                     continue
                 states[node.id] = "finished"
-                news.append((manifest["timings"]["finished"], "finished", node.id,
-                             {"key": node.key, "build": manifest["build"], **manifest["timings"]}))
+                news.append((manifest["timings"]["finished"], "finished", node.id, _finished(node, manifest)))
             for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
                 log.emit(event, node_id, **fields)
     except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
@@ -154,7 +163,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
         store.upload(log.path, store.run_path(run_id, "events.jsonl"))
     if errors:
         raise StageFailed(errors, {n: store.run_path(run_id, "logs", f"{n}.log") for n in errors}, run_id)
-    return RunResult(run_id, manifests, states, store.run_path(run_id, "events.jsonl"))
+    return RunResult(run_id, manifests, states, store.address(store.run_path(run_id, "events.jsonl")))
 
 
 def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None,
@@ -189,8 +198,7 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
             if manifests[node_id]["run"] != run_id:  # another run published it while this one waited
                 _log_cached(log, node, manifests[node_id])
                 continue
-            log.emit("finished", node_id, key=node.key, build=manifests[node_id]["build"],
-                     **manifests[node_id]["timings"])
+            log.emit("finished", node_id, **_finished(node, manifests[node_id]))
         log.emit("run_finished", seconds=round(time.time() - log.t0, 3))
     finally:
         log.show(final=True)
@@ -202,9 +210,12 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
 def _stage_task(node, fn, store, card, card_path, run_id, queue, reuse, lock_timeout_s, names, *upstream):
     """One stage as a Ray task: its upstream manifests arrive resolved from their ObjectRefs."""
 
+    ray_node = current_node()
+
     def report(event, **fields):
         try:
-            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()), **fields})
+            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()),
+                              "ray_node": ray_node, **fields})
         except Exception:  # progress reporting must never fail a stage
             pass
 
@@ -223,8 +234,20 @@ def _log_cached(log: EventLog, node, manifest: dict) -> None:
     log.emit("cached", node.id, key=node.key, seconds=manifest["timings"]["seconds"], from_run=manifest["run"])
 
 
-def _drain(queue: Queue) -> list:
+def _finished(node, manifest: dict) -> dict:
+    """The fields of a `finished` event: where the stage ran (`ray_node`), and where its own tasks ran
+    (`task_nodes`, Ray node id -> tasks, for stages that fan out and report it in their metrics: ingest)."""
+    fields = {"key": node.key, "build": manifest["build"], "ray_node": manifest.get("ray_node", ""),
+              **manifest["timings"]}
+    if isinstance(manifest.get("metrics", {}).get("task_nodes"), dict):
+        fields["task_nodes"] = manifest["metrics"]["task_nodes"]
+    return fields
+
+
+def _drain(queue: Queue | None) -> list:
     """The `started` and `waiting` reports the stage tasks have sent since the last call."""
+    if queue is None:
+        return []
     n = queue.qsize()
     return queue.get_nowait_batch(n) if n else []
 
