@@ -256,18 +256,13 @@ def cmd_ingest(args, stages=None) -> int:
         # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
         # --strict once everything is written if anything was quarantined.
         _init_ray()
-<<<<<<< HEAD
-        ingest(args.source, args.format, args.out, image_size=args.image_size, shard_size=args.shard_size,
-               workers=args.workers, strict=args.strict, occupancy_root=args.occupancy_root, version=args.version,
-               sweeps=args.sweeps, image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY)
-=======
         ingest(args.source, args.format, local / "out" if store else local, image_size=args.image_size,
                shard_size=args.shard_size, workers=args.workers, strict=args.strict,
-               occupancy_root=args.occupancy_root, version=args.version)
+               occupancy_root=args.occupancy_root, version=args.version, sweeps=args.sweeps,
+               image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY)
         if store is not None:
             store.upload_folder(local / "out", store.base)
             print(f"sqs ingest: uploaded to {args.out} (manifest.json last)", file=sys.stderr)
->>>>>>> h-cluster
     finally:
         lock.release()
     if store is not None:
