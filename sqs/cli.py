@@ -10,6 +10,7 @@
     sqs config PIPELINE.toml STAGE [--set ...]
     sqs convert-mcap --source DIR --out DIR [--version V]
     sqs export-mcap RUN_STAGE_DIR --out FILE.mcap
+    sqs export-weights PRETRAIN_DIR --out FILE.pth
     sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
 
 Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
@@ -90,6 +91,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("stage_dir", metavar="RUN_STAGE_DIR", help="<run root>/<stage>/<key>/, or an ingest --out folder")
     p.add_argument("--out", required=True, metavar="FILE.mcap", help="output file")
     p.set_defaults(func=cmd_export_mcap)
+
+    p = verbs.add_parser("export-weights", help="pre-trained backbone + FPN -> an mmdetection checkpoint",
+                         description="Write a pretrain stage's image backbone and FPN as an mmdetection checkpoint "
+                                     "({'meta', 'state_dict'} with backbone.* / neck.* under mmdet's ResNet and FPN "
+                                     "names), for GaussianFormer's or SparseBEV's load_from.")
+    p.add_argument("pretrain_dir", metavar="PRETRAIN_DIR", help="<run root>/pretrain/<key>/ (model.pt, config.json)")
+    p.add_argument("--out", required=True, metavar="FILE.pth", help="output file")
+    p.set_defaults(func=cmd_export_weights)
 
     def pipeline_options(p, positional: bool):
         if positional:
@@ -234,6 +243,16 @@ def cmd_export_mcap(args, stages=None) -> int:
     topics = len(summary["messages"])
     print(f"export-mcap: {summary['samples']} samples of {summary['scenes']} scenes, "
           f"{sum(summary['messages'].values())} messages on {topics} topics -> {args.out}")
+    return 0
+
+
+def cmd_export_weights(args, stages=None) -> int:
+    from sqs.model.backbone_weights import export_pretrained
+
+    meta = export_pretrained(args.pretrain_dir, args.out)
+    b, n = meta["backbone"], meta["neck"]
+    print(f"export-weights: ResNet-{b['depth']} ({b['style']}, DCN {b['stage_with_dcn']}) + FPN "
+          f"{n['out_channels']} x {n['num_outs']} levels -> {args.out}")
     return 0
 
 

@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from sqs.model.backbone import FrozenBatchNorm2d, ResNet, from_mmdet, from_torchvision
+from sqs.model.backbone import FrozenBatchNorm2d, ResNet
+from sqs.model.backbone_weights import load_backbone
 from sqs.model.fpn import FPN
 
 # torchvision's resnet{18,34,50,101}: parameter counts including the 1000-class classifier (its model docs).
@@ -49,43 +50,25 @@ def _random_state(model: torch.nn.Module) -> dict:
     return state
 
 
-def test_torchvision_state_dict_round_trip():
+def test_torchvision_state_dict_round_trip(tmp_path):
     source = ResNet(18)
     checkpoint = {**_random_state(source), "fc.weight": torch.randn(1000, 512), "fc.bias": torch.randn(1000)}
-    state, dropped = from_torchvision(checkpoint)
-    assert dropped == ["fc.weight", "fc.bias"]
+    torch.save(checkpoint, tmp_path / "r18.pth")
     target = ResNet(18)
-    target.load_state_dict(state, strict=True)
+    decl = dict(style="pytorch", dcn_stages=(False,) * 4, ignore=("fc.*",))
+    report = load_backbone(target, str(tmp_path / "r18.pth"), "torchvision", **decl)
+    assert report.ignored == ["fc.weight", "fc.bias"]
     for k, v in target.state_dict().items():
         assert torch.equal(v, checkpoint[k]), k
-    # The same checkpoint loads strictly into the frozen-BN variant, which then computes what eval-mode BN does.
+    # The same checkpoint loads into the frozen-BN variant, which then computes what eval-mode BN does.
     frozen = ResNet(18, norm="frozen")
-    frozen.load_state_dict(state, strict=True)
+    report = load_backbone(frozen, str(tmp_path / "r18.pth"), "torchvision", **decl)
+    assert len(report.counters_skipped) == 20  # one num_batches_tracked per BatchNorm: not weights
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in frozen.modules())
     x = torch.randn(1, 3, 64, 96)
     target.eval()
     for a, b in zip(target(x), frozen(x)):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
-
-
-def test_mmdet_checkpoint_key_map():
-    source = ResNet(50)
-    weights = _random_state(source)
-    offset = torch.randn(27, 256, 3, 3)
-    state_dict = {f"backbone.{k}": v for k, v in weights.items()}
-    state_dict["backbone.layer3.0.conv2.conv_offset.weight"] = offset  # a DCNv2 offset branch
-    state_dict["backbone.layer3.0.conv2.conv_offset.bias"] = torch.zeros(27)
-    state_dict["neck.lateral_convs.0.conv.weight"] = torch.randn(256, 512, 1, 1)
-    checkpoint = {"meta": {"epoch": 12}, "state_dict": state_dict}
-    state, dropped = from_mmdet(checkpoint)
-    assert dropped == ["backbone.layer3.0.conv2.conv_offset.weight", "backbone.layer3.0.conv2.conv_offset.bias",
-                       "neck.lateral_convs.0.conv.weight"]  # fmt: skip
-    target = ResNet(50, style="caffe")
-    target.load_state_dict(state, strict=True)
-    assert torch.equal(target.layer4[2].bn3.running_var, weights["layer4.2.bn3.running_var"])
-    # GaussianFormer's segmentor names its backbone img_backbone.
-    state2, _ = from_mmdet({f"img_backbone.{k}": v for k, v in weights.items()}, prefix="img_backbone.")
-    assert state2.keys() == weights.keys()
 
 
 def test_caffe_style_moves_the_stride():

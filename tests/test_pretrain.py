@@ -17,7 +17,8 @@ from sqs.train.checkpoint import STATE, read_checkpoint
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.pretrain import fit, train
 from sqs.train.pretrain_config import PretrainConfig
-from sqs.train.run import METRICS, PREVIEWS, StepBatches, WorkerEnv, load_backbone
+from sqs.model.backbone_weights import BackboneWeightsError, load_initial_weights
+from sqs.train.run import METRICS, PREVIEWS, StepBatches, WorkerEnv
 
 # A network small enough for CPU tests: a few hundred Gaussians in a 50 m box, D = 32, 32 x 88 renders.
 TINY = dict(
@@ -85,7 +86,7 @@ def test_clipping_scales_the_total_gradient_norm_down_to_the_limit():
 
 
 def test_presets_resolve_every_field_and_errors_name_it():
-    paper = PretrainConfig(preset="paper")
+    paper = PretrainConfig(preset="paper", backbone_weights="random")
     assert paper.model == MODEL_PRESETS["paper"]
     assert (paper.model.depth, paper.model.num_gaussians) == (101, 25_600)
     assert paper.loss.render_size == (432, 800) and paper.input_size == (864, 1600)
@@ -123,11 +124,11 @@ def test_backbone_weights_load_from_a_torchvision_state_dict(tmp_path):
     path = tmp_path / "r18.pth"
     torch.save({**source.state_dict(), "fc.weight": torch.zeros(10, 512), "fc.bias": torch.zeros(10)}, path)
     target = SQSPretrainer(tiny().model_config()).backbone
-    load_backbone(target, str(path))
+    load_initial_weights(target, tiny(backbone_weights=str(path)), "pretrain")  # the demo: torchvision, fc.* ignored
     assert torch.equal(target.conv1.weight, source.conv1.weight)
-    torch.save({"backbone.conv1.weight": torch.zeros(3)}, tmp_path / "bad.pth")
-    with pytest.raises(ValueError, match=r"bad\.pth: does not fit the ResNet"):
-        load_backbone(target, str(tmp_path / "bad.pth"))
+    torch.save({"conv1.weight": torch.zeros(3), "fc.bias": torch.zeros(1)}, tmp_path / "bad.pth")
+    with pytest.raises(BackboneWeightsError, match=r"pretrain\.backbone_weights .*bad\.pth.*conv1\.weight \(3,\)"):
+        load_initial_weights(target, tiny(backbone_weights=str(tmp_path / "bad.pth")), "pretrain")
 
 
 # -- checkpoints and resume -----------------------------------------------------------------------------------

@@ -1,9 +1,9 @@
 """ResNet-18/34/50/101 image backbone in plain torch, with torchvision's parameter names.
 
 The modules are named exactly as in torchvision's `resnet{18,34,50,101}` (`conv1`, `bn1`, `layer1.0.conv1`,
-`layer2.0.downsample.0`, ...), so a torchvision state dict loads with `strict=True` once its ImageNet
-classifier (`fc.*`) is dropped (`from_torchvision`). mmdetection's `ResNet` (no deep stem, no average-pool
-downsampling) uses the same names under a `backbone.` prefix, so its checkpoints load through `from_mmdet`.
+`layer2.0.downsample.0`, ...), which are also mmdetection's `ResNet` names (no deep stem, no average-pool
+downsampling) under a detector's `backbone.` prefix. Checkpoints of either load through
+sqs/model/backbone_weights.py, whose key maps are written out there.
 
 Options, as in GaussianFormer's and SQS's configs (docs/reference-model.md §2.1):
 - `norm="frozen"` replaces every BatchNorm by `FrozenBatchNorm2d` (fixed statistics and affine: mmdet's
@@ -14,10 +14,14 @@ Options, as in GaussianFormer's and SQS's configs (docs/reference-model.md §2.1
 - `style="caffe"` puts a bottleneck's stride on its first 1x1 conv, as in the caffe-style checkpoints
   (FCOS3D's R101 that GaussianFormer and SQS start from); `"pytorch"` (torchvision) puts it on the 3x3 conv.
   Both have the same parameter shapes.
+- `dcn_stages=(False, False, True, True)` makes the 3x3 conv of every bottleneck in stages 3 and 4 a modulated
+  deformable convolution (DCNv2, sqs/model/deform_conv.py), as mmdet's `dcn=dict(type="DCNv2", deform_groups=1,
+  fallback_on_stride=False), stage_with_dcn=(False, False, True, True)` in FCOS3D's and GaussianFormer's R101.
+  Its keys are `layerI.J.conv2.weight` (as before) plus `layerI.J.conv2.conv_offset.weight/.bias`.
 - `grad_checkpoint=True` recomputes each residual block in backward (mmdet's `with_cp`), for paper-size inputs.
 
-Departure: GaussianFormer's R101 has deformable convolutions (DCNv2) in stages 3 and 4; there is no DCN here, so
-`from_mmdet` drops the `conv_offset` weights of such a checkpoint and the conv runs as a plain 3x3 conv.
+Checkpoints load through sqs/model/backbone_weights.py (`load_backbone`), which maps keys explicitly and refuses
+a checkpoint whose DCN layout or style disagrees with the network's.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ import torch
 import torch.utils.checkpoint
 from torch import Tensor, nn
 
+from sqs.model.deform_conv import ModulatedDeformConv2dPack
+
 # depth -> (block type, blocks per stage), as torchvision and mmdet define them.
 ARCHITECTURES = {
     18: ("basic", (2, 2, 2, 2)),
@@ -36,6 +42,8 @@ ARCHITECTURES = {
     101: ("bottleneck", (3, 4, 23, 3)),
 }
 NORMS = ("batch", "frozen")
+NO_DCN = (False, False, False, False)
+FCOS3D_DCN = (False, False, True, True)  # mmdet's stage_with_dcn of FCOS3D's / GaussianFormer's R101
 STYLES = ("pytorch", "caffe")
 
 
@@ -84,9 +92,12 @@ class BasicBlock(nn.Module):
 
     expansion = 1
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str):
+    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str, dcn: bool = False,
+                 deform_groups: int = 1):  # fmt: skip
         super().__init__()
         del style  # only bottlenecks differ between the styles
+        if dcn:
+            raise ValueError("dcn_stages: deformable convolutions are for bottleneck ResNets (depth 50 / 101)")
         self.conv1 = nn.Conv2d(inplanes, planes, 3, stride=stride, padding=1, bias=False)
         self.bn1 = _norm_layer(norm, planes)
         self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
@@ -106,13 +117,18 @@ class Bottleneck(nn.Module):
 
     expansion = 4
 
-    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str):
+    def __init__(self, inplanes: int, planes: int, stride: int, norm: str, style: str, dcn: bool = False,
+                 deform_groups: int = 1):  # fmt: skip
         super().__init__()
         out_channels = planes * self.expansion
         stride_1x1, stride_3x3 = (stride, 1) if style == "caffe" else (1, stride)
         self.conv1 = nn.Conv2d(inplanes, planes, 1, stride=stride_1x1, bias=False)
         self.bn1 = _norm_layer(norm, planes)
-        self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride_3x3, padding=1, bias=False)
+        if dcn:
+            self.conv2 = ModulatedDeformConv2dPack(planes, planes, 3, stride=stride_3x3, padding=1,
+                                                   deform_groups=deform_groups)  # fmt: skip
+        else:
+            self.conv2 = nn.Conv2d(planes, planes, 3, stride=stride_3x3, padding=1, bias=False)
         self.bn2 = _norm_layer(norm, planes)
         self.conv3 = nn.Conv2d(planes, out_channels, 1, bias=False)
         self.bn3 = _norm_layer(norm, out_channels)
@@ -136,6 +152,7 @@ class ResNet(nn.Module):
         norm: "batch" (trained BatchNorm2d) or "frozen" (FrozenBatchNorm2d).
         frozen_stages: 0..4; k > 0 freezes the stem and layer1..layerk (no gradients, BatchNorm in eval mode).
         style: "pytorch" (stride on the 3x3 conv) or "caffe" (stride on the first 1x1 conv of a bottleneck).
+        dcn_stages: per stage (layer1..4), whether its bottlenecks' 3x3 convs are DCNv2; deform_groups: theirs.
         grad_checkpoint: recompute each residual block during backward to save activation memory.
 
     forward(images (B, 3, H, W), normalised) -> list of 4 tensors (B, out_channels[i], ~H/s, ~W/s) for
@@ -143,7 +160,8 @@ class ResNet(nn.Module):
     """
 
     def __init__(self, depth: int = 50, norm: str = "batch", frozen_stages: int = 0, style: str = "pytorch",
-                 grad_checkpoint: bool = False):  # fmt: skip
+                 grad_checkpoint: bool = False, dcn_stages: tuple[bool, ...] = NO_DCN,
+                 deform_groups: int = 1):  # fmt: skip
         super().__init__()
         if depth not in ARCHITECTURES:
             raise ValueError(f"depth: expected one of {sorted(ARCHITECTURES)}, got {depth}")
@@ -153,9 +171,15 @@ class ResNet(nn.Module):
             raise ValueError(f"style: expected one of {STYLES}, got {style!r}")
         if not 0 <= frozen_stages <= 4:
             raise ValueError(f"frozen_stages: expected 0 (none) .. 4 (all), got {frozen_stages}")
+        dcn_stages = tuple(bool(d) for d in dcn_stages)
+        if len(dcn_stages) != 4:
+            raise ValueError(f"dcn_stages: expected 4 booleans (layer1..layer4), got {dcn_stages}")
         kind, blocks = ARCHITECTURES[depth]
+        if kind == "basic" and any(dcn_stages):
+            raise ValueError(f"dcn_stages: deformable convolutions need a bottleneck ResNet (50 / 101), not {depth}")
         block = BasicBlock if kind == "basic" else Bottleneck
         self.depth, self.frozen_stages, self.grad_checkpoint = depth, frozen_stages, grad_checkpoint
+        self.style, self.dcn_stages = style, dcn_stages
 
         self.conv1 = nn.Conv2d(3, 64, kernel_size=7, stride=2, padding=3, bias=False)
         self.bn1 = _norm_layer(norm, 64)
@@ -167,7 +191,8 @@ class ResNet(nn.Module):
             stride = 1 if stage == 0 else 2
             layer = []
             for i in range(num_blocks):
-                layer.append(block(inplanes, planes, stride if i == 0 else 1, norm, style))
+                layer.append(block(inplanes, planes, stride if i == 0 else 1, norm, style, dcn_stages[stage],
+                                   deform_groups))  # fmt: skip
                 inplanes = planes * block.expansion
             self.add_module(f"layer{stage + 1}", nn.Sequential(*layer))
             channels.append(inplanes)
@@ -176,13 +201,19 @@ class ResNet(nn.Module):
         self._freeze()
 
     def _init_weights(self) -> None:
-        # torchvision's initialisation; pre-trained weights usually replace it.
+        # torchvision's initialisation; pre-trained weights usually replace it. A DCN's offset branch stays at
+        # zero (mmcv's), so a fresh DCN samples the regular grid.
         for m in self.modules():
-            if isinstance(m, nn.Conv2d):
+            if isinstance(m, ModulatedDeformConv2dPack):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.Conv2d) and not any(m is d.conv_offset for d in self._deform_convs()):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+
+    def _deform_convs(self) -> list[ModulatedDeformConv2dPack]:
+        return [m for m in self.modules() if isinstance(m, ModulatedDeformConv2dPack)]
 
     def _frozen_modules(self) -> list[nn.Module]:
         if self.frozen_stages == 0:
@@ -212,38 +243,3 @@ class ResNet(nn.Module):
                     x = block(x)
             outs.append(x)
         return outs
-
-
-def from_torchvision(state_dict: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], list[str]]:
-    """Map a torchvision ResNet state dict onto `ResNet`: the names are identical; the classifier is dropped.
-
-    Returns (the state dict to load with `strict=True`, the dropped keys: `fc.weight`, `fc.bias`).
-    """
-    kept = {k: v for k, v in state_dict.items() if not k.startswith("fc.")}
-    dropped = [k for k in state_dict if k.startswith("fc.")]
-    return kept, dropped
-
-
-def from_mmdet(checkpoint: Mapping, prefix: str = "backbone.") -> tuple[dict[str, Tensor], list[str]]:
-    """Map an mmdetection / mmdetection3d checkpoint's ResNet onto `ResNet`.
-
-    mmdet's ResNet (`mmdet/models/backbones/resnet.py`, `deep_stem=False`, `avg_down=False`) names its layers
-    `conv1`, `bn1` (norm layers are `bn` + index), `layerI.J.conv1..3`, `bn1..3` and `layerI.J.downsample.0/1`,
-    exactly torchvision's names, under the detector's `backbone.` prefix (GaussianFormer's segmentor uses
-    `img_backbone.`: pass it as `prefix`). The map therefore:
-      1. unwraps `checkpoint["state_dict"]` when present (mmengine's checkpoint format);
-      2. keeps the keys that start with `prefix` and strips it (the neck, heads, `meta` and so on are dropped);
-      3. drops DCN offset branches (`...conv2.conv_offset.weight/bias`): no DCN here, the 3x3 conv keeps its
-         weight;
-      4. drops `fc.*` (an ImageNet classifier, in backbone-only checkpoints).
-    Returns (the state dict to load with `strict=True`, every dropped key, in checkpoint order).
-    """
-    state_dict = checkpoint.get("state_dict", checkpoint)
-    kept, dropped = {}, []
-    for key, value in state_dict.items():
-        name = key[len(prefix) :] if key.startswith(prefix) else None
-        if name is None or ".conv_offset." in name or name.startswith("fc."):
-            dropped.append(key)
-        else:
-            kept[name] = value
-    return kept, dropped

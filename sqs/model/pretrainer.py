@@ -50,7 +50,7 @@ class SQSPretrainer(ImageEncoder):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages,
-                         cfg.backbone_style, cfg.grad_checkpoint)  # fmt: skip
+                         cfg.backbone_style, cfg.grad_checkpoint, cfg.dcn_stages, cfg.deform_groups)  # fmt: skip
         self.cfg = cfg
         self.anchors = GaussianAnchors(cfg.num_gaussians, cfg.embed_dims, cfg.layout)
         self.decoder = GaussianDecoder(

@@ -20,6 +20,8 @@ class ModelConfig:
         backbone_norm: "frozen" (FrozenBatchNorm2d, GaussianFormer's fixed BN) or "batch".
         frozen_stages: 0 = none; k = stem + layer1..k get no gradients (GaussianFormer: 1).
         backbone_style: "pytorch" (torchvision checkpoints) or "caffe" (FCOS3D's R101 checkpoint).
+        dcn_stages: per ResNet stage (layer1..4), DCNv2 in its bottlenecks' 3x3 convs (the paper's R101-DCN:
+            (false, false, true, true)); deform_groups: the DCNs' offset groups (1).
         grad_checkpoint: recompute backbone blocks in backward (GaussianFormer's with_cp), saves memory.
         fpn_strides: the FPN's output strides: (4, 8, 16, 32) (paper) or (8, 16, 32, 64) (GaussianFormer).
     Gaussians:
@@ -46,6 +48,8 @@ class ModelConfig:
     backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
     frozen_stages: Annotated[int, NON_NEGATIVE] = 1
     backbone_style: Annotated[str, OneOf(("pytorch", "caffe"))] = "pytorch"
+    dcn_stages: tuple[bool, bool, bool, bool] = (False, False, False, False)
+    deform_groups: Annotated[int, POSITIVE] = 1
     grad_checkpoint: bool = False
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
     embed_dims: Annotated[int, POSITIVE] = 128
@@ -79,8 +83,13 @@ class ModelConfig:
         return AnchorLayout(self.sh_degree, self.num_semantics, self.has_color)
 
 
+# The paper's image encoder: FCOS3D's ResNet-101-DCN (caffe style, DCNv2 in stages 3 and 4), its BatchNorm and
+# stem + stage 1 frozen (GaussianFormer's config/_base_/model.py, docs/reference-model.md §2.1).
+PAPER_BACKBONE = {"depth": 101, "backbone_norm": "frozen", "frozen_stages": 1, "backbone_style": "caffe",
+                  "dcn_stages": (False, False, True, True)}
+
 PRESETS: dict[str, ModelConfig] = {
-    "paper": ModelConfig(),
+    "paper": ModelConfig(**PAPER_BACKBONE),
     "demo": ModelConfig(
         depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64, num_gaussians=3_000, sh_degree=None,
         scale_range=(0.1, 2.0), ffn_dims=256, image_size=(256, 704),

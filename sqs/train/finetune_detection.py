@@ -31,6 +31,7 @@ import torch
 
 from sqs.data.dataset import ShardDataset
 from sqs.infer.exported_queries import BACKBONE, ExportedQueries
+from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
@@ -38,7 +39,6 @@ from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.finetune_detection_config import DetectionFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.recipe import as_tuples
-from sqs.train.run import load_backbone
 from sqs.train.samples import TrainingSamples
 
 DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch without denoising queries
@@ -85,9 +85,9 @@ class Detection(Head):
         if (cfg.interacts or cfg.loads_backbone) and export_dir is None:
             raise ValueError(f"finetune_detection mode {cfg.mode!r} needs the export stage's output")
         model = SparseBEVDetector(self.model_config(cfg, read_export_config(export_dir) if cfg.interacts else None))
-        loaded = {"backbone_weights": cfg.backbone_weights or None, "export_backbone": False, "export_fpn": False}
-        if cfg.backbone_weights:
-            load_backbone(model.backbone, cfg.backbone_weights, "finetune_detection.backbone_weights")
+        loaded = {"backbone_weights": cfg.initial_weights(), "export_backbone": False, "export_fpn": False}
+        if cfg.initial_weights():
+            load_initial_weights(model.backbone, cfg, "finetune_detection")
         if cfg.loads_backbone:
             path = Path(export_dir) / BACKBONE
             state = torch.load(path, map_location="cpu", weights_only=True)

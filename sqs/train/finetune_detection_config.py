@@ -52,7 +52,10 @@ class DetectionFinetuneConfig(Recipe):
 PRESETS: dict[str, DetectionFinetuneConfig] = {}  # filled below, each a complete value
 DetectionFinetuneConfig.presets = PRESETS
 _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.01, clip_grad_norm=35.0,
-               backbone_weights="", offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0)
+               backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
+               backbone_weights_dcn=(False, False, False, False),
+               backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
+               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0)
 PRESETS.update({
     # SparseBEV R50 704 x 256 (configs/r50_nuimg_704x256.py): 24 epochs at a global batch of 8, warm-up from 1/3.
     "paper": DetectionFinetuneConfig(

@@ -24,6 +24,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.eval.occupancy_metric import OccupancyMetric
 from sqs.infer.exported_queries import BACKBONE, ExportedQueries
+from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer_config import ModelConfig
@@ -32,7 +33,6 @@ from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import occupancy_loss
 from sqs.train.recipe import as_tuples
-from sqs.train.run import load_backbone
 from sqs.train.samples import TrainingSamples
 
 
@@ -74,8 +74,8 @@ class Occupancy(Head):
                                  "export input")  # fmt: skip
             path = Path(export_dir) / BACKBONE
             model.load_backbone(torch.load(path, map_location="cpu", weights_only=True), str(path))
-        elif cfg.backbone_weights:
-            load_backbone(model.net.backbone, cfg.backbone_weights, "finetune_occupancy.backbone_weights")
+        else:
+            load_initial_weights(model.net.backbone, cfg, "finetune_occupancy")
         return model, {}
 
     def model_from_config(self, config: dict) -> OccupancyModel:

@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader
 from sqs.data.dataset import ShardDataset
 from sqs.infer.exported_queries import read_config
 from sqs.train.checkpoint import step_seed
-from sqs.train.labels import label_subset, write_label_subset
+from sqs.train.labels import write_label_subset
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.recipe import Recipe
 from sqs.train.run import (EpochIndexed, NonFiniteGuard, RunLog, StepBatches, StepLog, WorkerEnv, checkpoint,
@@ -130,7 +130,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     if cfg.batch_size % world:
         raise ValueError(f"{head.name}.batch_size ({cfg.batch_size}) must be a multiple of the {world} workers")
     dataset = ShardDataset(data_root, split=cfg.split or None, flip_prob=cfg.flip_prob, seed=cfg.seed)
-    positions = label_subset(len(dataset), cfg.label_fraction, cfg.label_seed)
+    positions = cfg.sample_positions(len(dataset))  # the label subset, or pre-training's data subset
     total = cfg.total_steps(len(positions))
 
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank

@@ -32,11 +32,12 @@ import torch
 from sqs.data.dataset import ShardDataset
 from sqs.data.preview import colorize_depth
 from sqs.data.resize import network_inputs
+from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.train import loop
 from sqs.train.pretrain_config import PretrainConfig
 from sqs.train.reconstruction_loss import LossOutput, depth_abs_rel, psnr, reconstruction_loss
-from sqs.train.run import WorkerEnv, launch, load_backbone
+from sqs.train.run import WorkerEnv, launch
 from sqs.train.samples import TrainingSamples
 
 PREVIEW_MIN_WIDTH = 176  # pixels per preview tile, at least
@@ -61,8 +62,7 @@ class Reconstruction(loop.Head):
 
     def build(self, cfg: PretrainConfig, export_dir=None) -> tuple[SQSPretrainer, dict]:
         model = SQSPretrainer(cfg.model)
-        if cfg.backbone_weights:
-            load_backbone(model.backbone, cfg.backbone_weights, "pretrain.backbone_weights")
+        load_initial_weights(model.backbone, cfg, "pretrain")
         return model, {}
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> ReconstructionSamples:

@@ -7,8 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.model.pretrainer_config import ModelConfig
-from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
+from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
+from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE
 from sqs.train.recipe import Recipe, resolve_preset
 from sqs.train.reconstruction_loss_config import LossConfig
 
@@ -25,6 +25,11 @@ class PretrainConfig(Recipe):
         the loss's targets still come from the stored images.
     preview_every: steps between render previews (the last step always writes one); preview_cameras: cameras
         of the first sample shown per preview.
+    data_fraction, data_seed, load_interval: the share of the split pre-trained on (sqs.train.samples.data_subset):
+        every load_interval-th sample (the SQS fork's `load_interval`, 2 in its pre-training config), then a
+        data_seed-seeded nested share of them. The paper's ablations (Table 3) pre-train on a quarter of the
+        training data: data_fraction = 0.25 with data_seed = the fine-tuning's label_seed selects the very quarter
+        that fine-tuning's label_fraction = 0.25 selects. Pre-training has no labels, so its label_fraction stays 1.
     """
 
     preset: str = "demo"
@@ -33,12 +38,27 @@ class PretrainConfig(Recipe):
     input_size: Annotated[tuple[int, int], POSITIVE] | None = None
     preview_every: Annotated[int, POSITIVE] | None = None
     preview_cameras: Annotated[int, NON_NEGATIVE] | None = None
+    data_fraction: Annotated[float, FRACTION] | None = None
+    data_seed: Annotated[int, NON_NEGATIVE] | None = None
+    load_interval: Annotated[int, POSITIVE] | None = None
 
     def __post_init__(self):
         resolve_preset(self, "pretrain", nested=("model", "loss"))
         self.check_recipe("pretrain")
+        if self.label_fraction != 1.0:
+            raise ValueError(f"pretrain.label_fraction: pre-training reads no labels; its share of the data is "
+                             f"data_fraction (got label_fraction = {self.label_fraction})")
+        if not 0.0 < self.data_fraction <= 1.0:
+            raise ValueError(f"pretrain.data_fraction: expected a share in (0, 1], got {self.data_fraction}")
+        if self.load_interval < 1:
+            raise ValueError(f"pretrain.load_interval: expected 1 or more, got {self.load_interval}")
         if self.preview_every < 1:
             raise ValueError(f"pretrain.preview_every: expected at least 1, got {self.preview_every}")
+
+    def sample_positions(self, num_samples: int) -> list[int]:
+        from sqs.train.samples import data_subset
+
+        return data_subset(num_samples, self.data_fraction, self.data_seed, self.load_interval)
 
     def model_config(self) -> ModelConfig:
         return self.model
@@ -47,13 +67,25 @@ class PretrainConfig(Recipe):
         return self.loss
 
 
+# What the FCOS3D ResNet-101-DCN checkpoint (mmdetection3d's `fcos3d_r101_caffe_fpn_gn-head_dcn_2x8_1x_nus-mono3d`,
+# GaussianFormer's `ckpts/r101_dcn_fcos3d_pretrain.pth`) is: caffe style, DCNv2 in stages 3 and 4, with its FPN
+# (256 wide, not this model's) and its mono-3D head beside the backbone.
+FCOS3D_WEIGHTS = dict(backbone_format="mmdet", backbone_weights_style="caffe",
+                      backbone_weights_dcn=(False, False, True, True),
+                      backbone_weights_ignore=("neck.*", "bbox_head.*"))  # fmt: skip
+# A torchvision ImageNet ResNet: pytorch style, no DCN, its classifier beside the trunk.
+TORCHVISION_WEIGHTS = dict(backbone_format="torchvision", backbone_weights_style="pytorch",
+                           backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",))
+
 PRESETS: dict[str, PretrainConfig] = {}  # filled below, each a complete value
 PretrainConfig.presets = PRESETS
 PRESETS.update({
-    # The paper's schedule (docs/reference-model.md §2.11, §3.3): ResNet-101, K = 25,600, 864 x 1600 rendered at
-    # 432 x 800, 20 epochs at a global batch of 8, AdamW 2e-4 with the backbone at 0.1x, 500 warm-up steps.
+    # The paper's schedule (docs/reference-model.md §2.11, §3.3): ResNet-101-DCN (caffe style, from FCOS3D's
+    # checkpoint: its path is the user's to set, see FCOS3D_WEIGHTS), K = 25,600, 864 x 1600 rendered at 432 x 800,
+    # 20 epochs at a global batch of 8, AdamW 2e-4 with the backbone at 0.1x, 500 warm-up steps, all the data.
     "paper": PretrainConfig(
-        preset="paper", model=ModelConfig(), loss=LossConfig(render_size=(432, 800)), backbone_weights="",
+        preset="paper", model=ModelConfig(**PAPER_BACKBONE), loss=LossConfig(render_size=(432, 800)),
+        backbone_weights="", **FCOS3D_WEIGHTS, data_fraction=1.0, data_seed=0, load_interval=1,
         input_size=(864, 1600), split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0,
         batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
         clip_grad_norm=35.0, backbone_lr_mult=0.1, checkpoint_every=2000, preview_every=1000, preview_cameras=3,
@@ -68,7 +100,8 @@ PRESETS.update({
         preset="demo", model=ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64,
                                          num_gaussians=2000, sh_degree=None, scale_range=(0.1, 2.0), ffn_dims=256,
                                          image_size=(128, 352)),
-        loss=LossConfig(render_size=(64, 176)), backbone_weights="", input_size=(128, 352), split="train",
+        loss=LossConfig(render_size=(64, 176)), backbone_weights="", **TORCHVISION_WEIGHTS, data_fraction=1.0,
+        data_seed=0, load_interval=1, input_size=(128, 352), split="train",
         label_fraction=1.0, label_seed=0, steps=200, epochs=0.0, batch_size=2, lr=1e-3, warmup_steps=30,
         warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=1.0,
         checkpoint_every=50, preview_every=25, preview_cameras=3, log_every=1, seed=0, flip_prob=0.5,

@@ -27,7 +27,13 @@ from dataclasses import dataclass
 from typing import ClassVar
 from typing import Annotated
 
-from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY
+from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+
+WEIGHT_FORMATS = ("mmdet", "torchvision", "sqs")  # sqs.model.backbone_weights.FORMATS
+RANDOM = "random"  # backbone_weights that says "random init" explicitly
+# Presets that start from a checkpoint (the paper's: "paper", "paper_*"): a configuration built on one must name
+# the file or say "random"; the presets themselves leave the path to the user ("", the file is not redistributed).
+WEIGHTS_REQUIRED_PREFIX = "paper"
 
 
 @dataclass(frozen=True)
@@ -44,8 +50,14 @@ class Recipe:
         from warmup_init_lr (an LR, not a ratio) to lr, then a cosine to min_lr_ratio x lr.
     weight_decay: AdamW's. clip_grad_norm: max total gradient L2 norm (0 = off).
     backbone_lr_mult: the image backbone's LR as a fraction of the rest's.
-    backbone_weights: a torchvision or mmdetection ResNet checkpoint the backbone starts from ("" = random init),
-        where the run does not load a pre-trained one.
+    backbone_weights: the checkpoint the backbone starts from where the run does not load a pre-trained one:
+        a path, "random" (random init, said explicitly), or "" (random init; refused on the paper's presets
+        (WEIGHTS_REQUIRED_PREFIX), which start from a checkpoint: a paper run must name it or say "random").
+    backbone_format: how the file names its keys: "mmdet" | "torchvision" | "sqs" (sqs/model/backbone_weights.py).
+    backbone_weights_style, backbone_weights_dcn: what the file is: its ResNet style ("caffe" | "pytorch") and
+        its DCN layout per stage (layer1..4); a network or file that disagrees is an error naming the keys.
+    backbone_weights_ignore: fnmatch patterns of the file's keys that are not the backbone's (an FCOS3D
+        checkpoint's "neck.*", "bbox_head.*"); loading fails unless the unmatched keys are exactly these.
     checkpoint_every, log_every: intervals in steps (the last step always does both).
     seed: model init, data order, flips, dropout. flip_prob: the consistent horizontal flip's probability.
     loader_workers: DataLoader processes per worker (0 = load in the training process; results do not change).
@@ -75,6 +87,10 @@ class Recipe:
     clip_grad_norm: Annotated[float, NON_NEGATIVE] | None = None
     backbone_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
     backbone_weights: str | None = None
+    backbone_format: Annotated[str, OneOf(WEIGHT_FORMATS)] | None = None
+    backbone_weights_style: Annotated[str, OneOf(("pytorch", "caffe"))] | None = None
+    backbone_weights_dcn: tuple[bool, bool, bool, bool] | None = None
+    backbone_weights_ignore: tuple[str, ...] | None = None
     checkpoint_every: Annotated[int, POSITIVE] | None = None
     log_every: Annotated[int, POSITIVE] | None = None
     seed: Annotated[int, NON_NEGATIVE] | None = None
@@ -85,6 +101,32 @@ class Recipe:
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
+
+    def sample_positions(self, num_samples: int) -> list[int]:
+        """The split's sample positions this run trains on: the label subset (sqs/train/labels.py)."""
+        from sqs.train.labels import label_subset
+
+        return label_subset(num_samples, self.label_fraction, self.label_seed)
+
+    def initial_weights(self) -> str | None:
+        """The backbone checkpoint to load, or None for random init ("" or "random")."""
+        return None if self.backbone_weights in ("", RANDOM) else self.backbone_weights
+
+    def weight_declaration(self) -> dict:
+        """load_backbone's keyword arguments for `backbone_weights` (sqs/model/backbone_weights.py)."""
+        return {"format": self.backbone_format, "style": self.backbone_weights_style,
+                "dcn_stages": self.backbone_weights_dcn, "ignore": self.backbone_weights_ignore}  # fmt: skip
+
+    def check_weights(self, where: str) -> None:
+        """A configuration built on a paper preset (WEIGHTS_REQUIRED_PREFIX) (not the preset value itself) must set
+        backbone_weights."""
+        preset = type(self).presets.get(self.preset)
+        if preset is None or preset is self:
+            return  # a preset being built (its table is filled after), or one without presets
+        if self.preset.startswith(WEIGHTS_REQUIRED_PREFIX) and self.backbone_weights == "":
+            raise ValueError(f"{where}.backbone_weights: the {self.preset!r} preset starts from a checkpoint (the "
+                             "paper's FCOS3D ResNet-101-DCN for occupancy, nuImages for detection); set it to the "
+                             f"file's path, or to {RANDOM!r} to train from random weights on purpose")
 
     def check_recipe(self, where: str) -> None:
         """The recipe's own range checks; errors name `where` (the config table) and the field."""
@@ -100,6 +142,7 @@ class Recipe:
                              f"(checkpoint_every = {self.checkpoint_every}), or the restart fails again")
         if self.skip_nonfinite < 0:
             raise ValueError(f"{where}.skip_nonfinite: expected 0 or more, got {self.skip_nonfinite}")
+        self.check_weights(where)
 
 
 def as_tuples(value):

@@ -82,26 +82,6 @@ class EpochIndexed(Dataset):
         return self.dataset[index]
 
 
-def load_backbone(backbone: nn.Module, path: str, where: str = "backbone_weights") -> None:
-    """Load a torchvision ResNet state dict, or an mmdetection checkpoint (keys under `backbone.` or
-    `img_backbone.`), into the backbone, strictly. Files must load with weights_only=True; errors name
-    `where` (the config field) and the file."""
-    from sqs.model.backbone import from_mmdet, from_torchvision
-
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{where} {path}: cannot load with weights_only=True ({e}); "
-                         "save its state dict alone with torch.save") from e  # fmt: skip
-    state = obj.get("state_dict", obj)
-    prefix = next((p for p in ("backbone.", "img_backbone.") if any(k.startswith(p) for k in state)), None)
-    weights, _ = from_mmdet(obj, prefix) if prefix else from_torchvision(state)
-    try:
-        backbone.load_state_dict(weights, strict=True)
-    except RuntimeError as e:
-        raise ValueError(f"{where} {path}: does not fit the ResNet: {e}") from e
-
-
 # -- the worker's surroundings ---------------------------------------------------------------------------------
 
 

@@ -3,6 +3,7 @@ exported Gaussian queries when the model reads them, and the collate that stacks
 
     samples = TrainingSamples(dataset, positions, exported)    # exported: sqs.infer.exported_queries or None
     samples.set_epoch(e); item = samples[i]; batch = samples.collate([item, ...])
+    positions = data_subset(len(dataset), fraction, seed, interval)    # which samples a run reads
 
 A head subclasses it for what its task adds: the keys stacked into (B, ...) tensors (`stack`), those cast to
 float32 (`as_float`), those kept as lists (`keep`), and `add(item, row)` for per-sample targets.
@@ -14,6 +15,7 @@ import torch
 from torch.utils.data import Dataset
 
 from sqs.data.dataset import ShardDataset
+from sqs.train.labels import label_subset
 
 
 class TrainingSamples(Dataset):
@@ -56,3 +58,16 @@ class TrainingSamples(Dataset):
         if self.exported is not None:
             batch["pretrained"] = self.exported.batch([it["pretrained"] for it in items])
         return batch
+
+
+def data_subset(num_samples: int, fraction: float, seed: int, interval: int = 1) -> list[int]:
+    """The positions (sorted) a run trains on: every `interval`-th sample in samples.parquet order (the SQS fork's
+    `load_interval`: `data_infos[::interval]`), then the first ceil(fraction x n) of one permutation seeded by
+    `seed` (sqs.train.labels.label_subset). Nested both ways: for one seed the 25 % subset lies inside the 50 %
+    one, and interval 4's samples lie inside interval 2's. With interval 1 it is exactly the label subset of the
+    same fraction and seed, so a pre-training on `data_fraction = f` and a fine-tuning on `label_fraction = f`
+    with the same seed see the same samples."""
+    if interval < 1:
+        raise ValueError(f"load_interval: expected 1 or more, got {interval}")
+    strided = list(range(0, num_samples, interval))
+    return [strided[i] for i in label_subset(len(strided), fraction, seed)]
