@@ -33,11 +33,12 @@ def test_a_loader_that_builds_nested_tables_itself_starts_from_the_named_preset(
     from sqs.pipeline.config import preset_base
     from sqs.train.recipe import Recipe
 
-    table = {"preset": "paper", "steps": 2, "model": {"num_gaussians": 100}}
+    table = {"preset": "paper", "steps": 2, "model": {"num_gaussians": 100}, "backbone_weights": "random"}
     base = preset_base(OccupancyFinetuneConfig, table)
     assert base is PRESETS["paper"] and preset_base(OccupancyFinetuneConfig, {}) is PRESETS["demo"]
     assert preset_base(OccupancyFinetuneConfig, {"preset": "huge"}) is None and preset_base(Recipe, {}) is None
     # The table applied field by field on top of the preset gives what the constructor resolves.
-    loaded = dataclasses.replace(base, steps=2, model=dataclasses.replace(base.model, num_gaussians=100))
+    loaded = dataclasses.replace(base, steps=2, model=dataclasses.replace(base.model, num_gaussians=100),
+                                 backbone_weights="random")
     assert loaded == OccupancyFinetuneConfig(**table)
     assert OccupancyFinetuneConfig(**dataclasses.asdict(loaded)) == loaded  # the resolved value is a fixed point

@@ -152,8 +152,10 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
     prefix = BACKBONE_PREFIX[format]
     check_layout(backbone, state, prefix, style, dcn_stages, where)
 
-    targets: dict[str, tuple[nn.Module, str]] = {prefix + k: (backbone, k) for k in backbone.state_dict()}
+    own_shapes = {id(backbone): {k: v.shape for k, v in backbone.state_dict().items()}}
+    targets: dict[str, tuple[nn.Module, str]] = {prefix + k: (backbone, k) for k in own_shapes[id(backbone)]}
     if fpn is not None:
+        own_shapes[id(fpn)] = {k: v.shape for k, v in fpn.state_dict().items()}
         if format not in NECK_PREFIX:
             raise BackboneWeightsError(f"{where}: a {format} checkpoint has no FPN to load")
         names = fpn_key_map(fpn, NECK_PREFIX[format]) if format == "mmdet" else {
@@ -166,7 +168,7 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
     for key, value in state.items():
         if key in targets:
             module, own = targets[key]
-            expected = module.state_dict()[own].shape
+            expected = own_shapes[id(module)][own]
             if value.shape != expected:
                 bad_shapes.append(f"{key} {tuple(value.shape)} vs the network's {tuple(expected)}")
             values[key] = value

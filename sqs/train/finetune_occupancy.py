@@ -32,14 +32,34 @@ from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import occupancy_loss
+from sqs.train.photometric import distort_cameras
+from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.recipe import as_tuples
 from sqs.train.samples import TrainingSamples
 
 
 class OccupancySamples(TrainingSamples):
-    """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too."""
+    """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too, and, when
+    `photometric` is enabled, each camera's colours distorted (sqs/train/photometric.py; the images become float
+    in [0, 1] scale, unclipped), drawn from (seed, epoch, position, camera)."""
 
     stack = ("images", "intrinsics", "cam2lidar", "occupancy")
+
+    def __init__(self, dataset, positions, exported=None, photometric: PhotometricConfig | None = None,
+                 seed: int = 0):  # fmt: skip
+        super().__init__(dataset, positions, exported)
+        self.photometric, self.seed, self.epoch = photometric, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        super().set_epoch(epoch)
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> dict:
+        item = super().__getitem__(i)
+        if self.photometric is not None and self.photometric.enabled:
+            item["images"] = distort_cameras(item["images"], self.photometric, self.seed, self.epoch,
+                                             self.positions[i])  # fmt: skip
+        return item
 
     def add(self, item: dict, row: dict) -> None:
         if "occupancy" not in item:
@@ -86,7 +106,7 @@ class Occupancy(Head):
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> OccupancySamples:
         exported = ExportedQueries(export_dir) if export_dir and model.placement else None
-        return OccupancySamples(dataset, positions, exported)
+        return OccupancySamples(dataset, positions, exported, cfg.photometric, cfg.seed)
 
     def losses(self, cfg: OccupancyFinetuneConfig, model):
         def step(model, batch: dict):

@@ -8,11 +8,12 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from sqs.model.interaction_config import InteractionConfig
-from sqs.model.pretrainer_config import ModelConfig
+from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
 from sqs.pipeline.config import POSITIVE
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
-from sqs.train.recipe import Recipe, resolve_preset
+from sqs.train.photometric_config import PhotometricConfig
+from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe, resolve_preset
 
 # The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
 LAYOUT = {"has_color": False, "num_semantics": 16, "sh_degree": None}  # 16: NUM_SEMANTIC_CLASSES
@@ -29,6 +30,8 @@ class OccupancyFinetuneConfig(Recipe):
         follow the mode and the export.
     loss: OccupancyLossConfig (ce_weight, lovasz_weight, class_weighted).
     input_size: (H, W) the images are resized to before the network.
+    photometric: GaussianFormer's per-camera colour distortion (a PhotometricConfig, sqs/train/photometric.py),
+        seeded by (seed, epoch, sample, camera); on in the paper presets, off in the demo.
     """
 
     preset: str = "demo"
@@ -37,9 +40,10 @@ class OccupancyFinetuneConfig(Recipe):
     interaction: InteractionConfig | None = None
     loss: OccupancyLossConfig | None = None
     input_size: Annotated[tuple[int, int], POSITIVE] | None = None
+    photometric: PhotometricConfig | None = None
 
     def __post_init__(self):
-        resolve_preset(self, "finetune_occupancy", nested=("model", "interaction", "loss"))
+        resolve_preset(self, "finetune_occupancy", nested=("model", "interaction", "loss", "photometric"))
         check_mode(self.mode, "finetune_occupancy")
         wrong = [k for k, v in LAYOUT.items() if getattr(self.model, k) != v]
         if wrong:
@@ -52,17 +56,28 @@ OccupancyFinetuneConfig.presets = PRESETS
 _DEMO_NET = ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64, num_gaussians=1000,
                         sh_degree=None, has_color=False, num_semantics=16, scale_range=(0.08, 1.0),
                         ffn_dims=256, image_size=(256, 704))  # fmt: skip
+_PAPER = dict(
+    split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=8, lr=2e-4, warmup_steps=500,
+    warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=0.1,
+    backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
+    loader_workers=2, fail_at_step=0, skip_nonfinite=0, interaction=InteractionConfig(), loss=OccupancyLossConfig(),
+    input_size=(864, 1600), photometric=PhotometricConfig(enabled=True),
+)  # fmt: skip
 PRESETS.update({
     # GaussianFormer-25600's recipe (4 decoder layers, 25,600 Gaussians of 0.08-0.64 m, D = 128) on the paper's
-    # image encoder (ResNet-101, FPN strides 4-32), so the paper pre-training's backbone loads as it is; batch 8
-    # over the GPUs (1 per GPU in its config).
-    "paper": OccupancyFinetuneConfig(
-        preset="paper", split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=8,
-        lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
-        backbone_lr_mult=0.1, backbone_weights="", checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
-        loader_workers=2, fail_at_step=0, skip_nonfinite=0, model=ModelConfig(num_layers=4, **LAYOUT),
-        interaction=InteractionConfig(), loss=OccupancyLossConfig(), input_size=(864, 1600),
-    ),
+    # image encoder (FCOS3D's ResNet-101-DCN, caffe style; FPN strides 4-32), so the paper pre-training's backbone
+    # loads as it is; batch 8 over the GPUs (1 per GPU in its config); GaussianFormer's photometric distortion.
+    "paper": OccupancyFinetuneConfig(preset="paper", model=ModelConfig(num_layers=4, **PAPER_BACKBONE, **LAYOUT),
+                                     **_PAPER),
+    # Table 1's baseline row (29.83 IoU / 19.10 mIoU): GaussianFormer with 144,000 Gaussians
+    # (config/nuscenes_gs144000.py): scales 0.08-0.32 m, steps of at most (2, 2, 0.5) m; the same recipe.
+    # Departures (this model's head is gs25600's): an opacity per Gaussian and the learnt empty Gaussian
+    # (gs144000 has neither and predicts the empty class), softplus class scores (gs144000: identity), the
+    # self-encoding's output projection (gs144000: none) and last-layer supervision (gs144000: every layer).
+    "paper_gs144000": OccupancyFinetuneConfig(
+        preset="paper_gs144000", model=ModelConfig(num_layers=4, num_gaussians=144_000, scale_range=(0.08, 0.32),
+                                                   unit_xyz=(2.0, 2.0, 0.5), **PAPER_BACKBONE, **LAYOUT),
+        **_PAPER),
     # Minutes on 2 CPU cores: the demo network with 1,000 Gaussians of 0.08-1.0 m on 128 x 352 inputs, 300 steps
     # of 1 sample at a higher peak LR with a short warm-up. The high LR is what a few hundred steps need: the
     # empty Gaussian starts at weight 10, so every voxel begins as "empty" and the class scores must grow by
@@ -70,9 +85,9 @@ PRESETS.update({
     "demo": OccupancyFinetuneConfig(
         preset="demo", split="train", label_fraction=1.0, label_seed=0, steps=300, epochs=0.0, batch_size=1,
         lr=5e-3, warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
-        backbone_lr_mult=1.0, backbone_weights="", checkpoint_every=100, log_every=1, seed=0, flip_prob=0.5,
-        loader_workers=0, fail_at_step=0, skip_nonfinite=0, model=_DEMO_NET,
+        backbone_lr_mult=1.0, backbone_weights="", **TORCHVISION_WEIGHTS, checkpoint_every=100, log_every=1,
+        seed=0, flip_prob=0.5, loader_workers=0, fail_at_step=0, skip_nonfinite=0, model=_DEMO_NET,
         interaction=InteractionConfig(gaussian_dims=64, param_dims=14),
-        loss=OccupancyLossConfig(), input_size=(128, 352),
+        loss=OccupancyLossConfig(), input_size=(128, 352), photometric=PhotometricConfig(enabled=False),
     ),
 })  # fmt: skip

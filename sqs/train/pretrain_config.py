@@ -9,7 +9,7 @@ from typing import Annotated
 
 from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
 from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE
-from sqs.train.recipe import Recipe, resolve_preset
+from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe, resolve_preset
 from sqs.train.reconstruction_loss_config import LossConfig
 
 
@@ -66,16 +66,6 @@ class PretrainConfig(Recipe):
     def loss_config(self) -> LossConfig:
         return self.loss
 
-
-# What the FCOS3D ResNet-101-DCN checkpoint (mmdetection3d's `fcos3d_r101_caffe_fpn_gn-head_dcn_2x8_1x_nus-mono3d`,
-# GaussianFormer's `ckpts/r101_dcn_fcos3d_pretrain.pth`) is: caffe style, DCNv2 in stages 3 and 4, with its FPN
-# (256 wide, not this model's) and its mono-3D head beside the backbone.
-FCOS3D_WEIGHTS = dict(backbone_format="mmdet", backbone_weights_style="caffe",
-                      backbone_weights_dcn=(False, False, True, True),
-                      backbone_weights_ignore=("neck.*", "bbox_head.*"))  # fmt: skip
-# A torchvision ImageNet ResNet: pytorch style, no DCN, its classifier beside the trunk.
-TORCHVISION_WEIGHTS = dict(backbone_format="torchvision", backbone_weights_style="pytorch",
-                           backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",))
 
 PRESETS: dict[str, PretrainConfig] = {}  # filled below, each a complete value
 PretrainConfig.presets = PRESETS

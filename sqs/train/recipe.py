@@ -35,6 +35,16 @@ RANDOM = "random"  # backbone_weights that says "random init" explicitly
 # the file or say "random"; the presets themselves leave the path to the user ("", the file is not redistributed).
 WEIGHTS_REQUIRED_PREFIX = "paper"
 
+# What the FCOS3D ResNet-101-DCN checkpoint (mmdetection3d's `fcos3d_r101_caffe_fpn_gn-head_dcn_2x8_1x_nus-mono3d`,
+# GaussianFormer's `ckpts/r101_dcn_fcos3d_pretrain.pth`) is: caffe style, DCNv2 in stages 3 and 4, with its FPN
+# (256 wide, not this model's) and its mono-3D head beside the backbone.
+FCOS3D_WEIGHTS = dict(backbone_format="mmdet", backbone_weights_style="caffe",
+                      backbone_weights_dcn=(False, False, True, True),
+                      backbone_weights_ignore=("neck.*", "bbox_head.*"))  # fmt: skip
+# A torchvision ImageNet ResNet: pytorch style, no DCN, its classifier beside the trunk.
+TORCHVISION_WEIGHTS = dict(backbone_format="torchvision", backbone_weights_style="pytorch",
+                           backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",))
+
 
 @dataclass(frozen=True)
 class Recipe:
