@@ -103,3 +103,40 @@ def test_distortion_steps_and_seeding():
     assert not torch.equal(a, distort_cameras(cams, cfg, 0, 1, 7))
     changed = [not torch.allclose(a[c], cams[c].float() / 255) for c in range(6)]
     assert any(changed)
+
+
+class FakeShards:
+    """What TrainingSamples reads of a ShardDataset: items by position, their rows, set_epoch."""
+
+    root = "fake"
+
+    def __init__(self, n: int):
+        g = torch.Generator().manual_seed(0)
+        self.items = [{"images": torch.randint(0, 256, (2, 4, 6, 3), dtype=torch.uint8, generator=g),
+                       "intrinsics": torch.eye(3).expand(2, 3, 3), "cam2lidar": torch.eye(4).expand(2, 4, 4),
+                       "occupancy": torch.zeros(2, 2, 2, dtype=torch.uint8), "token": f"t{i}", "flipped": False}
+                      for i in range(n)]  # fmt: skip
+        self.rows = [{"shard": "s", "row": i} for i in range(n)]
+        self.epoch = 0
+
+    def __getitem__(self, i):
+        return dict(self.items[i])
+
+    def set_epoch(self, epoch):
+        self.epoch = epoch
+
+
+def test_occupancy_samples_distort_each_camera_when_the_recipe_says_so():
+    from sqs.train.finetune_occupancy import OCCUPANCY
+
+    shards = FakeShards(3)
+    paper = OccupancyFinetuneConfig(preset="demo", photometric={"enabled": True})
+    samples = OCCUPANCY.samples(paper, shards, [0, 2], None, model=None)
+    item = samples[1]
+    assert item["images"].dtype == torch.float32
+    torch.testing.assert_close(item["images"], distort_cameras(shards.items[2]["images"], paper.photometric, 0, 0, 2))
+    samples.set_epoch(1)
+    assert not torch.equal(samples[1]["images"], item["images"])  # a new draw each epoch
+    plain = OCCUPANCY.samples(OccupancyFinetuneConfig(preset="demo"), shards, [0, 2], None, model=None)
+    assert torch.equal(plain[1]["images"], shards.items[2]["images"])  # the demo: flips only
+    assert plain.collate([plain[0], plain[1]])["images"].shape == (2, 2, 4, 6, 3)
