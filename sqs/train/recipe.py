@@ -53,7 +53,8 @@ class Recipe:
     preset: the named complete configuration the fields left None come from.
     split: the samples.parquet split trained on ("" = every sample).
     label_fraction: the share of the split's samples used, in (0, 1], chosen by label_seed and nested across
-        fractions (sqs.train.labels); pre-training uses the share of unlabelled samples the same way.
+        fractions (sqs.train.labels). Pre-training reads no labels: it keeps 1 and takes its share with
+        data_fraction / load_interval instead (sqs/train/pretrain_config.py); `sample_positions` says which.
     steps: optimiser steps; 0 = epochs x samples / batch_size, rounded up. epochs: used when steps is 0.
     batch_size: the global batch (samples per step over all workers); must divide by the worker count.
     lr, warmup_steps, warmup_init_lr, min_lr_ratio: the schedule (sqs.train.optim.Schedule): a linear warm-up
