@@ -10,7 +10,7 @@
     sqs config PIPELINE.toml STAGE [--set ...]
     sqs convert-mcap --source DIR --out DIR [--version V]
     sqs export-mcap RUN_STAGE_DIR --out FILE.mcap
-    sqs export-weights PRETRAIN_DIR --out FILE.pth
+    sqs export-weights PRETRAIN_DIR --out FILE.pth [--key-prefix img_]
     sqs inspect DATASET_DIR [--sample INDEX|TOKEN] [--out FILE.png]
 
 Exit status: 0 success, 2 bad usage (arguments, a pipeline file or an override that is wrong), 1 failure (the
@@ -98,6 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "names), for GaussianFormer's or SparseBEV's load_from.")
     p.add_argument("pretrain_dir", metavar="PRETRAIN_DIR", help="<run root>/pretrain/<key>/ (model.pt, config.json)")
     p.add_argument("--out", required=True, metavar="FILE.pth", help="output file")
+    p.add_argument("--key-prefix", default="", choices=("", "img_"),
+                   help="'' (default): backbone.* / neck.*, a detector's keys; 'img_': img_backbone.* / img_neck.*, "
+                        "GaussianFormer's and SparseBEV's model keys for a plain load_from")
     p.set_defaults(func=cmd_export_weights)
 
     def pipeline_options(p, positional: bool):
@@ -249,7 +252,7 @@ def cmd_export_mcap(args, stages=None) -> int:
 def cmd_export_weights(args, stages=None) -> int:
     from sqs.model.backbone_weights import export_pretrained
 
-    meta = export_pretrained(args.pretrain_dir, args.out)
+    meta = export_pretrained(args.pretrain_dir, args.out, args.key_prefix)
     b, n = meta["backbone"], meta["neck"]
     print(f"export-weights: ResNet-{b['depth']} ({b['style']}, DCN {b['stage_with_dcn']}) + FPN "
           f"{n['out_channels']} x {n['num_outs']} levels -> {args.out}")

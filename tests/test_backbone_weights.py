@@ -209,3 +209,21 @@ def test_export_weights_round_trip_through_the_cli(tmp_path):
     for part in ("backbone", "fpn"):
         for k, v in getattr(fresh, part).state_dict().items():
             assert torch.equal(v, state[f"{part}.{k}"]), (part, k)
+
+
+def test_export_weights_with_gaussianformer_s_key_names(tmp_path):
+    encoder = ImageEncoder(18, 16, (4, 8, 16, 32), "batch", 0)
+    folder = tmp_path / "pretrain"
+    folder.mkdir()
+    torch.save({f"{part}.{k}": v for part in ("backbone", "fpn") for k, v in getattr(encoder, part).state_dict().items()},
+               folder / "model.pt")
+    model_cfg = {"depth": 18, "backbone_norm": "batch", "frozen_stages": 0, "embed_dims": 16}
+    (folder / "config.json").write_text(json.dumps({"pretrain": {"model": model_cfg}}))
+    out = tmp_path / "gf.pth"
+    assert main(["export-weights", str(folder), "--out", str(out), "--key-prefix", "img_"]) == 0
+    keys = set(torch.load(out, weights_only=True)["state_dict"])
+    assert "img_backbone.layer1.0.conv1.weight" in keys and "img_neck.fpn_convs.3.conv.weight" in keys
+    assert all(k.startswith(("img_backbone.", "img_neck.")) for k in keys)
+    fresh = ImageEncoder(18, 16, (4, 8, 16, 32), "batch", 0)
+    load_backbone(fresh.backbone, str(out), "mmdet", style="pytorch", dcn_stages=NO_DCN, fpn=fresh.fpn, key_prefix="img_")
+    assert torch.equal(fresh.fpn.fpn_convs[3].weight, encoder.fpn.fpn_convs[3].weight)

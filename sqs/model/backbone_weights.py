@@ -141,15 +141,17 @@ def _frozen_bn_prefixes(module: nn.Module) -> set[str]:
 
 
 def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_stages: Sequence[bool],
-                  ignore: Sequence[str] = (), fpn: FPN | None = None, where: str = "backbone_weights") -> LoadReport:
+                  ignore: Sequence[str] = (), fpn: FPN | None = None, where: str = "backbone_weights",
+                  key_prefix: str = "") -> LoadReport:
     """Load a checkpoint file into `backbone` (and `fpn`, when given and the format has one) by the module
-    docstring's rules. style / dcn_stages: what the configuration declares the file to be. Returns a LoadReport;
-    raises BackboneWeightsError naming every unmatched key otherwise."""
+    docstring's rules. style / dcn_stages: what the configuration declares the file to be; key_prefix: put before
+    the format's prefixes ("img_" for GaussianFormer's and SparseBEV's `img_backbone.` / `img_neck.`). Returns a
+    LoadReport; raises BackboneWeightsError naming every unmatched key otherwise."""
     if format not in FORMATS:
         raise BackboneWeightsError(f"{where}: format must be one of {FORMATS}, got {format!r}")
     where = f"{where} {path} ({format})"
     state, _ = read_state_dict(path, where)
-    prefix = BACKBONE_PREFIX[format]
+    prefix = key_prefix + BACKBONE_PREFIX[format]
     check_layout(backbone, state, prefix, style, dcn_stages, where)
 
     own_shapes = {id(backbone): {k: v.shape for k, v in backbone.state_dict().items()}}
@@ -158,8 +160,8 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
         own_shapes[id(fpn)] = {k: v.shape for k, v in fpn.state_dict().items()}
         if format not in NECK_PREFIX:
             raise BackboneWeightsError(f"{where}: a {format} checkpoint has no FPN to load")
-        names = fpn_key_map(fpn, NECK_PREFIX[format]) if format == "mmdet" else {
-            k: NECK_PREFIX[format] + k for k in fpn.state_dict()}  # fmt: skip
+        neck = key_prefix + NECK_PREFIX[format]
+        names = fpn_key_map(fpn, neck) if format == "mmdet" else {k: neck + k for k in fpn.state_dict()}
         targets.update({src: (fpn, own) for own, src in names.items()})
     frozen = {prefix + p for p in _frozen_bn_prefixes(backbone)}
 
@@ -223,29 +225,30 @@ def _deform_groups(backbone: ResNet) -> int:
     return next((m.deform_groups for m in backbone.modules() if isinstance(m, ModulatedDeformConv2dPack)), 1)
 
 
-def mmdet_state_dict(backbone: ResNet, fpn: FPN) -> dict[str, Tensor]:
+def mmdet_state_dict(backbone: ResNet, fpn: FPN, key_prefix: str = "") -> dict[str, Tensor]:
     """`backbone.*` (with a zero `num_batches_tracked` per frozen BatchNorm, which mmdet's BatchNorm expects)
-    and `neck.*` under mmdet's names."""
+    and `neck.*` under mmdet's names, each after `key_prefix`."""
     state = {}
     frozen = _frozen_bn_prefixes(backbone)
     for key, value in backbone.state_dict().items():
-        state["backbone." + key] = value.detach().clone()
+        state[f"{key_prefix}backbone.{key}"] = value.detach().clone()
         owner = key.rsplit(".", 1)[0] + "."
         if owner in frozen and key.endswith(".running_var"):
-            state[f"backbone.{owner}{COUNTER}"] = torch.zeros((), dtype=torch.long)
-    names = fpn_key_map(fpn)
+            state[f"{key_prefix}backbone.{owner}{COUNTER}"] = torch.zeros((), dtype=torch.long)
+    names = fpn_key_map(fpn, key_prefix + "neck.")
     for key, value in fpn.state_dict().items():
         state[names[key]] = value.detach().clone()
     return state
 
 
-def save_mmdet(backbone: ResNet, fpn: FPN, path, meta: dict, norm: str = "frozen") -> dict:
-    """Write {"meta": ..., "state_dict": backbone.* + neck.*} with torch.save; meta gains the mmdet `backbone`
-    and `neck` arguments. Returns the meta written. in_channels of the neck are the backbone's C2..C5."""
+def save_mmdet(backbone: ResNet, fpn: FPN, path, meta: dict, norm: str = "frozen", key_prefix: str = "") -> dict:
+    """Write {"meta": ..., "state_dict": backbone.* + neck.*} (after `key_prefix`) with torch.save; meta gains the
+    mmdet `backbone` and `neck` arguments. Returns the meta written. in_channels of the neck are the backbone's
+    C2..C5."""
     in_channels = list(backbone.out_channels)
     meta = {**meta, "backbone": backbone_meta(backbone, norm), "neck": neck_meta(fpn, in_channels),
-            "backbone_strides": list(BACKBONE_STRIDES)}  # fmt: skip
-    torch.save({"meta": meta, "state_dict": mmdet_state_dict(backbone, fpn)}, path)
+            "backbone_strides": list(BACKBONE_STRIDES), "key_prefix": key_prefix}  # fmt: skip
+    torch.save({"meta": meta, "state_dict": mmdet_state_dict(backbone, fpn, key_prefix)}, path)
     return meta
 
 
@@ -258,10 +261,13 @@ def load_initial_weights(backbone: ResNet, cfg, where: str) -> LoadReport | None
     return load_backbone(backbone, path, **cfg.weight_declaration(), where=f"{where}.backbone_weights")
 
 
-def export_pretrained(folder, out) -> dict:
+def export_pretrained(folder, out, key_prefix: str = "") -> dict:
     """A pretrain stage's output folder (model.pt + config.json) -> an mmdet checkpoint at `out` with the
-    pre-trained backbone and FPN (`sqs export-weights`). GaussianFormer's `load_from` and SparseBEV's
-    (`revise_keys=[("backbone", "img_backbone")]`) read such files. Returns the meta written."""
+    pre-trained backbone and FPN (`sqs export-weights`). With key_prefix "" the keys are a detector's
+    (`backbone.*`, `neck.*`: mmdet's `init_cfg=dict(type="Pretrained", prefix="backbone.")`, SparseBEV's
+    `load_from` with `revise_keys=[("backbone", "img_backbone")]`); with "img_" they are GaussianFormer's
+    BEVSegmentor's and SparseBEV's own (`img_backbone.*`, `img_neck.*`), for a plain `load_from`. Returns the
+    meta written."""
     from pathlib import Path
 
     from sqs.infer.export import read_pretrained
@@ -273,4 +279,4 @@ def export_pretrained(folder, out) -> dict:
     encoder.load_encoder(state, str(Path(folder) / "model.pt"))
     meta = {"source": str(folder), "written_by": "sqs export-weights",
             "note": "SQS pre-trained image backbone + FPN; load with mmdet's ResNet / FPN of `backbone` / `neck`"}
-    return save_mmdet(encoder.backbone, encoder.fpn, out, meta, cfg.backbone_norm)
+    return save_mmdet(encoder.backbone, encoder.fpn, out, meta, cfg.backbone_norm, key_prefix)
