@@ -22,7 +22,8 @@ Method. Each row runs in a fresh subprocess with torch.set_num_threads(--threads
 own: peak_rss_mb is the growth of resource.getrusage(RUSAGE_SELF).ru_maxrss over the row's first (warm-up)
 run, i.e. the resident high-water mark the computation adds (tracemalloc cannot see torch's allocations).
 loadavg_1m is the 1-minute load average before the row: on a shared 2-core machine rows measured under load are
-slower; fastest_s is the minimum over the repeats, cpu_s the process CPU time of the median run.
+slower; fastest_s is the minimum over the repeats, cpu_s the process CPU time of the median run (under heavy
+load the CPU-time ratio is the one to read: wall time then mostly measures the other processes).
 """
 
 import argparse
@@ -149,12 +150,14 @@ def main() -> None:
             print(json.dumps(row), flush=True)
         print(json.dumps({"part": "dcn", "ratio_fwd_bwd": dcn["fwd_bwd_s"] / base["fwd_bwd_s"],
                           "ratio_fwd": dcn["fwd_s"] / base["fwd_s"],
+                          "ratio_fwd_bwd_cpu": dcn["fwd_bwd_cpu_s"] / base["fwd_bwd_cpu_s"],
                           "ratio_peak_rss": dcn["peak_rss_mb"] / max(base["peak_rss_mb"], 1e-9)}), flush=True)
     if args.part in ("resnet", "all"):
         base, dcn = run_row("r101", args), run_row("r101-dcn", args)
         for row in (base, dcn):
             print(json.dumps(row), flush=True)
         print(json.dumps({"part": "resnet", "ratio_forward": dcn["forward_s"] / base["forward_s"],
+                          "ratio_forward_cpu": dcn["forward_cpu_s"] / base["forward_cpu_s"],
                           "ratio_peak_rss": dcn["peak_rss_mb"] / max(base["peak_rss_mb"], 1e-9)}), flush=True)
 
 
