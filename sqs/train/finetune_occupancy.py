@@ -4,13 +4,14 @@ configuration and presets: sqs/train/finetune_occupancy_config.py).
     fit(OCCUPANCY, cfg, data, export, out, scaling_config=..., storage_path=...)   # sqs/train/loop.py
 
 Modes (sqs/train/modes.py; the rows of the paper's Table 3): scratch (GaussianFormer alone), backbone, queries,
-sqs. "Starts as in scratch" is `backbone_weights` (a torchvision / mmdetection ResNet checkpoint, e.g. the FCOS3D
-R101 GaussianFormer starts from) or random init when it is empty, for every mode that does not load the
-pre-trained one. A step resizes the images to `input_size`, runs the occupancy model
+sqs. "Starts as in scratch" is `backbone_weights` (a checkpoint declared by format, style and DCN layout, e.g. the
+FCOS3D R101-DCN GaussianFormer starts from; sqs/model/backbone_weights.py) or random init ("random", or "" outside
+the paper presets), for every mode that does not load the pre-trained one. A step resizes the images to `input_size`, runs the occupancy model
 (sqs/model/occupancy_model.py) and its loss (sqs/train/occupancy_loss.py: CE + Lovász); each logged step also
 gives the batch's IoU and mIoU of present classes. The `paper` preset is GaussianFormer's training recipe
 (docs/reference-model.md §2.11): AdamW 2e-4, weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to
-0.1 x, clip 35, 20 epochs, random flip. Evaluation: sqs/infer/evaluate_occupancy.py.
+0.1 x, clip 35, 20 epochs, random flip, GaussianFormer's per-camera photometric distortion
+(sqs/train/photometric.py; docs/reference-model.md §2.12 says which flip and why). Evaluation: sqs/infer/evaluate_occupancy.py.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.eval.occupancy_metric import OccupancyMetric
 from sqs.infer.exported_queries import BACKBONE, ExportedQueries
+from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer_config import ModelConfig
@@ -31,15 +33,34 @@ from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import occupancy_loss
+from sqs.train.photometric import distort_cameras
+from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.recipe import as_tuples
-from sqs.train.run import load_backbone
 from sqs.train.samples import TrainingSamples
 
 
 class OccupancySamples(TrainingSamples):
-    """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too."""
+    """Training samples (sqs/train/samples.py) with their occupancy (X, Y, Z) uint8 labels stacked too, and, when
+    `photometric` is enabled, each camera's colours distorted (sqs/train/photometric.py; the images become float
+    in [0, 1] scale, unclipped), drawn from (seed, epoch, position, camera)."""
 
     stack = ("images", "intrinsics", "cam2lidar", "occupancy")
+
+    def __init__(self, dataset, positions, exported=None, photometric: PhotometricConfig | None = None,
+                 seed: int = 0):  # fmt: skip
+        super().__init__(dataset, positions, exported)
+        self.photometric, self.seed, self.epoch = photometric, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        super().set_epoch(epoch)
+        self.epoch = epoch
+
+    def __getitem__(self, i: int) -> dict:
+        item = super().__getitem__(i)
+        if self.photometric is not None and self.photometric.enabled:
+            item["images"] = distort_cameras(item["images"], self.photometric, self.seed, self.epoch,
+                                             self.positions[i])  # fmt: skip
+        return item
 
     def add(self, item: dict, row: dict) -> None:
         if "occupancy" not in item:
@@ -74,8 +95,8 @@ class Occupancy(Head):
                                  "export input")  # fmt: skip
             path = Path(export_dir) / BACKBONE
             model.load_backbone(torch.load(path, map_location="cpu", weights_only=True), str(path))
-        elif cfg.backbone_weights:
-            load_backbone(model.net.backbone, cfg.backbone_weights, "finetune_occupancy.backbone_weights")
+        else:
+            load_initial_weights(model.net.backbone, cfg, "finetune_occupancy")
         return model, {}
 
     def model_from_config(self, config: dict) -> OccupancyModel:
@@ -86,7 +107,7 @@ class Occupancy(Head):
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> OccupancySamples:
         exported = ExportedQueries(export_dir) if export_dir and model.placement else None
-        return OccupancySamples(dataset, positions, exported)
+        return OccupancySamples(dataset, positions, exported, cfg.photometric, cfg.seed)
 
     def losses(self, cfg: OccupancyFinetuneConfig, model):
         def step(model, batch: dict):
