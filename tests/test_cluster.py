@@ -182,7 +182,7 @@ def test_the_capacity_check_names_what_a_smaller_cluster_lacks(tmp_path):
     (tmp_path / "small.yaml").write_text(yaml.safe_dump(raw))
     lines = check(load(REPO / "pipelines" / "nuscenes-occupancy.toml"), file_nodes(tmp_path / "small.yaml"))
     assert [line.split(":")[0] for line in lines] == ["pretrain", "finetune_occupancy[scratch]",
-                                                      "finetune_occupancy[sqs]"]
+                                                      "finetune_occupancy[gs144000]", "finetune_occupancy[sqs]"]
     assert all("8 x {CPU 4, GPU 1} (Ray Train workers): room for 4; the cluster has CPU 304, GPU 4 in all, "
                "at most CPU 48, GPU 4 on one node" in line for line in lines), lines
 
