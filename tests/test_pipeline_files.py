@@ -35,3 +35,22 @@ def test_the_ablation_runs_each_table3_row_on_its_own_pretraining():
     assert fractions == {0.1, 0.25, 0.5, 1.0}
     report = graph.nodes["report"]
     assert sum(graph.nodes[up].kind == "evaluate_occupancy" for up in report.inputs.values()) == 13
+
+
+def test_the_detection_pipeline_runs_both_table2_rows_with_eight_frames():
+    from sqs.train.finetune_detection_config import DetectionFinetuneConfig
+
+    graph = load(PIPELINES[[p.stem for p in PIPELINES].index("nuscenes-detection")])
+    tunings = {n.id: n for n in graph.nodes.values() if n.kind == "finetune_detection"}
+    assert set(tunings) == {"finetune_detection[scratch]", "finetune_detection[sqs]",
+                            "finetune_detection_r101[scratch]", "finetune_detection_r101[sqs]"}  # fmt: skip
+    for node in tunings.values():
+        cfg = DetectionFinetuneConfig(**node.params)
+        r101 = "r101" in node.id
+        assert cfg.model.num_frames == 8 and cfg.augment.enabled
+        assert (cfg.model.depth, cfg.model.num_queries, cfg.epochs) == ((101, 900, 24.0) if r101 else (50, 400, 36.0))
+        assert cfg.augment.final_hw == ((512, 1408) if r101 else (256, 704))
+        assert cfg.backbone_weights.endswith(".pth") and cfg.backbone_weights_ignore
+        assert ("export" in " ".join(node.inputs)) == node.id.endswith("[sqs]")
+    for name in ("ingest", "ingest_r101"):  # the frames the 8-frame detector reads, stored once
+        assert graph.nodes[name].params["sweeps"] and graph.nodes[name].params["image_codec"] == "jpeg"
