@@ -120,6 +120,15 @@ def test_the_detection_head_reads_past_frames_trains_and_predicts(ray_session, t
     ages = batch["time_diff"][0]
     # the keyframe, then one interval of 4 to 8 camera frames (12 Hz) back, then two intervals
     assert ages[0] == 0 and 4 / 12 - 0.01 < ages[1] < 8 / 12 + 0.01 and abs(ages[2] - 2 * ages[1]) < 0.01, ages
+    from sqs.train.photometric_config import PhotometricConfig
+
+    coloured = DetectionSamples(dataset, [0, 1, 2], (-40, -40, -5, 40, 40, 3), augment=cfg.augment,
+                                photometric=PhotometricConfig(enabled=True, prob=1.0))[2]["images"]
+    plain = samples[2]["images"].float() / 255
+    assert coloured.dtype == torch.float32 and coloured.shape == plain.shape
+    # every image of every frame has its own draw: the per-image mean shifts differ
+    shifts = (coloured - plain).flatten(1).mean(1)
+    assert len({round(float(x), 4) for x in shifts}) == len(shifts)
     summary = train(DETECTION, cfg, tmp_path / "data", log_dir=tmp_path / "log")
     assert summary["step"] == 2 and torch.isfinite(torch.tensor(summary["loss"]))
     model = DETECTION.model_from_config(json_config(DETECTION.model_config(cfg, None)))

@@ -38,6 +38,8 @@ from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
 from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.detection_augment import augment
+from sqs.train.photometric import distort_cameras
+from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.recipe import as_tuples
@@ -54,15 +56,18 @@ class DetectionSamples(TrainingSamples):
     """Training samples (sqs/train/samples.py) with their training targets (`make_targets`, in the detector's
     `pc_range`) kept as lists, with the frames needed for global-frame results. With `augment` enabled, each
     item gets SparseBEV's image and BEV augmentations (sqs/train/detection_augment.py), drawn from (the dataset's
-    seed, epoch, position) when `training`, the deterministic test-time resize and crop otherwise."""
+    seed, epoch, position) when `training`, the deterministic test-time resize and crop otherwise; with
+    `photometric` enabled and `training`, every image's colours distorted (its own draw; float images in [0, 1]
+    scale, not clipped)."""
 
     keep = ("targets", "lidar2ego", "ego2global")
 
     def __init__(self, dataset: ShardDataset, positions: list[int], pc_range, exported=None,
-                 augment: DetectionAugmentConfig | None = None, training: bool = True):  # fmt: skip
+                 augment: DetectionAugmentConfig | None = None, training: bool = True,
+                 photometric: PhotometricConfig | None = None):  # fmt: skip
         super().__init__(dataset, positions, exported)
         self.pc_range = tuple(pc_range)
-        self.augment, self.training = augment, training
+        self.augment, self.training, self.photometric = augment, training, photometric
         if dataset.past_frames > 0:
             self.stack = TrainingSamples.stack + ("time_diff",)
 
@@ -72,11 +77,13 @@ class DetectionSamples(TrainingSamples):
 
     def __getitem__(self, i: int) -> dict:
         item = with_past_frames(super().__getitem__(i))
-        if self.augment is None or not self.augment.enabled:
-            return item
-        d = self.dataset
-        rng = np.random.default_rng([d.seed, d.epoch, self.positions[i], AUGMENT_STREAM]) if self.training else None
-        return augment(item, self.augment, rng)
+        d, position = self.dataset, self.positions[i]
+        if self.augment is not None and self.augment.enabled:
+            rng = np.random.default_rng([d.seed, d.epoch, position, AUGMENT_STREAM]) if self.training else None
+            item = augment(item, self.augment, rng)
+        if self.training and self.photometric is not None and self.photometric.enabled:
+            item["images"] = distort_cameras(item["images"], self.photometric, d.seed, d.epoch, position)
+        return item
 
 
 def with_past_frames(item: dict) -> dict:
@@ -132,7 +139,8 @@ class Detection(Head):
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> DetectionSamples:
         queries = ExportedQueries(export_dir) if cfg.interacts else None
-        return DetectionSamples(dataset, positions, model.cfg.pc_range, queries, cfg.augment)
+        return DetectionSamples(dataset, positions, model.cfg.pc_range, queries, cfg.augment,
+                                photometric=cfg.photometric)
 
     def dataset_options(self, cfg: DetectionFinetuneConfig) -> dict:
         return {"past_frames": cfg.model.num_frames - 1}

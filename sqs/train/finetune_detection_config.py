@@ -12,6 +12,7 @@ from sqs.model import detector_config as detectors
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
 from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
+from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.recipe import Recipe, as_tuples, resolve_preset
 
@@ -51,6 +52,8 @@ class DetectionFinetuneConfig(Recipe):
         `enabled` and widths follow the mode and the export.
     offset_lr_mult: the LR factor of the adaptive sampling offsets (SparseBEV's paramwise_cfg).
     augment: SparseBEV's image and BEV augmentations (DetectionAugmentConfig; a table sets some fields).
+    photometric: SparseBEV's colour augmentation (its `GpuPhotoMetricDistortion`, the same draws as
+        GaussianFormer's per-camera distortion, sqs/train/photometric.py), each image of each frame its own draw.
     """
 
     preset: str = "demo"
@@ -58,9 +61,10 @@ class DetectionFinetuneConfig(Recipe):
     model: DetectorConfig | None = None
     offset_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
     augment: DetectionAugmentConfig | None = None
+    photometric: PhotometricConfig | None = None
 
     def __post_init__(self):
-        resolve_preset(self, "finetune_detection", nested=("model", "augment"))
+        resolve_preset(self, "finetune_detection", nested=("model", "augment", "photometric"))
         if isinstance(self.model.interaction, dict):  # a nested table of the model's table
             interaction = InteractionConfig(**as_tuples(self.model.interaction))
             object.__setattr__(self, "model", dataclasses.replace(self.model, interaction=interaction))
@@ -82,26 +86,29 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
                backbone_weights_dcn=(False, False, False, False),
                backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
-               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, augment=DetectionAugmentConfig())
+               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, augment=DetectionAugmentConfig(),
+               photometric=PhotometricConfig())
 # SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
 # 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.
 _SPARSEBEV = dict(steps=0, batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1 / 3 * 2e-4, min_lr_ratio=1e-3,
                   checkpoint_every=2000, log_every=10, flip_prob=0.0, loader_workers=2)
+_SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True)}
 _R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8)
 _R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8)
 PRESETS.update({
     # SparseBEV R50 704 x 256, 900 queries, 24 epochs (configs/r50_nuimg_704x256.py).
     "paper": DetectionFinetuneConfig(
         preset="paper", model=_R50, epochs=24.0, backbone_lr_mult=0.1, **_SPARSEBEV,
-        **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True)})),
+        **(_COMMON | _SPARSEBEV_AUG)),
     # The paper's Table 2 R50 row: 400 queries, 36 epochs (configs/r50_nuimg_704x256_400q_36ep.py).
     "r50_400q_36ep": DetectionFinetuneConfig(
         preset="r50_400q_36ep", model=dataclasses.replace(_R50, num_queries=400), epochs=36.0, backbone_lr_mult=0.1,
-        **_SPARSEBEV, **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True)})),
+        **_SPARSEBEV, **(_COMMON | _SPARSEBEV_AUG)),
     # The R101 row at 1408 x 512 (configs/r101_nuimg_1408x512.py): twice the resize, 5 levels, backbone x 0.2.
     "r101_1408x512": DetectionFinetuneConfig(
         preset="r101_1408x512", model=_R101, epochs=24.0, backbone_lr_mult=0.2, **_SPARSEBEV,
-        **(_COMMON | {"augment": DetectionAugmentConfig(enabled=True, resize=(0.76, 1.1), final_hw=(512, 1408))})),
+        **(_COMMON | _SPARSEBEV_AUG | {"augment": DetectionAugmentConfig(enabled=True, resize=(0.76, 1.1),
+                                                                     final_hw=(512, 1408))})),
     # Minutes on 2 CPU cores on 256 x 704 shards; the random-init backbone trains at the full LR.
     "demo": DetectionFinetuneConfig(
         preset="demo", model=detectors.PRESETS["demo"], steps=300, epochs=0.0, batch_size=2, lr=1e-3,
