@@ -86,13 +86,15 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
                backbone_weights_dcn=(False, False, False, False),
                backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
-               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, augment=DetectionAugmentConfig(),
+               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", augment=DetectionAugmentConfig(),
                photometric=PhotometricConfig())
 # SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
 # 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.
 _SPARSEBEV = dict(steps=0, batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1 / 3 * 2e-4, min_lr_ratio=1e-3,
                   checkpoint_every=2000, log_every=10, flip_prob=0.0, loader_workers=2)
-_SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True)}
+# fp16 with a loss scaler starting at 512, SparseBEV's Fp16OptimizerHook (CUDA only; float32 on CPU)
+_SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True),
+                  "precision": "fp16"}
 _R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8)
 _R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8)
 PRESETS.update({

@@ -43,6 +43,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.infer.exported_queries import read_config
 from sqs.train.checkpoint import step_seed
 from sqs.train.labels import write_label_subset
+from sqs.train.mixed_precision import MixedPrecision
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.recipe import Recipe
 from sqs.train.run import (EpochIndexed, NonFiniteGuard, RunLog, StepBatches, StepLog, WorkerEnv, checkpoint,
@@ -151,6 +152,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     guard = NonFiniteGuard(head.name, cfg.skip_nonfinite, world, device)
+    amp = MixedPrecision(cfg.precision, device)
     guard.skipped = int(last.get("nonfinite_steps", 0) or 0)
     model = env.wrap(model)
     model.train()
@@ -164,22 +166,27 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
         torch.manual_seed(step_seed(cfg.seed, rank, step))  # dropout, denoising noise: a function of the step
         lr = schedule(step)
         set_lr(optimizer, lr)
-        terms, output = step_fn(model, batch)
+        with amp.autocast():
+            terms, output = step_fn(model, batch)
         optimizer.zero_grad(set_to_none=True)
-        terms["loss"].backward()
+        amp.backward(terms["loss"])
         if cfg.fail_at_step == step + 1 and env.checkpoint is None and rank == world - 1:
             # After backward: DDP's all-reduce has waited for every rank, so each has handed Ray Train its
             # last report and the checkpoint is registered before the failure is seen.
             raise InjectedFailure(f"{head.name}: fail_at_step={cfg.fail_at_step} on rank {rank} (test hook)")
+        amp.unscale(optimizer)
         grad_norm = clip_gradients(model.parameters(), cfg.clip_grad_norm)
-        if guard.check(step, terms, grad_norm, batch["tokens"]):
-            optimizer.step()
+        if amp.overflowed(grad_norm) or guard.check(step, terms, grad_norm, batch["tokens"]):
+            amp.step(optimizer)
+        amp.update()
         step += 1
 
         checkpointing = step % cfg.checkpoint_every == 0 or step == total
         if step % cfg.log_every == 0 or checkpointing:
             values = {k: None if v is None else v.item() for k, v in terms.items()}
             values["grad_norm"] = float(grad_norm)
+            if amp.loss_scale is not None:
+                values["loss_scale"] = amp.loss_scale
             values.update(head.batch_metrics(output, batch))
             seconds = time.perf_counter() - t0
             values = mean_over_ranks(values, world, device)

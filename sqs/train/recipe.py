@@ -71,6 +71,8 @@ class Recipe:
         checkpoint's "neck.*", "bbox_head.*"); loading fails unless the unmatched keys are exactly these.
     checkpoint_every, log_every: intervals in steps (the last step always does both).
     seed: model init, data order, flips, dropout. flip_prob: the consistent horizontal flip's probability.
+    precision: "fp32" | "bf16" | "fp16", the autocast of forward and loss on CUDA (sqs/train/mixed_precision.py;
+        fp16 with a loss scaler from 512); on CPU the loop trains in float32 whatever it says.
     loader_workers: DataLoader processes per worker (0 = load in the training process; results do not change).
     fail_at_step: test hook, 0 = off. The last rank raises InjectedFailure in step `fail_at_step` (after its
         backward pass) on an attempt that did not start from a checkpoint, so with fail_at_step >
@@ -109,6 +111,7 @@ class Recipe:
     loader_workers: Annotated[int, NON_NEGATIVE] | None = None
     fail_at_step: Annotated[int, NON_NEGATIVE] | None = None
     skip_nonfinite: Annotated[int, NON_NEGATIVE] | None = None
+    precision: Annotated[str, OneOf(("fp32", "bf16", "fp16"))] | None = None
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
