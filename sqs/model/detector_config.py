@@ -16,7 +16,9 @@ class DetectorConfig:
     """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
     (`configs/r50_nuimg_704x256.py`).
 
-    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels).
+    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels);
+        grad_checkpoint recomputes each residual block in backward (SparseBEV's `with_cp`: 8 frames x 6 cameras
+        of backbone activations would not fit a GPU at batch 1 otherwise).
     Queries and decoder:
         embed_dims D (256); num_queries Q (900, a square: a 30 x 30 BEV grid); num_layers (6) and share_layers
         (one set of weights for every step); num_heads and attn_dropout of SASA (8, 0.1); num_groups G and
@@ -57,6 +59,7 @@ class DetectorConfig:
     interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
     image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)
     num_frames: Annotated[int, POSITIVE] = 1
+    grad_checkpoint: bool = False
 
     def __post_init__(self):
         grid = round(self.num_queries**0.5)

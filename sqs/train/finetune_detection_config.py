@@ -95,8 +95,8 @@ _SPARSEBEV = dict(steps=0, batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_
 # fp16 with a loss scaler starting at 512, SparseBEV's Fp16OptimizerHook (CUDA only; float32 on CPU)
 _SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True),
                   "precision": "fp16"}
-_R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8)
-_R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8)
+_R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8, grad_checkpoint=True)
+_R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8, grad_checkpoint=True)
 PRESETS.update({
     # SparseBEV R50 704 x 256, 900 queries, 24 epochs (configs/r50_nuimg_704x256.py).
     "paper": DetectionFinetuneConfig(
