@@ -5,9 +5,9 @@ cluster files name.
 
 Prints JSON lines: one per (preset, variant), then one per GPU the cluster files provision.
 
-Presets are picked up by name: every preset whose name starts with "paper" in pre-training's, occupancy
-fine-tuning's and detection fine-tuning's PRESETS, and every "paper*" DetectorConfig preset not already one of
-detection fine-tuning's (`paper_cases`); a new preset is measured without a line here. Fine-tunings are built in
+Presets are picked up by name: every preset whose name starts with "paper" in pre-training's and occupancy
+fine-tuning's PRESETS, detection fine-tuning's PAPER_PRESETS (SparseBEV's rows), and every "paper*"
+DetectorConfig preset not already one of those (`paper_cases`); a new preset is measured without a line here. Fine-tunings are built in
 the `sqs` mode (query interaction on), reading a synthetic export of the paper pre-training's size (25,600
 Gaussians, none filtered: the upper bound).
 
@@ -87,15 +87,16 @@ def paper_cases() -> list[Case]:
     from sqs.train import pretrain_config as pre
 
     cases = [Case("pretrain", n, c) for n, c in pre.PRESETS.items() if n.startswith("paper")]
-    cases += [Case("finetune_occupancy", n, occ.OccupancyFinetuneConfig(preset=n, mode="sqs"))
+    random = {"mode": "sqs", "backbone_weights": "random"}  # the paper presets name checkpoints; shapes suffice here
+    cases += [Case("finetune_occupancy", n, occ.OccupancyFinetuneConfig(preset=n, **random))
               for n in occ.PRESETS if n.startswith("paper")]  # fmt: skip
-    detection = [Case("finetune_detection", n, det.DetectionFinetuneConfig(preset=n, mode="sqs"))
-                 for n in det.PRESETS if n.startswith("paper")]  # fmt: skip
+    detection = [Case("finetune_detection", n, det.DetectionFinetuneConfig(preset=n, **random))
+                 for n in det.PRESETS if n in det.PAPER_PRESETS]  # fmt: skip
     models = [c.cfg.model for c in detection]
     for n, model in detector_config.PRESETS.items():
-        if n.startswith("paper") and model not in models:
-            detection.append(Case("finetune_detection", n, det.DetectionFinetuneConfig(preset="paper", mode="sqs",
-                                                                                      model=model)))  # fmt: skip
+        if n.startswith("paper") and model not in models and n not in det.PRESETS:
+            detection.append(Case("finetune_detection", n, det.DetectionFinetuneConfig(preset="paper", model=model,
+                                                                                      **random)))  # fmt: skip
     return cases + detection
 
 
@@ -169,6 +170,12 @@ def build(case: Case):
         from sqs.train.finetune_detection import DETECTION as head
 
         model = SparseBEVDetector(head.model_config(case.cfg, meta))
+        frames = model.cfg.num_frames  # the keyframe and its past frames, each with the six cameras
+        if frames > 1:
+            batch["images"] = torch.randint(0, 256, (1, frames * CAMERAS, *hw, 3), dtype=torch.uint8, generator=g)
+            batch["intrinsics"] = intrinsics.repeat(1, frames, 1, 1)
+            batch["cam2lidar"] = cam2lidar.repeat(1, frames, 1, 1)
+            batch["time_diff"] = torch.arange(frames, dtype=torch.float32)[None] * 0.5  # the test interval's
         centers = (torch.rand(BOXES, 3, generator=g) - 0.5) * torch.tensor([80.0, 80.0, 2.0])
         sizes = torch.rand(BOXES, 3, generator=g) * 3 + 0.5
         yaws = torch.rand(BOXES, generator=g) * 6.28

@@ -109,6 +109,11 @@ def _batch(head_name: str, cfg, size):
         boxes = encode_boxes(torch.tensor([[10.0, 2, 0], [-5, 8, 1]]), torch.tensor([[2.0, 4.5, 1.6], [0.7, 0.7, 1.7]]),
                              torch.tensor([0.3, -1.0]), torch.tensor([[1.0, 0], [0, 0]]))  # fmt: skip
         batch["targets"] = [{"labels": torch.tensor([0, 7]), "boxes": boxes}]
+        frames = cfg.model.num_frames  # the keyframe's six cameras, then each past frame's, 0.5 s apart
+        if frames > 1:
+            batch["images"] = torch.randint(0, 256, (1, 6 * frames, h, w, 3), dtype=torch.uint8, generator=gen)
+            batch["intrinsics"], batch["cam2lidar"] = intrinsics.repeat(1, frames, 1, 1), cam2lidar.repeat(1, frames, 1, 1)
+            batch["time_diff"] = torch.arange(frames, dtype=torch.float32)[None] * 0.5
     return {k: (v.cuda() if isinstance(v, torch.Tensor) else [{n: t.cuda() for n, t in d.items()} for d in v])
             for k, v in batch.items()}  # fmt: skip
 
@@ -121,9 +126,12 @@ def _heads_and_presets():
     from sqs.train.pretrain import RECONSTRUCTION
     from sqs.train.pretrain_config import PRESETS as PRETRAIN_PRESETS
 
+    def scratch(c):  # random weights where a paper preset names a checkpoint this machine does not have
+        return dataclasses.replace(c, mode="scratch", backbone_weights=c.backbone_weights or "random")
+
     rows = [("pretrain", RECONSTRUCTION, cfg) for cfg in PRETRAIN_PRESETS.values()]
-    rows += [("occupancy", OCCUPANCY, dataclasses.replace(c, mode="scratch")) for c in OCCUPANCY_PRESETS.values()]
-    rows += [("detection", DETECTION, dataclasses.replace(c, mode="scratch")) for c in DETECTION_PRESETS.values()]
+    rows += [("occupancy", OCCUPANCY, scratch(c)) for c in OCCUPANCY_PRESETS.values()]
+    rows += [("detection", DETECTION, scratch(c)) for c in DETECTION_PRESETS.values()]
     return rows
 
 

@@ -81,6 +81,7 @@ class DetectionFinetuneConfig(Recipe):
 
 
 PRESETS: dict[str, DetectionFinetuneConfig] = {}  # filled below, each a complete value
+PAPER_PRESETS = ("paper", "r50_400q_36ep", "r101_1408x512")  # SparseBEV's configurations (the paper's rows)
 DetectionFinetuneConfig.presets = PRESETS
 _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.01, clip_grad_norm=35.0,
                backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
