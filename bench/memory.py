@@ -7,7 +7,8 @@ Prints JSON lines: one per (preset, variant), then one per GPU the cluster files
 
 Presets are picked up by name: every preset whose name starts with "paper" in pre-training's and occupancy
 fine-tuning's PRESETS, detection fine-tuning's PAPER_PRESETS (SparseBEV's rows), and every "paper*"
-DetectorConfig preset not already one of those (`paper_cases`); a new preset is measured without a line here. Fine-tunings are built in
+DetectorConfig preset not already one of those (`paper_cases`); a new preset is measured without a line here.
+Fine-tunings are built in
 the `sqs` mode (query interaction on), reading a synthetic export of the paper pre-training's size (25,600
 Gaussians, none filtered: the upper bound).
 

@@ -112,7 +112,8 @@ def _batch(head_name: str, cfg, size):
         frames = cfg.model.num_frames  # the keyframe's six cameras, then each past frame's, 0.5 s apart
         if frames > 1:
             batch["images"] = torch.randint(0, 256, (1, 6 * frames, h, w, 3), dtype=torch.uint8, generator=gen)
-            batch["intrinsics"], batch["cam2lidar"] = intrinsics.repeat(1, frames, 1, 1), cam2lidar.repeat(1, frames, 1, 1)
+            batch["intrinsics"] = intrinsics.repeat(1, frames, 1, 1)
+            batch["cam2lidar"] = cam2lidar.repeat(1, frames, 1, 1)
             batch["time_diff"] = torch.arange(frames, dtype=torch.float32)[None] * 0.5
     return {k: (v.cuda() if isinstance(v, torch.Tensor) else [{n: t.cuda() for n, t in d.items()} for d in v])
             for k, v in batch.items()}  # fmt: skip

@@ -25,7 +25,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 class ImageEncoder(nn.Module):
     """backbone (ResNet of `depth`, `backbone_norm`, `frozen_stages`, `backbone_style`, `grad_checkpoint`,
-    `dcn_stages`, `deform_groups`; see sqs/model/backbone.py) and fpn (`embed_dims` wide at `fpn_strides`; sqs/model/fpn.py), with the ImageNet
+    `dcn_stages`, `deform_groups`; see sqs/model/backbone.py) and fpn (`embed_dims` wide at `fpn_strides`;
+    sqs/model/fpn.py), with the ImageNet
     normalisation of uint8 or [0, 1] RGB images in front."""
 
     def __init__(self, depth: int, embed_dims: int, fpn_strides: Sequence[int], backbone_norm: str = "frozen",

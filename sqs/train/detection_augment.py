@@ -62,7 +62,8 @@ def transform_images(images: Tensor, intrinsics: Tensor, t: ImageTransform, sour
 
     images (M, h, w, 3) uint8, intrinsics (M, 3, 3) of the stored size; stored_from_source (3, 3), the pixel map
     from the source image to the stored one; None is what ingest does (sqs/data/images.py `ResizeCrop.fit`: the
-    smallest cover of the stored size, centred columns, the bottom rows). Returns (M, fh, fw, 3) uint8 and the intrinsics
+    smallest cover of the stored size, centred columns, the bottom rows). Returns (M, fh, fw, 3) uint8 and the
+    intrinsics
     of exactly what was done: the resize to whole pixels (anti-aliased when it shrinks), a crop at whole pixels
     padded with zeros where it leaves the image, then the flip.
     """

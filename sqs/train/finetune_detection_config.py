@@ -87,7 +87,8 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
                backbone_weights_dcn=(False, False, False, False),
                backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
-               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", augment=DetectionAugmentConfig(),
+               offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, precision="fp32",
+               augment=DetectionAugmentConfig(),
                photometric=PhotometricConfig())
 # SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
 # 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.

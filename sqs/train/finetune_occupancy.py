@@ -6,12 +6,14 @@ configuration and presets: sqs/train/finetune_occupancy_config.py).
 Modes (sqs/train/modes.py; the rows of the paper's Table 3): scratch (GaussianFormer alone), backbone, queries,
 sqs. "Starts as in scratch" is `backbone_weights` (a checkpoint declared by format, style and DCN layout, e.g. the
 FCOS3D R101-DCN GaussianFormer starts from; sqs/model/backbone_weights.py) or random init ("random", or "" outside
-the paper presets), for every mode that does not load the pre-trained one. A step resizes the images to `input_size`, runs the occupancy model
+the paper presets), for every mode that does not load the pre-trained one. A step resizes the images to
+`input_size`, runs the occupancy model
 (sqs/model/occupancy_model.py) and its loss (sqs/train/occupancy_loss.py: CE + Lovász); each logged step also
 gives the batch's IoU and mIoU of present classes. The `paper` preset is GaussianFormer's training recipe
 (docs/reference-model.md §2.11): AdamW 2e-4, weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to
 0.1 x, clip 35, 20 epochs, random flip, GaussianFormer's per-camera photometric distortion
-(sqs/train/photometric.py; docs/reference-model.md §2.12 says which flip and why). Evaluation: sqs/infer/evaluate_occupancy.py.
+(sqs/train/photometric.py; docs/reference-model.md §2.12 says which flip and why).
+Evaluation: sqs/infer/evaluate_occupancy.py.
 """
 
 from __future__ import annotations

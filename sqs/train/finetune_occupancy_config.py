@@ -61,7 +61,8 @@ _PAPER = dict(
     split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=8, lr=2e-4, warmup_steps=500,
     warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=0.1,
     backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
-    loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(), loss=OccupancyLossConfig(),
+    loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(),
+    loss=OccupancyLossConfig(),
     input_size=(864, 1600), photometric=PhotometricConfig(enabled=True),
 )  # fmt: skip
 PRESETS.update({

@@ -64,7 +64,8 @@ def rgb_to_hsv(rgb: Tensor) -> Tensor:
     spread = v - rgb.min(-1).values
     s = torch.where(v != 0, spread / torch.where(v != 0, v, 1.0), 0.0)
     safe = torch.where(spread != 0, spread, 1.0)
-    h = torch.where(v == r, 60 * (g - b) / safe, torch.where(v == g, 120 + 60 * (b - r) / safe, 240 + 60 * (r - g) / safe))
+    h = torch.where(v == r, 60 * (g - b) / safe,
+                    torch.where(v == g, 120 + 60 * (b - r) / safe, 240 + 60 * (r - g) / safe))
     h = torch.where(spread == 0, 0.0, h)
     return torch.stack((torch.where(h < 0, h + 360, h), s, v), -1)
 
