@@ -307,7 +307,9 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
     counter = _Counter.remote() if todo else None
     pending: dict = {}
     tracker = _Progress(total, done, say)
-    task = ray.remote(num_cpus=1, max_retries=3)(_write_one_shard)
+    # SPREAD: on a cluster the shard tasks (decode-bound, each with its own reads) go to every node rather than
+    # packing onto the ingest task's; on one machine it changes nothing.
+    task = ray.remote(num_cpus=1, max_retries=3, scheduling_strategy="SPREAD")(_write_one_shard)
     while todo or pending:
         while todo and len(pending) < workers:
             i = todo.pop(0)
