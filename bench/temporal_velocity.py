@@ -13,7 +13,6 @@ time) and the mAVE difference; the figures go into the closing note of the issue
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import sys

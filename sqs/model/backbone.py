@@ -26,7 +26,6 @@ a checkpoint whose DCN layout or style disagrees with the network's.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 
 import torch
 import torch.utils.checkpoint
