@@ -34,12 +34,13 @@ def test_chunked_aggregate_equals_unchunked_values_and_grads():
     full, full_saved = _saved_bytes(lambda: aggregate(fmaps, strides, uv, weights), [*fmaps, uv, weights])
     upstream = torch.randn_like(full)
     grads = torch.autograd.grad(full, [*fmaps, uv, weights], upstream)
+    table = sum(f.numel() * f.element_size() for f in fmaps)  # the channels-last copy of the maps both keep
     for chunk in (3, 4, 9):  # uneven, even, one short of K
         out, saved = _saved_bytes(lambda: aggregate(fmaps, strides, uv, weights, chunk), [*fmaps, uv, weights])
         torch.testing.assert_close(out, full, rtol=1e-12, atol=1e-12)
         for got, want in zip(torch.autograd.grad(out, [*fmaps, uv, weights], upstream), grads):
             torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
-        assert full_saved > 0 and saved < full_saved / 4  # the samples are recomputed, not kept
+        assert full_saved > table and saved - table < (full_saved - table) / 4  # samples recomputed, not kept
     with torch.no_grad():  # no autograd: plain chunked sums
         torch.testing.assert_close(aggregate(fmaps, strides, uv, weights, 3), full.detach(), rtol=1e-12, atol=1e-12)
 

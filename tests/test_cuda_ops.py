@@ -102,7 +102,7 @@ def test_pretraining_forward_loss_and_backward(precision):
             loss = reconstruction_loss(out.gaussians, images, depth, intrinsics, cam2lidar,
                                        LossConfig(render_size=(16, 44), backend="torch"))  # fmt: skip
         backward_is_finite(model, loss.total)
-    assert {"convolution", "grid_sampler_2d", "linalg_inv_ex", "index_add", "bmm"} <= mode.seen
+    assert {"convolution", "_embedding_bag", "linalg_inv_ex", "index_add", "bmm"} <= mode.seen
 
 
 @PRECISIONS

@@ -155,3 +155,48 @@ def test_attention_dropout_keeps_weights_normalised():
     sums = w.sum(dim=(2, 3, 4))  # (B, K, G)
     assert torch.all((sums - 1).abs() < 1e-5) and torch.all(w >= 0)
     assert torch.all(w.permute(0, 3, 1, 2, 4, 5)[~valid] == 0)  # invalid entries never get weight
+
+
+def _grid_sample_aggregate(fmaps, strides, uv, weights):
+    """The dense formulation: every level sampled at every (camera, Gaussian, point) with F.grid_sample."""
+    b, k, p, n, _, g = weights.shape
+    out = 0
+    for level, (fmap, stride) in enumerate(zip(fmaps, strides)):
+        c, h, w = fmap.shape[2:]
+        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1], -1)
+        sampled = torch.nn.functional.grid_sample(fmap.flatten(0, 1), grid.reshape(b * n, k, p, 2),
+                                                  align_corners=False)  # fmt: skip
+        sampled = sampled.reshape(b, n, g, c // g, k, p)
+        out = out + torch.einsum("bngckp,bkpng->bkgc", sampled, weights[:, :, :, :, level])
+    return out.flatten(2)
+
+
+def test_sparse_sampling_equals_grid_sample_in_values_and_gradients():
+    """`aggregate` samples only the valid entries through an embedding bag; with the weights zero elsewhere it
+    equals grid_sample over every entry, in value and in the gradients of the maps, uv and the valid weights.
+    Points reach past every edge (zeros padding) and sit exactly on pixel centres."""
+    from sqs.model.deformable import aggregate
+
+    torch.manual_seed(3)
+    b, n, c, k, p, g, strides = 2, 3, 8, 13, 4, 2, (4, 8)
+    fmaps = [torch.randn(b, n, c, 40 // s, 64 // s, dtype=torch.float64, requires_grad=True) for s in strides]
+    uv = torch.rand(b, n, k, p, 2, dtype=torch.float64) * torch.tensor([72.0, 48.0], dtype=torch.float64) - 4
+    uv[0, 0, 0, 0] = torch.tensor([6.0, 10.0], dtype=torch.float64)  # a level-0 pixel centre: (1, 2)
+    uv.requires_grad_()
+    valid = torch.rand(b, n, k, p) > 0.4
+    weights = torch.rand(b, k, p, n, len(strides), g, dtype=torch.float64) * valid.permute(0, 2, 3, 1)[..., None, None]
+    weights.requires_grad_()
+    want = _grid_sample_aggregate(fmaps, strides, uv, weights)
+    got = aggregate(fmaps, strides, uv, weights, valid=valid)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    assert want.abs().sum() > 1
+    upstream = torch.randn_like(want)
+    for grad_got, grad_want, name in zip(torch.autograd.grad(got, [*fmaps, uv, weights], upstream),
+                                         torch.autograd.grad(want, [*fmaps, uv, weights], upstream),
+                                         ("level 0", "level 1", "uv", "weights")):  # fmt: skip
+        if name == "uv":  # invalid entries weigh 0, so neither formulation moves them
+            grad_got, grad_want = grad_got.permute(0, 1, 2, 3, 4)[valid], grad_want[valid]
+        if name == "weights":  # skipped entries get no gradient (the masked softmax gives them none)
+            keep = valid.permute(0, 2, 3, 1)
+            grad_got, grad_want = grad_got[keep], grad_want[keep]
+        torch.testing.assert_close(grad_got, grad_want, rtol=1e-10, atol=1e-12, msg=name)

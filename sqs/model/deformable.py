@@ -110,44 +110,75 @@ def project(points: Tensor, lidar2img: Tensor, image_hw: Sequence[int], eps: flo
 
 
 def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor,
-              chunk: int = 0) -> Tensor:  # fmt: skip
+              chunk: int = 0, valid: Tensor | None = None) -> Tensor:  # fmt: skip
     """Weighted sum of bilinear samples over points, cameras and levels.
 
     feature_maps: L tensors (B, N, C, H_l, W_l); strides: L pixel strides; uv (B, N, K, P, 2) pixels;
-    weights (B, K, P, N, L, G), zero where a projection is invalid. Returns (B, K, C); channel c uses group
-    c // (C / G)'s weights. chunk > 0: `chunk` Gaussians at a time, each chunk recomputed in backward when
-    autograd records (the same values and gradients, up to summation order; see the module docstring).
+    weights (B, K, P, N, L, G); valid (B, N, K, P) or None (every entry). Returns (B, K, C); channel c uses group
+    c // (C / G)'s weights. Only valid entries are sampled: the caller's weights must be zero elsewhere, and
+    they get no gradient there (the masked softmax gives them none). chunk > 0: `chunk` Gaussians at a time,
+    each chunk recomputed in backward when autograd records (the same values and gradients, up to summation
+    order; see the module docstring).
     """
-    k = uv.shape[2]
+    b, n, k, p = uv.shape[:4]
+    if valid is None:
+        valid = torch.ones(b, n, k, p, dtype=torch.bool, device=uv.device)
+    dtype = torch.promote_types(feature_maps[0].dtype, uv.dtype)
+    tables = [fmap.to(dtype).permute(0, 1, 3, 4, 2).flatten(0, 3) for fmap in feature_maps]
+    table = torch.cat(tables) if len(tables) > 1 else tables[0]  # (sum_l B N H_l W_l, C), channels last
+    sizes = [tuple(fmap.shape[3:]) for fmap in feature_maps]
     if chunk <= 0 or chunk >= k:
-        return _aggregate(strides, uv, weights, *feature_maps)
-    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (uv, weights, *feature_maps))
+        return _aggregate(strides, sizes, uv, weights, valid, table)
+    recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (uv, weights, table))
     parts = []
     for start in range(0, k, chunk):
-        args = (strides, uv[:, :, start:start + chunk], weights[:, start:start + chunk], *feature_maps)
+        part = slice(start, start + chunk)
+        args = (strides, sizes, uv[:, :, part], weights[:, part], valid[:, :, part], table)
         parts.append(checkpoint(_aggregate, *args, use_reentrant=False, preserve_rng_state=False) if recompute
                      else _aggregate(*args))  # fmt: skip
     return torch.cat(parts, 1)
 
 
-def _aggregate(strides: Sequence[int], uv: Tensor, weights: Tensor, *feature_maps: Tensor) -> Tensor:
-    """`aggregate` of all the Gaussians of uv / weights at once (feature maps last: checkpoint's positional
-    tensors)."""
-    b, k, p, n, _, g = weights.shape
-    out = None
-    for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
-        c, h, w = fmap.shape[2:]
-        # Sampled at full-precision locations: half-precision maps are promoted, as CUDA autocast promotes
-        # grid_sample's inputs to the widest of the two.
-        fmap = fmap.to(torch.promote_types(fmap.dtype, uv.dtype))
-        # align_corners=False: grid -1 / +1 are the map's outer edges, i.e. image pixels 0 and s * W_l.
-        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1], -1)
-        sampled = F.grid_sample(fmap.flatten(0, 1), grid.reshape(b * n, k, p, 2), mode="bilinear",
-                                padding_mode="zeros", align_corners=False)  # fmt: skip
-        sampled = sampled.reshape(b, n, g, c // g, k, p)
-        term = torch.einsum("bngckp,bkpng->bkgc", sampled, weights[:, :, :, :, level])
-        out = term if out is None else out + term
-    return out.flatten(2)
+def _aggregate(strides: Sequence[int], sizes: Sequence[tuple[int, int]], uv: Tensor, weights: Tensor,
+               valid: Tensor, table: Tensor) -> Tensor:  # fmt: skip
+    """`aggregate` of all the Gaussians of uv / weights at once, from the levels' stacked channels-last table.
+
+    Each valid (b, k, p, n) entry reads its 4 bilinear neighbours in each level: one `embedding_bag` over the
+    table gives the (entries, L, C) samples without a dense (B, N, C, K, P) tensor, and the entries' weighted
+    samples are summed into their Gaussian's row. grid_sample's rule (align_corners=False, zeros outside):
+    level pixel (i, j) has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
+    """
+    b, k, _, n, num_levels, g = weights.shape
+    bi, ki, pi, ni = valid.permute(0, 2, 3, 1).nonzero(as_tuple=True)  # entries in (b, k) order
+    uv = uv[bi, ni, ki, pi].to(table.dtype)  # (M, 2)
+    taps, tap_weights, first_row = [], [], 0
+    for stride, (h, w) in zip(strides, sizes):
+        index, weight = bilinear_taps(uv[:, 0] / stride - 0.5, uv[:, 1] / stride - 0.5, h, w)
+        taps.append(index + (first_row + (bi * n + ni) * (h * w))[:, None])
+        tap_weights.append(weight)
+        first_row += b * n * h * w
+    samples = F.embedding_bag(torch.stack(taps, 1).flatten(0, 1), table, mode="sum",
+                              per_sample_weights=torch.stack(tap_weights, 1).flatten(0, 1))  # fmt: skip
+    c = table.shape[1]
+    samples = samples.view(-1, num_levels, g, c // g) * weights[bi, ki, pi, ni][..., None].to(table.dtype)
+    out = samples.new_zeros(b * k, g, c // g).index_add_(0, bi * k + ki, samples.sum(1))
+    return out.view(b, k, c)
+
+
+def bilinear_taps(x: Tensor, y: Tensor, height: int, width: int) -> tuple[Tensor, Tensor]:
+    """The 4 bilinear neighbours of points in a map's own pixel coordinates (pixel centres at integers).
+
+    x, y (M,) -> row-major flat indices (M, 4) into the (height, width) map and their weights (M, 4); a neighbour
+    outside the map weighs 0 (index 0), grid_sample's zeros padding.
+    """
+    x0, y0 = x.detach().floor(), y.detach().floor()
+    fx, fy = x - x0, y - y0
+    cols = torch.stack([x0, x0 + 1, x0, x0 + 1], -1)
+    rows = torch.stack([y0, y0, y0 + 1, y0 + 1], -1)
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    index = torch.where(inside, rows * width + cols, 0).long()
+    return index, weight * inside.to(weight.dtype)
 
 
 class DeformableAggregation(nn.Module):
@@ -233,5 +264,5 @@ class DeformableAggregation(nn.Module):
         lidar2img = lidar_to_image(intrinsics, cam2lidar)
         uv, valid = project(points, lidar2img, image_hw)
         weights = self.attention_weights(queries, anchor_embed, lidar2img, valid)
-        sampled = aggregate(feature_maps, self.strides, uv, weights, self.sampling_chunk)
+        sampled = aggregate(feature_maps, self.strides, uv, weights, self.sampling_chunk, valid)
         return torch.cat([self.output_proj(sampled), queries], dim=-1)
