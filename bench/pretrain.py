@@ -1,7 +1,7 @@
 """Pre-training throughput of the `demo` preset: samples/s on 1 and 2 Ray Train workers, and one step split into
 encoder, decoder, render and backward.
 
-    python bench/pretrain.py [--steps 12] [--repeats 5] [--skip-workers] [--skip-split]
+    python bench/pretrain.py [--steps 12] [--repeats 5] [--skip-workers] [--skip-split] [--data DIR]
 
 Prints JSON lines. The data are synthetic keyframes (1 scene, 4 samples, 450 x 800 cameras) ingested into
 256 x 704 shards, the size the demo preset expects to halve to its 128 x 352 input.
@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, os.environ.get("SQS_SOURCE") or str(ROOT))  # bench/compare.py
 os.environ.setdefault("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.2")
 os.environ.setdefault("RAY_TRAIN_ENABLE_PREEMPTION_WATCHER", "0")
 os.environ.setdefault("RAY_TRAIN_ENABLE_PRINT_PATCH", "0")
@@ -44,6 +44,8 @@ def emit(**fields) -> None:
 
 
 def make_data(folder: Path) -> Path:
+    if (folder / "dataset" / "manifest.json").exists():
+        return folder / "dataset"
     import ray
 
     from sqs.data.ingest import ingest
@@ -164,10 +166,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads of the split")
     parser.add_argument("--skip-workers", action="store_true")
     parser.add_argument("--skip-split", action="store_true")
+    parser.add_argument("--data", type=Path, help="folder for the data, made once and reused")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="sqs-bench-pretrain-") as tmp:
         folder = Path(tmp)
-        data = make_data(folder)
+        data = make_data(args.data or folder)
         if not args.skip_split:
             emit(**bench_split(data, args.repeats, args.threads))
         if not args.skip_workers:
