@@ -416,3 +416,13 @@ def test_same_seed_same_bytes(tmp_path):
     assert a["splits"] == {"train": ["scene-0001"], "val": []}
     assert _digest(tmp_path / "a") == _digest(tmp_path / "b")
     assert _digest(tmp_path / "a") != _digest(tmp_path / "c")
+
+
+def test_val_scenes_are_the_last_scenes(tmp_path):
+    from sqs.data.synthetic.dataset import PARAMS_FILE
+
+    summary = write_dataset(tmp_path / "a", scenes=3, samples_per_scene=1, seed=7, image_size=(45, 80), val_scenes=2)
+    assert summary["splits"] == {"train": ["scene-0001"], "val": ["scene-0002", "scene-0003"]}
+    assert json.loads((tmp_path / "a" / PARAMS_FILE).read_text())["val_scenes"] == 2
+    with pytest.raises(ValueError, match="val_scenes=3"):
+        write_dataset(tmp_path / "b", scenes=3, samples_per_scene=1, image_size=(45, 80), val_scenes=3)

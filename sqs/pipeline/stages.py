@@ -34,6 +34,7 @@ class SynthParams:
     seed: Annotated[int, NON_NEGATIVE] = 0
     image_size: Annotated[tuple[int, int], POSITIVE] = (900, 1600)  # (H, W) of the generated camera images
     sweeps: bool = False  # also 12 Hz camera sweeps between the keyframes (about 6x the rendering)
+    val_scenes: Annotated[int, POSITIVE] = 1  # the last scenes, the val split
 
 
 def synth(ctx: StageContext, p: SynthParams) -> dict:
@@ -42,7 +43,8 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
 
     version = ctx.card.version if ctx.card is not None and ctx.card.version else "v1.0-mini"
     return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene,
-                         seed=p.seed, image_size=tuple(p.image_size), version=version, sweeps=p.sweeps)
+                         seed=p.seed, image_size=tuple(p.image_size), version=version, sweeps=p.sweeps,
+                         val_scenes=p.val_scenes)
 
 
 @dataclass

@@ -45,12 +45,15 @@ GROUND_MARGIN = 0.001
 
 def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
                   image_size: tuple[int, int] = (900, 1600), version: str = "v1.0-mini",
-                  sweeps: bool = False) -> dict:
+                  sweeps: bool = False, val_scenes: int = 1) -> dict:
     """Generate `scenes` scenes of `samples_per_scene` keyframes into `out`; returns a JSON-able summary.
 
+    The last `val_scenes` scenes are the val split (none with a single scene), the others train.
     `image_size` is (height, width) of every camera; the intrinsics scale with it from nuScenes' 1600 x 900.
     The same arguments give byte-identical files.
     """
+    if not 1 <= val_scenes < max(scenes, 2):
+        raise ValueError(f"val_scenes={val_scenes}: needs at least 1 and fewer than the {scenes} scenes")
     if scenes < 1 or samples_per_scene < 1:
         raise ValueError(f"need at least one scene and one keyframe, got scenes={scenes}, "
                          f"samples_per_scene={samples_per_scene}")
@@ -67,13 +70,16 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
             SceneWriter(root, scene, tables, pool, sweeps).write()
             names.append(scene.name)
     tables.write(root / version)
-    splits = {"train": names[:-1], "val": names[-1:]} if scenes >= 2 else {"train": names, "val": []}
+    cut = len(names) - val_scenes
+    splits = {"train": names[:cut], "val": names[cut:]} if scenes >= 2 else {"train": names, "val": []}
     with open(root / version / "splits.json", "w") as f:
         json.dump(splits, f, indent=1)
     params = {"generator": "sqs.data.synthetic", "seed": seed, "scenes": scenes,
               "samples_per_scene": samples_per_scene, "image_size": list(image_size), "version": version}
     if sweeps:  # only then, so that a dataset without sweeps stays byte-identical to before
         params["sweeps"] = True
+    if val_scenes != 1:  # likewise
+        params["val_scenes"] = val_scenes
     with open(root / PARAMS_FILE, "w") as f:
         json.dump(params, f, indent=1)
     summary = {"root": str(root), "version": version, "scenes": scenes, "keyframes": scenes * samples_per_scene,
