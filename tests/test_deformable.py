@@ -145,16 +145,51 @@ def test_sampling_uses_pixel_centres():
     torch.testing.assert_close(sampled, torch.full((4,), 5.0, dtype=torch.float64))
 
 
-def test_attention_dropout_keeps_weights_normalised():
+def _dense_attention(module, queries, anchor_embed, lidar2img, valid):
+    """The dense formulation: (B, K, P, N, L, G) logits, invalid and dropped entries -inf, softmax over P N L."""
+    b, k = queries.shape[:2]
+    n, num_levels = lidar2img.shape[1], len(module.strides)
+    cam_embed = module.camera_encoder(lidar2img.flatten(-2))
+    logits = module.weights_fc((queries + anchor_embed)[:, :, None] + cam_embed[:, None])
+    logits = logits.reshape(b, k, n, num_levels, module.num_points, module.num_groups).permute(0, 1, 4, 2, 3, 5)
+    keep = valid.permute(0, 2, 3, 1)[..., None, None].expand_as(logits)
+    if module.training and module.attn_drop > 0:
+        keep = keep & (torch.rand_like(logits) > module.attn_drop)
+    missing = ~keep.flatten(2, 4).any(dim=2)
+    logits = logits.masked_fill(~keep, float("-inf")).masked_fill(missing[:, :, None, None, None], 0.0)
+    weights = logits.flatten(2, 4).softmax(dim=2).reshape(logits.shape)
+    return weights * (~missing)[:, :, None, None, None].to(weights.dtype)
+
+
+def test_attention_over_the_valid_entries_equals_the_dense_softmax_with_the_same_dropout():
+    """The entry weights are the dense (B, K, P, N, L, G) softmax's at the valid entries (the same dropout draws,
+    the same values and gradients); they sum to 1 per Gaussian and group unless every entry was dropped."""
+    from sqs.model.deformable import Entries
+
     torch.manual_seed(0)
-    module = DeformableAggregation(8, strides=(4, 8), num_groups=2, attn_drop=0.5).train()
-    valid = torch.rand(1, 2, 5, module.num_points) > 0.3  # (B, N, K, P)
+    module = DeformableAggregation(8, strides=(4, 8), num_groups=2, attn_drop=0.5).double().train()
+    with torch.no_grad():
+        module.weights_fc.weight.normal_(0, 0.5)
+    valid = torch.rand(1, 2, 6, module.num_points) > 0.7  # (B, N, K, P)
+    valid[0, :, 5] = False  # a Gaussian no camera sees
     intrinsics, cam2lidar = _cameras(1)
-    l2i = lidar_to_image(intrinsics, cam2lidar).float()
-    w = module.attention_weights(torch.randn(1, 5, 8), torch.randn(1, 5, 8), l2i, valid)
-    sums = w.sum(dim=(2, 3, 4))  # (B, K, G)
-    assert torch.all((sums - 1).abs() < 1e-5) and torch.all(w >= 0)
-    assert torch.all(w.permute(0, 3, 1, 2, 4, 5)[~valid] == 0)  # invalid entries never get weight
+    l2i = lidar_to_image(intrinsics, cam2lidar)
+    queries = torch.randn(1, 6, 8, dtype=torch.float64, requires_grad=True)
+    anchor = torch.randn(1, 6, 8, dtype=torch.float64)
+    torch.manual_seed(5)
+    got = module.attention_weights(queries, anchor, l2i, valid)
+    torch.manual_seed(5)
+    dense = _dense_attention(module, queries, anchor, l2i, valid)
+    e = Entries.of(valid)
+    want = dense[e.b, e.k, e.p, e.n]
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(dense.sum(), want.sum())  # the dense weights outside the entries are all zero
+    sums = torch.zeros(6, 2, dtype=torch.float64).index_add_(0, e.k, got.sum(1))
+    assert ((sums - 1).abs() < 1e-9).sum() >= 6 and (sums[5] == 0).all() and (got == 0).any()  # dropout dropped
+    upstream = torch.randn_like(got)
+    (g_got,) = torch.autograd.grad(got, queries, upstream)
+    (g_want,) = torch.autograd.grad(want, queries, upstream)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-10, atol=1e-12)
 
 
 def _grid_sample_aggregate(fmaps, strides, uv, weights):

@@ -33,6 +33,7 @@ chunk's samples at a time, 4 N L D chunk P bytes, for one more sampling pass in 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -109,48 +110,79 @@ def project(points: Tensor, lidar2img: Tensor, image_hw: Sequence[int], eps: flo
     return uv, valid
 
 
+class Entries(NamedTuple):
+    """The valid (b, k, p, n) projections, each (M,) int64, in (b, k) order: what is sampled and weighed."""
+
+    b: Tensor
+    k: Tensor
+    p: Tensor
+    n: Tensor
+
+    @classmethod
+    def of(cls, valid: Tensor) -> "Entries":
+        """valid (B, N, K, P) -> its True entries."""
+        return cls(*valid.permute(0, 2, 3, 1).nonzero(as_tuple=True))
+
+    def select(self, rows: Tensor) -> "Entries":
+        return Entries(*(t[rows] for t in self))
+
+
 def aggregate(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor,
               chunk: int = 0, valid: Tensor | None = None) -> Tensor:  # fmt: skip
-    """Weighted sum of bilinear samples over points, cameras and levels.
+    """Weighted sum of bilinear samples over points, cameras and levels, from dense weights.
 
     feature_maps: L tensors (B, N, C, H_l, W_l); strides: L pixel strides; uv (B, N, K, P, 2) pixels;
     weights (B, K, P, N, L, G); valid (B, N, K, P) or None (every entry). Returns (B, K, C); channel c uses group
     c // (C / G)'s weights. Only valid entries are sampled: the caller's weights must be zero elsewhere, and
-    they get no gradient there (the masked softmax gives them none). chunk > 0: `chunk` Gaussians at a time,
-    each chunk recomputed in backward when autograd records (the same values and gradients, up to summation
-    order; see the module docstring).
+    they get no gradient there (the masked softmax gives them none). chunk: see `aggregate_entries`.
     """
     b, n, k, p = uv.shape[:4]
     if valid is None:
         valid = torch.ones(b, n, k, p, dtype=torch.bool, device=uv.device)
+    e = Entries.of(valid)
+    return aggregate_entries(feature_maps, strides, uv[e.b, e.n, e.k, e.p], weights[e.b, e.k, e.p, e.n], e, k, chunk)
+
+
+def aggregate_entries(feature_maps: Sequence[Tensor], strides: Sequence[int], uv: Tensor, weights: Tensor,
+                      entries: Entries, num_gaussians: int, chunk: int = 0) -> Tensor:  # fmt: skip
+    """The weighted sum over the entries: uv (M, 2) pixels and weights (M, L, G) of each entry.
+
+    feature_maps: L tensors (B, N, C, H_l, W_l); strides: L pixel strides. Returns (B, K, C), K = num_gaussians.
+    chunk > 0: `chunk` Gaussians at a time, each chunk recomputed in backward when autograd records (the same
+    values and gradients, up to summation order; see the module docstring).
+    """
+    b, n = feature_maps[0].shape[:2]
     dtype = torch.promote_types(feature_maps[0].dtype, uv.dtype)
     tables = [fmap.to(dtype).permute(0, 1, 3, 4, 2).flatten(0, 3) for fmap in feature_maps]
     table = torch.cat(tables) if len(tables) > 1 else tables[0]  # (sum_l B N H_l W_l, C), channels last
     sizes = [tuple(fmap.shape[3:]) for fmap in feature_maps]
-    if chunk <= 0 or chunk >= k:
-        return _aggregate(strides, sizes, uv, weights, valid, table)
+    if chunk <= 0 or chunk >= num_gaussians:
+        return _aggregate(strides, sizes, (b, n, num_gaussians), uv, weights, entries.b, entries.k, entries.n, table)
     recompute = torch.is_grad_enabled() and any(t.requires_grad for t in (uv, weights, table))
     parts = []
-    for start in range(0, k, chunk):
-        part = slice(start, start + chunk)
-        args = (strides, sizes, uv[:, :, part], weights[:, part], valid[:, :, part], table)
+    for start in range(0, num_gaussians, chunk):
+        size = min(chunk, num_gaussians - start)
+        rows = ((entries.k >= start) & (entries.k < start + size)).nonzero().squeeze(1)
+        e = entries.select(rows)
+        args = (strides, sizes, (b, n, size), uv[rows], weights[rows], e.b, e.k - start, e.n, table)
         parts.append(checkpoint(_aggregate, *args, use_reentrant=False, preserve_rng_state=False) if recompute
                      else _aggregate(*args))  # fmt: skip
     return torch.cat(parts, 1)
 
 
-def _aggregate(strides: Sequence[int], sizes: Sequence[tuple[int, int]], uv: Tensor, weights: Tensor,
-               valid: Tensor, table: Tensor) -> Tensor:  # fmt: skip
-    """`aggregate` of all the Gaussians of uv / weights at once, from the levels' stacked channels-last table.
+def _aggregate(strides: Sequence[int], sizes: Sequence[tuple[int, int]], shape: tuple[int, int, int], uv: Tensor,
+               weights: Tensor, bi: Tensor, ki: Tensor, ni: Tensor, table: Tensor) -> Tensor:  # fmt: skip
+    """`aggregate_entries` of one set of entries at once, from the levels' stacked channels-last table.
 
-    Each valid (b, k, p, n) entry reads its 4 bilinear neighbours in each level: one `embedding_bag` over the
-    table gives the (entries, L, C) samples without a dense (B, N, C, K, P) tensor, and the entries' weighted
-    samples are summed into their Gaussian's row. grid_sample's rule (align_corners=False, zeros outside):
-    level pixel (i, j) has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
+    shape (B, N, K); uv (M, 2); weights (M, L, G); bi, ki, ni (M,) each entry's sample, Gaussian and camera.
+    Each entry reads its 4 bilinear neighbours in each level: one `embedding_bag` over the table gives the
+    (M, L, C) samples without a dense (B, N, C, K, P) tensor, and the entries' weighted samples are summed into
+    their Gaussian's row. grid_sample's rule (align_corners=False, zeros outside): level pixel (i, j) has its
+    centre at image pixel ((j + 0.5) s, (i + 0.5) s).
     """
-    b, k, _, n, num_levels, g = weights.shape
-    bi, ki, pi, ni = valid.permute(0, 2, 3, 1).nonzero(as_tuple=True)  # entries in (b, k) order
-    uv = uv[bi, ni, ki, pi].to(table.dtype)  # (M, 2)
+    b, n, k = shape
+    num_levels, g = weights.shape[1:]
+    uv = uv.to(table.dtype)
     taps, tap_weights, first_row = [], [], 0
     for stride, (h, w) in zip(strides, sizes):
         index, weight = bilinear_taps(uv[:, 0] / stride - 0.5, uv[:, 1] / stride - 0.5, h, w)
@@ -160,7 +192,7 @@ def _aggregate(strides: Sequence[int], sizes: Sequence[tuple[int, int]], uv: Ten
     samples = F.embedding_bag(torch.stack(taps, 1).flatten(0, 1), table, mode="sum",
                               per_sample_weights=torch.stack(tap_weights, 1).flatten(0, 1))  # fmt: skip
     c = table.shape[1]
-    samples = samples.view(-1, num_levels, g, c // g) * weights[bi, ki, pi, ni][..., None].to(table.dtype)
+    samples = samples.view(-1, num_levels, g, c // g) * weights[..., None].to(table.dtype)
     out = samples.new_zeros(b * k, g, c // g).index_add_(0, bi * k + ki, samples.sum(1))
     return out.view(b, k, c)
 
@@ -236,24 +268,32 @@ class DeformableAggregation(nn.Module):
         learned = torch.sigmoid(self.learnable_fc(queries)).unflatten(-1, (self.num_learnable_points, 3)) - 0.5
         return torch.cat([fixed, learned], dim=2)
 
-    def attention_weights(self, queries: Tensor, anchor_embed: Tensor, lidar2img: Tensor, valid: Tensor) -> Tensor:
-        """Softmax weights (B, K, P, N, L, G) over P x N x L per group; zero where invalid or dropped.
+    def attention_weights(self, queries: Tensor, anchor_embed: Tensor, lidar2img: Tensor, valid: Tensor,
+                          entries: Entries | None = None) -> Tensor:  # fmt: skip
+        """Softmax weights (M, L, G) of the valid entries, jointly over each group's P x N x L entries; zero
+        where dropped, and in a group with no entry left.
 
-        queries, anchor_embed (B, K, D); lidar2img (B, N, 3, 4); valid (B, N, K, P).
+        queries, anchor_embed (B, K, D); lidar2img (B, N, 3, 4); valid (B, N, K, P); entries: Entries.of(valid)
+        (given when the caller has it). The dropout draws one number per (b, k, p, n, l, g), valid or not, in
+        the order of the (B, K, N, L, P, G) logits, so that the draws do not depend on which entries are valid.
         """
+        e = Entries.of(valid) if entries is None else entries
         b, k = queries.shape[:2]
         n, num_levels = lidar2img.shape[1], len(self.strides)
         cam_embed = self.camera_encoder(lidar2img.flatten(-2))  # (B, N, D)
         logits = self.weights_fc((queries + anchor_embed)[:, :, None] + cam_embed[:, None])  # (B, K, N, L*P*G)
-        logits = logits.reshape(b, k, n, num_levels, self.num_points, self.num_groups).permute(0, 1, 4, 2, 3, 5)
-        keep = valid.permute(0, 2, 3, 1)[..., None, None]  # (B, K, P, N, 1, 1)
-        keep = keep.expand_as(logits)
-        if self.training and self.attn_drop > 0:
-            keep = keep & (torch.rand_like(logits) > self.attn_drop)
-        missing = ~keep.flatten(2, 4).any(dim=2)  # (B, K, G): no entry left in the group
-        logits = logits.masked_fill(~keep, float("-inf")).masked_fill(missing[:, :, None, None, None], 0.0)
-        weights = logits.flatten(2, 4).softmax(dim=2).reshape(logits.shape)
-        return weights * (~missing)[:, :, None, None, None].to(weights.dtype)
+        logits = logits.view(b, k, n, num_levels, self.num_points, self.num_groups)
+        draws = torch.rand_like(logits) if self.training and self.attn_drop > 0 else None
+        logits = logits[e.b, e.k, e.n, :, e.p].to(torch.promote_types(logits.dtype, torch.float32))  # (M, L, G)
+        if draws is not None:
+            logits = logits.masked_fill(draws[e.b, e.k, e.n, :, e.p] <= self.attn_drop, float("-inf"))
+        group = e.b * k + e.k  # (M,) the entry's Gaussian
+        top = logits.new_full((b * k, self.num_groups), float("-inf"))
+        top = top.scatter_reduce(0, group[:, None].expand(-1, self.num_groups), logits.detach().amax(1), "amax")
+        missing = torch.isinf(top)  # (B K, G): no entry left in the group
+        exp = torch.exp(logits - top.masked_fill(missing, 0.0)[group][:, None])
+        total = exp.new_zeros(b * k, self.num_groups).index_add_(0, group, exp.sum(1))
+        return exp / total.masked_fill(missing, 1.0)[group][:, None]
 
     def forward(self, queries: Tensor, anchor_embed: Tensor, gaussians: Gaussians, feature_maps: Sequence[Tensor],
                 intrinsics: Tensor, cam2lidar: Tensor, image_hw: Sequence[int]) -> Tensor:  # fmt: skip
@@ -263,6 +303,8 @@ class DeformableAggregation(nn.Module):
         points = key_points(gaussians.means, gaussians.quats, gaussians.scales, self.offsets(queries))
         lidar2img = lidar_to_image(intrinsics, cam2lidar)
         uv, valid = project(points, lidar2img, image_hw)
-        weights = self.attention_weights(queries, anchor_embed, lidar2img, valid)
-        sampled = aggregate(feature_maps, self.strides, uv, weights, self.sampling_chunk, valid)
+        e = Entries.of(valid)
+        weights = self.attention_weights(queries, anchor_embed, lidar2img, valid, e)
+        sampled = aggregate_entries(feature_maps, self.strides, uv[e.b, e.n, e.k, e.p], weights, e, queries.shape[1],
+                                    self.sampling_chunk)  # fmt: skip
         return torch.cat([self.output_proj(sampled), queries], dim=-1)
