@@ -48,7 +48,7 @@ def run_bench(command: list[str], source: Path) -> list[dict]:
 
 def kind(row: dict) -> tuple:
     """What identifies a line across runs: its fields other than the measured (float) ones."""
-    return tuple(sorted((k, v) for k, v in row.items() if not isinstance(v, float)))
+    return tuple(sorted((k, json.dumps(v)) for k, v in row.items() if not isinstance(v, float)))
 
 
 def main() -> None:
@@ -74,7 +74,7 @@ def main() -> None:
     for key, by_name in figures.items():
         for name, sides in by_name.items():
             base, cur = statistics.median(sides["baseline"]), statistics.median(sides["current"])
-            print(json.dumps({"bench": "comparison", **dict(key), "figure": name, "baseline_rev": rev,
+            print(json.dumps({"bench": "comparison", **{k: json.loads(v) for k, v in key}, "figure": name, "baseline_rev": rev,
                               "current_rev": head.strip() + ("+" if _dirty() else ""), "runs": args.runs,
                               "baseline": round(base, 4), "current": round(cur, 4),
                               "baseline_over_current": round(base / cur, 3) if cur else None,
