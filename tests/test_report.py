@@ -31,8 +31,8 @@ REDUCED = [
     "finetune_detection.train.cpus_per_worker=0.5",
     "evaluate_detection.resources.num_cpus=0.5",
 ]  # fmt: skip
-SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results", "## Per-class occupancy IoU",
-            "## Data efficiency"]
+SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results", "## Fine-tuning curves",
+            "## Per-class occupancy IoU", "## Data efficiency"]
 
 
 def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_session, tmp_path):
@@ -148,3 +148,28 @@ def test_sections_say_what_is_absent():
     md = to_markdown(results_section([], []) + data_efficiency_section([], Path(".")))
     assert "Absent: the report's inputs have no evaluate_occupancy or evaluate_detection stages." in md
     assert "Absent: this pipeline ran no occupancy fine-tuning" in md
+
+
+def test_finetune_curves_and_the_flattening_check_from_the_branches_metrics(tmp_path):
+    """Per setting, the mean over seeds of the loss in the last fifth of the steps against the fifth before."""
+    import json
+
+    from sqs.eval.report import finetune_section
+
+    class Folders:
+        def local_dir(self, manifest):
+            return tmp_path / manifest["key"]
+
+    rows = []
+    for seed, offset in ((0, 0.0), (1, 1.0)):  # loss = 11 - step (+ 1 for seed 1), steps 1..10
+        (tmp_path / f"ft{seed}").mkdir()
+        (tmp_path / f"ft{seed}" / "metrics.jsonl").write_text(
+            "".join(json.dumps({"step": s, "loss": 11.0 - s + offset}) + "\n" for s in range(1, 11)))
+        rows.append(Row("scratch", "-", 1.0, seed, label="scratch-100", finetune={"key": f"ft{seed}"}))
+    rows.append(Row("sqs", "both, 4 steps", 1.0, 0, label="sqs-100"))  # no fine-tuning folder: left out
+    (out := tmp_path / "out" / FIGURES).mkdir(parents=True)
+    blocks = finetune_section({"occupancy": rows, "detection": []}, Folders(), out.parent)
+    (table,) = [b for b in blocks if b[0] == "table"]
+    # steps 7, 8: mean (4 + 3 + 5 + 4) / 4 = 4.0; steps 9, 10: (2 + 1 + 3 + 2) / 4 = 2.0; change -50 %
+    assert table[2] == [["occupancy", "scratch", "-", "100 %", "2", "4.0000", "2.0000", "-50.0 %"]]
+    assert (out / "finetune_curves.png").stat().st_size > 1000

@@ -21,6 +21,7 @@ import html
 import json
 import math
 import shutil
+import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,6 +46,7 @@ class Row:
     node: str = ""  # the evaluate node id
     label: str = ""  # the fine-tuning branch's own variant label (a row of the pipeline's study)
     metrics: dict = field(default_factory=dict)
+    finetune: dict | None = None  # the fine-tuning's manifest (its folder has metrics.jsonl)
 
     @property
     def setting(self) -> tuple:
@@ -72,6 +74,7 @@ def write_report(inputs: dict, store, run_id: str, out: Path, title: str = "", p
     blocks += stages_section(manifests, events, run_id)
     blocks += pretrain_section(pretrains, store, out, previews)
     blocks += results_section(occupancy, detection)
+    blocks += finetune_section({"occupancy": occupancy, "detection": detection}, store, out)
     blocks += per_class_section(occupancy)
     blocks += data_efficiency_section(occupancy, out)
 
@@ -146,7 +149,8 @@ def _rows(manifests: dict, store, eval_kind: str, finetune_kind: str) -> list[Ro
             if pre else "-"
         rows.append(Row(mode=mode, objective=objective, fraction=float(params.get("label_fraction", 1.0) or 1.0),
                         seed=int(params.get("seed", 0) or 0), node=m["node"], metrics=m["metrics"],
-                        label=ft["variant"].get(ft.get("stage", ""), "") or mode))
+                        label=ft["variant"].get(ft.get("stage", ""), "") or mode,
+                        finetune=ft if "key" in ft else None))
     order = {mode: i for i, mode in enumerate(MODES)}
     rows.sort(key=lambda r: (-r.fraction, order.get(r.mode, len(MODES)), r.objective, r.seed))
     return rows
@@ -289,6 +293,61 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
         text += " Absent: " + "; ".join(notes) + "."
     blocks.append(("p", text))
     return blocks
+
+
+def finetune_section(tasks: dict, store, out: Path) -> list:
+    """The fine-tunings' training-loss curves (one panel per task and label share, one line per branch) and
+    whether they had flattened: per setting, the mean over its seeds of the loss over the last fifth of the
+    steps and over the fifth before, and their relative change."""
+    blocks = [("h2", "Fine-tuning curves")]
+    panels, rows = {}, []
+    for task, task_rows in tasks.items():
+        settings = {}
+        for r in task_rows:
+            records = _finetune_records(r, store)
+            if records:
+                panels.setdefault(f"{task}, {100 * r.fraction:g} % labels", {})[f"{r.label or r.mode} s{r.seed}"] = \
+                    [(rec["step"], rec["loss"]) for rec in records]
+                settings.setdefault(r.setting, []).append(records)
+        for setting, runs in settings.items():
+            late, before = zip(*(_last_fifths(records) for records in runs))
+            if None in late or None in before:
+                continue
+            change = (statistics.mean(late) - statistics.mean(before)) / abs(statistics.mean(before))
+            rows.append([task, setting[0], setting[1], f"{100 * setting[2]:g} %", str(len(runs)),
+                         _num(statistics.mean(before), 4), _num(statistics.mean(late), 4), f"{100 * change:+.1f} %"])
+    if not panels:
+        return blocks + [("p", "Absent: no fine-tuning metrics.jsonl upstream.")]
+    fig = report_plots.finetune_curves(panels, out / FIGURES / "finetune_curves.png")
+    blocks.append(("img", fig, "Training loss per step (a running mean over 10 steps) of every fine-tuning branch."))
+    blocks.append(("table", ["task", "mode", "pre-training", "labels", "seeds", "loss, 4th fifth",
+                             "loss, last fifth", "change"], rows))
+    blocks.append(("p", "Loss means over the seeds of each setting; a change near 0 says the curve had flattened "
+                        "by the end of training."))
+    return blocks
+
+
+def _finetune_records(row: Row, store) -> list[dict]:
+    """The fine-tuning's metrics.jsonl records that have a loss, or [] (no fine-tuning manifest or file)."""
+    if row.finetune is None:
+        return []
+    path = store.local_dir(row.finetune) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [r for r in records if isinstance(r.get("loss"), (int, float)) and "step" in r]
+
+
+def _last_fifths(records: list[dict]) -> tuple[float | None, float | None]:
+    """Mean loss over the last fifth of the steps and over the fifth before it (None where a fifth is empty)."""
+    last = max(r["step"] for r in records)
+    fifth = last / 5
+
+    def mean(lo, hi):
+        values = [r["loss"] for r in records if lo < r["step"] <= hi]
+        return statistics.mean(values) if values else None
+
+    return mean(last - fifth, last), mean(last - 2 * fifth, last - fifth)
 
 
 def seed_blocks(keyed: dict, labels: dict, cols: list) -> list:

@@ -1,5 +1,5 @@
-"""The report's figures as PNG files: the stage graph, pre-training curves and the data-efficiency curve
-(matplotlib, Agg).
+"""The report's figures as PNG files: the stage graph, pre-training and fine-tuning curves and the
+data-efficiency curve (matplotlib, Agg).
 
 Each function takes plain numbers (already read from the stage outputs) and writes one PNG; none reads a
 manifest, so the figures can be drawn from anything that has the same numbers.
@@ -41,6 +41,30 @@ def pretrain_curves(runs: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
         if ax.has_data():
             ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def finetune_curves(panels: dict, path: Path, window: int = 10) -> Path:
+    """`panels`: title -> {line label -> [(step, loss)]}. One panel per title, one line per label, each a
+    running mean over `window` logged values; lines whose labels share the part before the last space (a
+    branch's seeds: "sqs-100 s0", "sqs-100 s1") share a colour."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), constrained_layout=True, squeeze=False)
+    for ax, (title, lines) in zip(axes[0], panels.items()):
+        colours = {}
+        for label, points in lines.items():
+            steps, values = zip(*points)
+            smooth = [sum(values[max(0, i - window + 1):i + 1]) / len(values[max(0, i - window + 1):i + 1])
+                      for i in range(len(values))]
+            group = label.rsplit(" ", 1)[0]
+            first = group not in colours  # one legend entry per branch, not per seed
+            colour = colours.setdefault(group, f"C{len(colours) % 10}")
+            ax.plot(steps, smooth, color=colour, linewidth=1.0, label=group if first else None)
+        ax.set_yscale("log")
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.set_ylabel("training loss")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
     return _save(fig, path)
 
 
