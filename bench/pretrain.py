@@ -13,6 +13,8 @@ Prints JSON lines. The data are synthetic keyframes (1 scene, 4 samples, 450 x 8
 - split: one process, `--threads` torch threads, the demo model on one sample; forward hooks time the encoder
   (backbone + FPN) and the decoder (anchors + decoder layers + Gaussian decoding); render = the loss (render
   into 6 cameras + targets); backward; optimiser step. Medians over `--repeats` steps after one warm-up step.
+`--data DIR` makes the data there once and reuses it. The `sqs` measured is the one under $SQS_SOURCE if set,
+else this checkout's (bench/compare.py sets it to measure a baseline commit in the same run).
 """
 
 from __future__ import annotations
