@@ -18,7 +18,7 @@ from sqs.data.ingest import SAMPLES_SCHEMA
 from sqs.data.surroundocc import GRID
 from sqs.data.shard import write_shard
 from sqs.eval.occupancy_metric import OccupancyMetric
-from sqs.model.gaussian_to_voxel import GaussianToVoxel, inverse_covariance, splat_semantics
+from sqs.model.gaussian_to_voxel import GaussianToVoxel, _chunks, inverse_covariance, splat_semantics, voxel_radius
 from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
 from sqs.model.interaction_config import InteractionConfig
@@ -82,6 +82,51 @@ def test_splatting_gradients_are_exact():
     inputs = [t.requires_grad_() for t in random_gaussians(8, (3.0, 2.5, 2.0), pc_min, 0.5)]
     assert torch.autograd.gradcheck(lambda *t: splat_semantics(*t, pc_min, 0.5, grid, pairs_per_chunk=40), inputs,
                                    fast_mode=True)
+
+
+def autograd_splat(means, scales, quats, opacities, semantics, pc_min, voxel_size, grid, pairs_per_chunk):
+    """The splatting's earlier formulation, restated: each chunk's (n x O, C) contributions built and summed with
+    plain autograd (the hand-written backward of `_Splat` must equal its gradients)."""
+    lo = means.new_tensor(pc_min)
+    cov_inv = inverse_covariance(scales, quats)
+    radius = voxel_radius(scales, voxel_size)
+    centre = torch.minimum(torch.floor((means.detach() - lo) / voxel_size).long().clamp_min(0),
+                           torch.tensor(grid) - 1)  # fmt: skip
+    out = means.new_zeros(math.prod(grid), semantics.shape[1])
+    for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
+        a = cov_inv[rows]
+        d0 = lo + (centre[rows].to(means.dtype) + 0.5) * voxel_size - means[rows]
+        a_d0 = (a @ d0[:, :, None]).squeeze(-1)
+        o = offsets.to(means.dtype)
+        quad = torch.stack([o[:, 0] ** 2, o[:, 1] ** 2, o[:, 2] ** 2, 2 * o[:, 0] * o[:, 1], 2 * o[:, 1] * o[:, 2],
+                            2 * o[:, 0] * o[:, 2]])  # fmt: skip
+        a6 = torch.stack([a[:, 0, 0], a[:, 1, 1], a[:, 2, 2], a[:, 0, 1], a[:, 1, 2], a[:, 0, 2]], 1)
+        maha = (d0 * a_d0).sum(-1, keepdim=True) + 2 * a_d0 @ o.T + a6 @ quad
+        weight = opacities[rows][:, None] * torch.exp(-0.5 * maha) * valid
+        out = out.index_add(0, flat.flatten(), (weight[..., None] * semantics[rows][:, None]).flatten(0, 1))
+    return out
+
+
+def test_the_hand_written_splatting_backward_equals_autograd_of_the_pair_sum():
+    torch.manual_seed(4)
+    grid, pc_min, vs = (10, 8, 6), (-2.5, -2.0, -1.5), 0.5
+    gaussians = random_gaussians(40, (5.0, 4.0, 3.0), pc_min, 0.9, classes=5)
+    gaussians[0][0] = torch.tensor([-2.5, -2.0, -1.5], dtype=torch.float64)  # pairs outside the grid
+    upstream = torch.randn(math.prod(grid), 5, dtype=torch.float64)
+    for chunk in (1, 97, 1 << 20):
+        for wanted in ((True,) * 5, (True, False, False, False, False), (False, True, True, False, False),
+                       (False, False, False, True, False), (False, False, False, False, True)):  # fmt: skip
+            ours = [t.clone().requires_grad_(w) for t, w in zip(gaussians, wanted)]
+            ref = [t.clone().requires_grad_(w) for t, w in zip(gaussians, wanted)]
+            out = splat_semantics(*ours, pc_min, vs, grid, pairs_per_chunk=chunk)
+            expected = autograd_splat(*ref, pc_min, vs, grid, chunk)
+            torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+            (out * upstream).sum().backward()
+            (expected * upstream).sum().backward()
+            for a, b, w in zip(ours, ref, wanted):
+                assert (a.grad is None) == (not w)
+                if w:
+                    torch.testing.assert_close(a.grad, b.grad, atol=1e-10, rtol=1e-10)
 
 
 def test_the_head_adds_a_learnable_empty_gaussian_to_channel_zero():

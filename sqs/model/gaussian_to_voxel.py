@@ -25,7 +25,9 @@ rotation absorbs the transpose. Σ⁻¹ = R S⁻² Rᵀ in closed form (no matri
 Memory stays bounded: Gaussians are grouped by radius (one cube of offsets per radius), and each group is
 processed in chunks of at most `pairs_per_chunk` (Gaussian, voxel) pairs, added in place into one (V, C)
 accumulator; nothing per pair is kept for backward, which regenerates each chunk's pairs from the integer voxel
-indices and differentiates them (`_Splat`: each chunk is computed twice, as with activation checkpointing).
+indices and their (n, O) weights (`_Splat`: each chunk is computed twice, as with activation checkpointing) and
+differentiates them by hand, with batched matrix products over the gathered output gradient: no (pairs, C)
+tensor goes through autograd in backward.
 """
 
 from __future__ import annotations
@@ -95,39 +97,56 @@ def _chunks(centre: Tensor, radius: Tensor, grid: tuple[int, ...], voxel_size: f
             yield rows, cube.to(torch.float32) * voxel_size, flat, valid
 
 
-def _contributions(means: Tensor, cov_inv: Tensor, opacities: Tensor, semantics: Tensor, centre: Tensor,
-                   offsets: Tensor, valid: Tensor, pc_min: Tensor, voxel_size: float) -> Tensor:  # fmt: skip
-    """(n x O, C): opacity exp(-½ dᵀ Σ⁻¹ d) sem of every pair of a chunk, 0 outside the grid.
-
-    The voxel centre of a pair is the centre of the mean's voxel plus a cube offset o, so with d0 = that centre
-    minus the mean, dᵀ A d = d0ᵀ A d0 + 2 (A d0)·o + oᵀ A o: two small matrix products over the cube instead
-    of an (n, O, 3) difference tensor.
-    """
+def _factors(means: Tensor, cov_inv: Tensor, centre: Tensor, pc_min: Tensor,
+             voxel_size: float) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """The per-Gaussian factors of the pairs' Mahalanobis form: (d0ᵀ A d0 (n,), A d0 (n, 3), A's (xx, yy, zz,
+    xy, yz, xz) entries (n, 6)), with A = Σ⁻¹ (n, 3, 3) and d0 (n, 3) metres = the centre of the mean's voxel
+    minus the mean. Differentiable in means and cov_inv."""
     d0 = pc_min + (centre.to(means.dtype) + 0.5) * voxel_size - means  # (n, 3)
     a_d0 = (cov_inv @ d0[:, :, None]).squeeze(-1)
-    o = offsets.to(means.dtype)
-    quad = torch.stack([o[:, 0] ** 2, o[:, 1] ** 2, o[:, 2] ** 2, 2 * o[:, 0] * o[:, 1], 2 * o[:, 1] * o[:, 2],
-                        2 * o[:, 0] * o[:, 2]])  # (6, O)  fmt: skip
     a6 = torch.stack([cov_inv[:, 0, 0], cov_inv[:, 1, 1], cov_inv[:, 2, 2], cov_inv[:, 0, 1], cov_inv[:, 1, 2],
-                      cov_inv[:, 0, 2]], 1)  # (n, 6)  fmt: skip
-    maha = (d0 * a_d0).sum(-1, keepdim=True) + 2 * a_d0 @ o.T + a6 @ quad
-    weight = opacities[:, None] * torch.exp(-0.5 * maha) * valid
-    return (weight[..., None] * semantics[:, None]).flatten(0, 1)
+                      cov_inv[:, 0, 2]], 1)  # fmt: skip
+    return (d0 * a_d0).sum(-1), a_d0, a6
+
+
+def _quadratic(offsets: Tensor) -> Tensor:
+    """(O, 3) metres -> (6, O): the monomials o² and 2 o o' matching the factors' six entries of A."""
+    o = offsets
+    return torch.stack([o[:, 0] ** 2, o[:, 1] ** 2, o[:, 2] ** 2, 2 * o[:, 0] * o[:, 1], 2 * o[:, 1] * o[:, 2],
+                        2 * o[:, 0] * o[:, 2]])  # fmt: skip
+
+
+def _falloff(factors: tuple[Tensor, Tensor, Tensor], offsets: Tensor, valid: Tensor) -> Tensor:
+    """(n, O) exp(-½ dᵀ Σ⁻¹ d) of every pair of a chunk, 0 outside the grid; offsets (O, 3) metres.
+
+    The voxel centre of a pair is the centre of the mean's voxel plus a cube offset o, so
+    dᵀ A d = d0ᵀ A d0 + 2 (A d0)·o + oᵀ A o: two small matrix products over the cube instead of an (n, O, 3)
+    difference tensor; maha is linear in the three factors, which `_Splat.backward` uses.
+    """
+    quad_d0, a_d0, a6 = factors
+    maha = quad_d0[:, None] + 2 * a_d0 @ offsets.T + a6 @ _quadratic(offsets)
+    return torch.exp(-0.5 * maha) * valid
 
 
 class _Splat(torch.autograd.Function):
-    """The pair sum with bounded memory: forward adds each chunk into one (V, C) accumulator in place and keeps
-    nothing per pair; backward regenerates each chunk's pairs and differentiates its contributions (each chunk
-    is computed twice, as with activation checkpointing)."""
+    """The pair sum with bounded memory: forward adds each chunk's (n x O, C) contributions into one (V, C)
+    accumulator in place and keeps nothing per pair; backward regenerates each chunk's (n, O) weights w (computed
+    twice, as with activation checkpointing) and differentiates them by hand, with g = grad_out at the pairs'
+    voxels (n, O, C):
+        grad_sem = Σ_o w g,   grad_w = g · sem          (batched matrix products)
+        grad_op = Σ_o grad_w e   (w = op e),   grad_maha = -½ grad_w w,
+    and grad_maha reaches the means and Σ⁻¹ through the (n, ...) factors of `_factors` (maha is linear in them,
+    with coefficients 1, 2 o and the quadratic monomials of o): only those small tensors go through autograd."""
 
     @staticmethod
     @full_precision
     def forward(ctx, means, cov_inv, opacities, semantics, centre, radius, pc_min, voxel_size, grid, pairs_per_chunk):
         out = means.new_zeros(math.prod(grid), semantics.shape[-1])
         for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
-            out.index_add_(0, flat.flatten(), _contributions(means[rows], cov_inv[rows], opacities[rows],
-                                                             semantics[rows], centre[rows], offsets, valid, pc_min,
-                                                             voxel_size))  # fmt: skip
+            offsets = offsets.to(means.dtype)
+            e = _falloff(_factors(means[rows], cov_inv[rows], centre[rows], pc_min, voxel_size), offsets, valid)
+            weight = opacities[rows][:, None] * e
+            out.index_add_(0, flat.flatten(), (weight[..., None] * semantics[rows][:, None]).flatten(0, 1))
         ctx.save_for_backward(means, cov_inv, opacities, semantics, centre, radius, pc_min)
         ctx.settings = (voxel_size, grid, pairs_per_chunk)
         return out
@@ -137,18 +156,35 @@ class _Splat(torch.autograd.Function):
     def backward(ctx, grad_out):
         means, cov_inv, opacities, semantics, centre, radius, pc_min = ctx.saved_tensors
         voxel_size, grid, pairs_per_chunk = ctx.settings
-        inputs, wanted = (means, cov_inv, opacities, semantics), ctx.needs_input_grad[:4]
-        grads = [torch.zeros_like(t) if w else None for t, w in zip(inputs, wanted)]
-        if any(wanted):
-            for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
-                with torch.enable_grad():
-                    local = [t[rows].detach().requires_grad_(w) for t, w in zip(inputs, wanted)]
-                    contrib = _contributions(*local, centre[rows], offsets, valid, pc_min, voxel_size)
-                    parts = iter(torch.autograd.grad(contrib, [t for t, w in zip(local, wanted) if w],
-                                                     grad_out[flat.flatten()]))  # fmt: skip
-                for g, w in zip(grads, wanted):
-                    if w:
-                        g.index_add_(0, rows, next(parts))
+        wanted = ctx.needs_input_grad[:4]
+        grads = [torch.zeros_like(t) if w else None for t, w in zip((means, cov_inv, opacities, semantics), wanted)]
+        if not any(wanted):
+            return (*grads, None, None, None, None, None, None)
+        grad_out = grad_out.contiguous()
+        for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
+            offsets = offsets.to(means.dtype)
+            with torch.enable_grad():
+                local = [t[rows].detach().requires_grad_(w) for t, w in zip((means, cov_inv), wanted[:2])]
+                factors = _factors(*local, centre[rows], pc_min, voxel_size)
+            e = _falloff([f.detach() for f in factors], offsets, valid)
+            weight = opacities[rows][:, None] * e
+            g = grad_out[flat]  # (n, O, C)
+            if wanted[3]:
+                grads[3].index_add_(0, rows, torch.bmm(weight[:, None], g).squeeze(1))
+            if not any(wanted[:3]):
+                continue
+            grad_w = torch.bmm(g, semantics[rows][:, :, None]).squeeze(-1)  # (n, O)
+            if wanted[2]:
+                grads[2].index_add_(0, rows, (grad_w * e).sum(1))
+            if any(wanted[:2]):
+                grad_maha = -0.5 * grad_w * weight
+                seeds = (grad_maha.sum(1), 2 * grad_maha @ offsets, grad_maha @ _quadratic(offsets).T)
+                used = [(f, s) for f, s in zip(factors, seeds) if f.requires_grad]  # A6 is free of the means
+                found = iter(torch.autograd.grad([f for f, _ in used], [t for t in local if t.requires_grad],
+                                                 [s for _, s in used]))  # fmt: skip
+                for i in (0, 1):
+                    if wanted[i]:
+                        grads[i].index_add_(0, rows, next(found))
         return (*grads, None, None, None, None, None, None)
 
 
