@@ -25,8 +25,8 @@ from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import PRESETS
-from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
-                                      occupancy_loss)  # fmt: skip
+from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, descending_order, lovasz_grad,
+                                      lovasz_softmax, occupancy_loss)  # fmt: skip
 
 OPTICAL_TO_LIDAR = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 H, W = 32, 88
@@ -215,6 +215,58 @@ def test_the_loss_is_gaussianformers_in_its_own_label_convention():
     assert ours["lovasz"].item() == pytest.approx(lov.item())
     assert ours["loss"].item() == pytest.approx(10 * ce.item() + lov.item())
     assert class_weights()[0].item() == pytest.approx(18 * 0.5 / sum(GAUSSIANFORMER_CLASS_WEIGHTS))
+
+
+def sorted_lovasz(probs, labels, ignore=(0, 255)):
+    """The earlier Lovász-softmax, restated: one float sort per class, the sorted errors dotted with lovasz_grad."""
+    keep = torch.ones_like(labels, dtype=torch.bool)
+    for value in ignore:
+        keep &= labels != value
+    probs, labels = probs[keep], labels[keep]
+    losses = []
+    for c in labels.unique().tolist():
+        fg = (labels == c).to(probs.dtype)
+        errors_sorted, perm = (fg - probs[:, c]).abs().sort(descending=True)
+        losses.append(errors_sorted @ lovasz_grad(fg[perm]))
+    return torch.stack(losses).mean()
+
+
+def masked_loss(logits, labels):
+    """The earlier occupancy loss, restated: CE over a copy of the non-noise rows, Lovász by `sorted_lovasz`."""
+    flat, lab = logits.reshape(-1, 17), labels.reshape(-1).long()
+    valid = lab != 255
+    ce = torch.nn.functional.cross_entropy(flat[valid], lab[valid], weight=class_weights().double())
+    keep = valid & (lab != 0)
+    return 10 * ce + sorted_lovasz(flat[keep].softmax(-1), lab[keep])
+
+
+@pytest.mark.parametrize("noise", [0, 7])
+def test_the_loss_equals_its_earlier_formulation_in_values_and_gradients(noise):
+    torch.manual_seed(5)
+    labels = torch.randint(0, 17, (1, 6, 5, 4), dtype=torch.uint8)
+    labels.view(-1)[torch.randperm(labels.numel())[:noise]] = 255
+    logits = (torch.randn(1, 6, 5, 4, 17, dtype=torch.float64) * 3).requires_grad_()
+    ours = occupancy_loss(logits, labels)["loss"]
+    (grad,) = torch.autograd.grad(ours, logits)
+    ref = masked_loss(logits, labels)
+    (ref_grad,) = torch.autograd.grad(ref, logits)
+    torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(grad, ref_grad, atol=1e-12, rtol=1e-12)
+    # Lovász alone, over voxels it must drop itself (empty and noise passed in): values and gradients.
+    probs = torch.randn(300, 17, dtype=torch.float64).softmax(-1).requires_grad_()
+    lab = torch.randint(0, 17, (300,))
+    lab[:noise] = 255
+    ours, ref = lovasz_softmax(probs, lab), sorted_lovasz(probs, lab)
+    torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(torch.autograd.grad(ours, probs)[0], torch.autograd.grad(ref, probs)[0], atol=1e-12,
+                               rtol=1e-12)  # fmt: skip
+
+
+def test_the_descending_order_is_a_stable_descending_float_sort():
+    for dtype in (torch.float32, torch.float64):
+        errors = torch.rand(500, dtype=dtype).round(decimals=2)  # many ties
+        errors[:4] = 0.0
+        assert torch.equal(descending_order(errors), errors.sort(descending=True, stable=True).indices)
 
 
 # -- metrics ----------------------------------------------------------------------------------------------------

@@ -58,30 +58,45 @@ def _kept(labels: Tensor, ignore: tuple[int, ...]) -> Tensor:
     return keep
 
 
+def descending_order(errors: Tensor) -> Tensor:
+    """(P,) int64 permutation sorting non-negative float errors (P,) descending, ties in index order.
+
+    Non-negative IEEE floats order as their bit patterns read as integers, and an ascending stable sort of
+    int64 keys is a radix sort on CPU (several times faster than a float sort, descending or not): so the keys
+    are the negated bit patterns. Same order as `errors.sort(descending=True, stable=True)`.
+    """
+    bits = errors.detach().contiguous().view(torch.int64 if errors.dtype == torch.float64 else torch.int32)
+    return (-bits.long()).sort(stable=True).indices
+
+
 def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: tuple[int, ...] = (EMPTY, NOISE)) -> Tensor:
     """Lovász-softmax over the classes present: probs (P, C) (rows sum to 1), labels (P,) int64.
 
     Voxels whose label is in `ignore` are left out; for each class c present among the rest, the errors
     |[label = c] - p_c| are sorted descending and dotted with `lovasz_grad`; the result is the mean over those
-    classes (0 when nothing is left).
+    classes (0 when nothing is left). The dot product is taken in voxel order (the weights scattered back
+    through the sort's permutation), so autograd sees only the (P, classes) errors, no sort or gather.
     """
     keep = _kept(labels, ignore)
-    probs, labels = probs[keep], labels[keep]
-    losses = []
-    for c in labels.unique().tolist():
-        fg = (labels == c).to(probs.dtype)
-        errors = (fg - probs[:, c]).abs()
-        errors_sorted, perm = errors.sort(descending=True)
-        losses.append(errors_sorted @ lovasz_grad(fg[perm]))
-    if not losses:
+    if not keep.all():  # the caller usually passes only kept voxels: no copy then
+        probs, labels = probs[keep], labels[keep]
+    classes = labels.unique()
+    if classes.numel() == 0:
         return probs.sum() * 0.0  # keeps the graph (and DDP's gradient hooks) connected
-    return torch.stack(losses).mean()
+    fg = (labels[:, None] == classes[None]).to(probs.dtype)  # (P, classes)
+    errors = (fg - probs[:, classes]).abs()
+    weights = torch.empty_like(fg)
+    for j in range(classes.numel()):
+        order = descending_order(errors[:, j])
+        weights[order, j] = lovasz_grad(fg[order, j])
+    return (errors * weights).sum(0).mean()
 
 
 def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = OccupancyLossConfig()) -> dict:
     """logits (B, X, Y, Z, C) raw head sums; labels (B, X, Y, Z) uint8/int in the shard's labels.
 
     Returns {"loss": weighted total, "ce": CE term, "lovasz": Lovász term} (unweighted terms, for logging).
+    Noise voxels leave CE through `ignore_index`, not a copy of the kept rows (the same weighted mean).
     """
     if logits.shape[:-1] != labels.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and labels {tuple(labels.shape)}: expected (B, X, Y, Z, C) "
@@ -93,8 +108,10 @@ def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = Oc
         raise ValueError(f"logits have {flat_logits.shape[1]} channels; the class weights cover {weight.numel()} "
                          f"(0 empty + 16 classes)")  # fmt: skip
     valid = flat_labels != NOISE
-    if valid.any():
-        ce = F.cross_entropy(flat_logits[valid], flat_labels[valid], weight=weight)
+    if valid.all():
+        ce = F.cross_entropy(flat_logits, flat_labels, weight=weight)
+    elif valid.any():
+        ce = F.cross_entropy(flat_logits, flat_labels, weight=weight, ignore_index=NOISE)
     else:
         ce = flat_logits.sum() * 0.0
     # Softmax only where Lovász looks (non-empty, non-noise voxels, a few percent of the grid): same value.
