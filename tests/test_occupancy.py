@@ -127,6 +127,17 @@ def test_the_hand_written_splatting_backward_equals_autograd_of_the_pair_sum():
                 assert (a.grad is None) == (not w)
                 if w:
                     torch.testing.assert_close(a.grad, b.grad, atol=1e-10, rtol=1e-10)
+    # With a lead channel (the head's empty logits) written as column 0: the concatenation, values and gradients.
+    ours = [t.clone().requires_grad_() for t in (*gaussians, upstream[:, 0])]
+    ref = [t.clone().requires_grad_() for t in (*gaussians, upstream[:, 0])]
+    out = splat_semantics(*ours[:5], pc_min, vs, grid, pairs_per_chunk=97, lead=ours[5])
+    expected = torch.cat([ref[5][:, None], autograd_splat(*ref[:5], pc_min, vs, grid, 97)], 1)
+    torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+    weights = torch.randn_like(out)
+    (out * weights).sum().backward()
+    (expected * weights).sum().backward()
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a.grad, b.grad, atol=1e-10, rtol=1e-10)
 
 
 def test_the_head_adds_a_learnable_empty_gaussian_to_channel_zero():

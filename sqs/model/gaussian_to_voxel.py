@@ -41,7 +41,7 @@ from torch import Tensor, nn
 from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
 from sqs.model.deformable import quat_to_rotmat
 from sqs.model.gaussians import Gaussians
-from sqs.model.precision import full_precision
+from sqs.model.precision import full_precision, full_precision_dtype
 
 EMPTY_MEAN = (0.0, 0.0, -1.0)  # metres, GaussianFormer's empty Gaussian
 EMPTY_SCALE = (100.0, 100.0, 8.0)
@@ -140,26 +140,31 @@ class _Splat(torch.autograd.Function):
 
     @staticmethod
     @full_precision
-    def forward(ctx, means, cov_inv, opacities, semantics, centre, radius, pc_min, voxel_size, grid, pairs_per_chunk):
-        out = means.new_zeros(math.prod(grid), semantics.shape[-1])
+    def forward(ctx, means, cov_inv, opacities, semantics, lead, centre, radius, pc_min, voxel_size, grid,
+                pairs_per_chunk):  # fmt: skip
+        # The lead channel (V,) is written as column 0 and the Gaussians' semantics padded with a zero column in
+        # front: the output is the (V, 1 + C) logits themselves, no concatenation (and its backward) after.
+        out = torch.cat([lead[:, None], lead.new_zeros(lead.shape[0], semantics.shape[-1])], 1)
+        padded = torch.cat([semantics.new_zeros(semantics.shape[0], 1), semantics], 1)
         for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
             offsets = offsets.to(means.dtype)
             e = _falloff(_factors(means[rows], cov_inv[rows], centre[rows], pc_min, voxel_size), offsets, valid)
             weight = opacities[rows][:, None] * e
-            out.index_add_(0, flat.flatten(), (weight[..., None] * semantics[rows][:, None]).flatten(0, 1))
-        ctx.save_for_backward(means, cov_inv, opacities, semantics, centre, radius, pc_min)
+            out.index_add_(0, flat.flatten(), (weight[..., None] * padded[rows][:, None]).flatten(0, 1))
+        ctx.save_for_backward(means, cov_inv, opacities, padded, centre, radius, pc_min)
         ctx.settings = (voxel_size, grid, pairs_per_chunk)
         return out
 
     @staticmethod
     @full_precision  # the recomputation runs in the forward's precision, whatever autocast says at backward
     def backward(ctx, grad_out):
-        means, cov_inv, opacities, semantics, centre, radius, pc_min = ctx.saved_tensors
+        means, cov_inv, opacities, padded, centre, radius, pc_min = ctx.saved_tensors
         voxel_size, grid, pairs_per_chunk = ctx.settings
         wanted = ctx.needs_input_grad[:4]
-        grads = [torch.zeros_like(t) if w else None for t, w in zip((means, cov_inv, opacities, semantics), wanted)]
+        grads = [torch.zeros_like(t) if w else None for t, w in zip((means, cov_inv, opacities, padded), wanted)]
+        grad_lead = grad_out[:, 0] if ctx.needs_input_grad[4] else None
         if not any(wanted):
-            return (*grads, None, None, None, None, None, None)
+            return (*grads, grad_lead, None, None, None, None, None, None)
         grad_out = grad_out.contiguous()
         for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
             offsets = offsets.to(means.dtype)
@@ -168,12 +173,12 @@ class _Splat(torch.autograd.Function):
                 factors = _factors(*local, centre[rows], pc_min, voxel_size)
             e = _falloff([f.detach() for f in factors], offsets, valid)
             weight = opacities[rows][:, None] * e
-            g = grad_out[flat]  # (n, O, C)
+            g = grad_out.index_select(0, flat.flatten()).view(*flat.shape, -1)  # (n, O, 1 + C)
             if wanted[3]:
                 grads[3].index_add_(0, rows, torch.bmm(weight[:, None], g).squeeze(1))
             if not any(wanted[:3]):
                 continue
-            grad_w = torch.bmm(g, semantics[rows][:, :, None]).squeeze(-1)  # (n, O)
+            grad_w = torch.bmm(g, padded[rows][:, :, None]).squeeze(-1)  # (n, O); the zero column adds 0
             if wanted[2]:
                 grads[2].index_add_(0, rows, (grad_w * e).sum(1))
             if any(wanted[:2]):
@@ -185,19 +190,24 @@ class _Splat(torch.autograd.Function):
                 for i in (0, 1):
                     if wanted[i]:
                         grads[i].index_add_(0, rows, next(found))
-        return (*grads, None, None, None, None, None, None)
+        if wanted[3]:
+            grads[3] = grads[3][:, 1:]
+        return (*grads, grad_lead, None, None, None, None, None, None)
 
 
 @full_precision
 def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, semantics: Tensor,
                     pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
-                    grid: Sequence[int] = GRID, pairs_per_chunk: int = 1 << 20) -> Tensor:  # fmt: skip
+                    grid: Sequence[int] = GRID, pairs_per_chunk: int = 1 << 20,
+                    lead: Tensor | None = None) -> Tensor:  # fmt: skip
     """Σ_g opacity_g exp(-½ dᵀ Σ_g⁻¹ d) sem_g at every voxel centre, each Gaussian over its 3σ voxel cube.
 
     means (G, 3) metres; scales (G, 3) metres; quats (G, 4) unit w, x, y, z; opacities (G,); semantics (G, C).
     pc_min: the grid's lower corner (metres); voxel_size: metres; grid: (X, Y, Z) voxels.
-    Returns (X * Y * Z, C), voxels in x-major order (index (x * Y + y) * Z + z, as `occupancy.reshape(-1)`).
-    Differentiable in means, scales, quats, opacities and semantics (not twice). Runs in float32 (float64
+    Returns (X * Y * Z, C), voxels in x-major order (index (x * Y + y) * Z + z, as `occupancy.reshape(-1)`);
+    with `lead` (X * Y * Z,) given, (X * Y * Z, 1 + C) with `lead` as column 0 (the head's empty channel, written
+    in place instead of concatenated after: the loss reads these logits as they are).
+    Differentiable in means, scales, quats, opacities, semantics and lead (not twice). Runs in float32 (float64
     inputs: float64) whatever the autocast state (sqs/model/precision.py); returns that dtype.
     """
     grid = tuple(int(n) for n in grid)
@@ -206,7 +216,10 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
     radius = voxel_radius(scales, voxel_size)
     centre = torch.floor((means.detach() - lo) / voxel_size).long()
     centre = torch.minimum(centre.clamp_min(0), torch.tensor(grid, device=means.device) - 1)
-    return _Splat.apply(means, cov_inv, opacities, semantics, centre, radius, lo, voxel_size, grid, pairs_per_chunk)
+    first = means.new_zeros(math.prod(grid)) if lead is None else lead
+    out = _Splat.apply(means, cov_inv, opacities, semantics, first, centre, radius, lo, voxel_size, grid,
+                       pairs_per_chunk)  # fmt: skip
+    return out[:, 1:] if lead is None else out
 
 
 class GaussianToVoxel(nn.Module):
@@ -238,11 +251,13 @@ class GaussianToVoxel(nn.Module):
         if gaussians.semantics is None:
             raise ValueError("GaussianToVoxel: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
         logits = []
+        dtype = full_precision_dtype(gaussians.means)
+        empty = self.empty_scalar.to(dtype) * self.empty_weight.to(dtype)
         for b in range(gaussians.means.shape[0]):
-            sem = splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],
-                                  gaussians.opacities[b], gaussians.semantics[b], self.pc_min, self.voxel_size,
-                                  self.grid, self.pairs_per_chunk)  # fmt: skip
-            empty = self.empty_scalar * self.empty_weight.to(sem.dtype)
-            logits.append(torch.cat([empty[:, None], sem], dim=1))
-        return torch.stack(logits).unflatten(1, self.grid)
+            logits.append(splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],
+                                          gaussians.opacities[b], gaussians.semantics[b], self.pc_min,
+                                          self.voxel_size, self.grid, self.pairs_per_chunk, empty))  # fmt: skip
+        # One sample (the usual batch) needs no stacking copy.
+        out = logits[0][None] if len(logits) == 1 else torch.stack(logits)
+        return out.unflatten(1, self.grid)
 

@@ -75,7 +75,7 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: tuple[int, ...] = (EMP
     Voxels whose label is in `ignore` are left out; for each class c present among the rest, the errors
     |[label = c] - p_c| are sorted descending and dotted with `lovasz_grad`; the result is the mean over those
     classes (0 when nothing is left). The dot product is taken in voxel order (the weights scattered back
-    through the sort's permutation), so autograd sees only the (P, classes) errors, no sort or gather.
+    through the sort's permutation), so autograd sees only the (classes, P) errors, no sort or gather.
     """
     keep = _kept(labels, ignore)
     if not keep.all():  # the caller usually passes only kept voxels: no copy then
@@ -83,13 +83,13 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: tuple[int, ...] = (EMP
     classes = labels.unique()
     if classes.numel() == 0:
         return probs.sum() * 0.0  # keeps the graph (and DDP's gradient hooks) connected
-    fg = (labels[:, None] == classes[None]).to(probs.dtype)  # (P, classes)
-    errors = (fg - probs[:, classes]).abs()
+    fg = (labels[None] == classes[:, None]).to(probs.dtype)  # (classes, P): one contiguous row per class
+    errors = (fg - probs.T[classes]).abs()
     weights = torch.empty_like(fg)
-    for j in range(classes.numel()):
-        order = descending_order(errors[:, j])
-        weights[order, j] = lovasz_grad(fg[order, j])
-    return (errors * weights).sum(0).mean()
+    for row_errors, row_fg, row_weights in zip(errors.detach(), fg, weights):
+        order = descending_order(row_errors)
+        row_weights[order] = lovasz_grad(row_fg[order])
+    return (errors * weights).sum(1).mean()
 
 
 def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = OccupancyLossConfig()) -> dict:
