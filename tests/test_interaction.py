@@ -127,3 +127,47 @@ def test_pretrained_queries_and_param_rows():
     assert check_placement([1, 0, 1], 2) == (0, 1)
     with pytest.raises(ValueError, match="0..1"):
         check_placement([2], 2)
+
+
+def einsum_interaction(module, queries, query_pos, gauss_feats, gauss_params, gauss_pos, gauss_mask):
+    """The interaction's earlier attention, restated with einsum over (B, Q, H, k) (the module must equal it)."""
+    b, q, d = queries.shape
+    g, h = gauss_feats.shape[1], module.num_heads
+    idx, _, valid = knn(query_pos.detach(), gauss_pos.detach(), module.k, gauss_mask)
+    kk = idx.shape[-1]
+    pos = (query_pos - module.pc_min.to(query_pos.dtype)) / module.pc_extent.to(query_pos.dtype)
+    query = module.q_proj(queries + module.pos_mlp(pos)).view(b, q, h, d // h)
+    memory = gauss_feats + module.gauss_mlp(gauss_params)
+    flat = (idx + torch.arange(b)[:, None, None] * g).flatten()
+    keys = module.k_proj(memory).flatten(0, 1)[flat].view(b, q, kk, h, d // h)
+    values = module.v_proj(memory).flatten(0, 1)[flat].view(b, q, kk, h, d // h)
+    logits = torch.einsum("bqhc,bqkhc->bqhk", query, keys) / (d // h) ** 0.5
+    logits = logits.masked_fill(~valid[:, :, None], float("-inf"))
+    none = ~valid.any(-1)
+    weights = logits.masked_fill(none[:, :, None, None], 0.0).softmax(-1)
+    weights = weights * (~none)[:, :, None, None].to(weights.dtype)
+    attended = torch.einsum("bqhk,bqkhc->bqhc", weights, values).reshape(b, q, d)
+    return module.norm(queries + module.dropout(module.out_proj(attended)))
+
+
+def test_the_attention_equals_its_einsum_formulation_in_values_and_gradients():
+    torch.manual_seed(7)
+    module = QueryInteraction(32, 24, param_dims(1), k=6, num_heads=4).double()
+    x = {name: t.double() if t.is_floating_point() else t for name, t in make_inputs().items()}
+    x["gauss_mask"][0, 3:] = False  # sample 0: 3 searchable Gaussians for k = 6 (invalid entries)
+    x["gauss_mask"][1] = False  # sample 1: nothing to attend to
+    for name in ("queries", "query_pos", "gauss_feats", "gauss_params"):
+        x[name].requires_grad_()
+    leaves = [x["queries"], x["query_pos"], x["gauss_feats"], x["gauss_params"], *module.parameters()]
+    upstream = torch.randn(x["queries"].shape, dtype=torch.float64)
+    ours = module(**x)
+    ref = einsum_interaction(module, **x)
+    torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
+    grads = torch.autograd.grad((ours * upstream).sum(), leaves, allow_unused=True)
+    ref_grads = torch.autograd.grad((ref * upstream).sum(), leaves, allow_unused=True)
+    for a, r in zip(grads, ref_grads):
+        assert (a is None) == (r is None)
+        if a is not None:
+            torch.testing.assert_close(a, r, atol=1e-12, rtol=1e-12)
+    # Every sample attends to something somewhere in the gradients: sample 0's queries reach the features.
+    assert grads[2][0, :3].abs().sum() > 0

@@ -245,12 +245,14 @@ class QueryInteraction(nn.Module):
         keys = keys.flatten(0, 1)[flat].view(b, q, kk, h, d // h)
         values = values.flatten(0, 1)[flat].view(b, q, kk, h, d // h)
 
-        logits = torch.einsum("bqhc,bqkhc->bqhk", query, keys) / (d // h) ** 0.5
-        logits = logits.masked_fill(~valid[:, :, None], float("-inf"))
+        # Broadcast products summed over one axis, not einsum: einsum lowers these to B x Q x H matrix products of
+        # 1 x (D / H) by (D / H) x k, far slower on CPU than one elementwise pass. Layout (B, Q, k, H) throughout.
+        logits = (query[:, :, None] * keys).sum(-1) / (d // h) ** 0.5
+        logits = logits.masked_fill(~valid[..., None], float("-inf"))
         none = ~valid.any(-1)  # (B, Q): nothing to attend to
-        weights = logits.masked_fill(none[:, :, None, None], 0.0).softmax(-1)
+        weights = logits.masked_fill(none[:, :, None, None], 0.0).softmax(2)
         weights = weights * (~none)[:, :, None, None].to(weights.dtype)
-        attended = torch.einsum("bqhk,bqkhc->bqhc", weights, values).reshape(b, q, d)
+        attended = (weights[..., None] * values).sum(2).reshape(b, q, d)
         return self.norm(queries + self.dropout(self.out_proj(attended)))
 
     def forward_pretrained(self, queries: Tensor, query_pos: Tensor, pretrained: PretrainedQueries) -> Tensor:
