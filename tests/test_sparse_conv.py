@@ -70,6 +70,15 @@ def test_duplicates_share_one_voxel_feature(pool):
         for i in members[v]:
             torch.testing.assert_close(out[i], ref[j], rtol=1e-12, atol=1e-12)
     assert any(len(m) > 1 for m in members.values())
+    # Gradients through the pooling and the per-row read-back equal the reference's (rows -> their voxel's output).
+    feats.requires_grad_()
+    out = conv(feats, coords, SHAPE)
+    pooled = torch.stack([feats[members[v][0]] if pool == "first" else feats[members[v]].mean(0) for v in voxels])
+    ref = _dense_reference(conv, pooled, torch.tensor(voxels), batch=2)[[voxels.index(k) for k in keys]]
+    grad = torch.randn_like(out)
+    for a, r in zip(torch.autograd.grad(out, (feats, conv.weight), grad), torch.autograd.grad(ref, (feats, conv.weight),
+                                                                                            grad)):  # fmt: skip
+        torch.testing.assert_close(a, r, rtol=1e-10, atol=1e-12)
 
 
 def test_hash_table_maps_keys_to_dense_ids():

@@ -186,8 +186,10 @@ class SubMConv3d(nn.Module):
         tap, centre = torch.nonzero(ids >= 0, as_tuple=True)
         source = ids[tap, centre]
         counts = torch.bincount(tap, minlength=offsets.shape[0]).tolist()
-        # Gather once, one GEMM per tap, scatter once (split / unbind keep the backward to one op each).
-        gathered = voxel_features[source].split(counts)
+        # Gather once, one GEMM per tap, scatter once (split / unbind keep the backward to one op each). Gathers
+        # are index_select: its backward is an index_add, where a bracket index's is a much slower
+        # accumulating index_put on CPU.
+        gathered = voxel_features.index_select(0, source).split(counts)
         taps = self.weight.flatten(1, 3).permute(1, 2, 0).unbind(0)  # T x (Cin, Cout), in `offsets` order
         contributions = torch.cat([x @ w for x, w in zip(gathered, taps)])
         # Under autocast the products are half precision; the sum over up to k³ taps accumulates in float32.
@@ -196,11 +198,11 @@ class SubMConv3d(nn.Module):
         out = out.index_add(0, centre, contributions.to(acc))
         if self.bias is not None:
             out = out + self.bias
-        return out[table.voxel_of_row]
+        return out.index_select(0, table.voxel_of_row)
 
     def _pool(self, features: Tensor, table: VoxelHashTable) -> Tensor:
         if self.pool == "first":
-            return features[table.first_row]
+            return features.index_select(0, table.first_row)
         summed = features.new_zeros(table.num_voxels, features.shape[1]).index_add(0, table.voxel_of_row, features)
         counts = torch.bincount(table.voxel_of_row, minlength=table.num_voxels).clamp_min(1)
         return summed / counts[:, None].to(features.dtype)
