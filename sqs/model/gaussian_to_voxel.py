@@ -47,6 +47,10 @@ EMPTY_MEAN = (0.0, 0.0, -1.0)  # metres, GaussianFormer's empty Gaussian
 EMPTY_SCALE = (100.0, 100.0, 8.0)
 EMPTY_SCALAR_INIT = 10.0
 SIGMA_RANGE = 3.0  # the box half-width in standard deviations
+# Pairs per chunk: a chunk's (pairs, C) float32 tensors (~9 MB at C = 17) stay in cache between the ops that make
+# and consume them; 2^20 pairs (~70 MB) ran the splatting's forward + backward about 1.8x slower on CPU. The sums
+# do not depend on it (every voxel adds its pairs in the same order).
+PAIRS_PER_CHUNK = 1 << 17
 
 
 def inverse_covariance(scales: Tensor, quats: Tensor) -> Tensor:
@@ -144,7 +148,8 @@ class _Splat(torch.autograd.Function):
                 pairs_per_chunk):  # fmt: skip
         # The lead channel (V,) is written as column 0 and the Gaussians' semantics padded with a zero column in
         # front: the output is the (V, 1 + C) logits themselves, no concatenation (and its backward) after.
-        out = torch.cat([lead[:, None], lead.new_zeros(lead.shape[0], semantics.shape[-1])], 1)
+        out = lead.new_zeros(lead.shape[0], 1 + semantics.shape[-1])
+        out[:, 0] = lead
         padded = torch.cat([semantics.new_zeros(semantics.shape[0], 1), semantics], 1)
         for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
             offsets = offsets.to(means.dtype)
@@ -198,7 +203,7 @@ class _Splat(torch.autograd.Function):
 @full_precision
 def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Tensor, semantics: Tensor,
                     pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
-                    grid: Sequence[int] = GRID, pairs_per_chunk: int = 1 << 20,
+                    grid: Sequence[int] = GRID, pairs_per_chunk: int = PAIRS_PER_CHUNK,
                     lead: Tensor | None = None) -> Tensor:  # fmt: skip
     """Σ_g opacity_g exp(-½ dᵀ Σ_g⁻¹ d) sem_g at every voxel centre, each Gaussian over its 3σ voxel cube.
 
@@ -236,7 +241,7 @@ class GaussianToVoxel(nn.Module):
 
     def __init__(self, pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
                  grid: Sequence[int] = GRID, empty_scalar_init: float = EMPTY_SCALAR_INIT,
-                 pairs_per_chunk: int = 1 << 20):  # fmt: skip
+                 pairs_per_chunk: int = PAIRS_PER_CHUNK):  # fmt: skip
         super().__init__()
         self.pc_min, self.voxel_size, self.grid = tuple(pc_min), voxel_size, tuple(int(n) for n in grid)
         self.pairs_per_chunk = pairs_per_chunk

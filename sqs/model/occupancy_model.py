@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 from torch import Tensor, nn
 
 from sqs.data.surroundocc import GRID, POINT_CLOUD_RANGE, VOXEL_SIZE
-from sqs.model.gaussian_to_voxel import EMPTY_SCALAR_INIT, GaussianToVoxel
+from sqs.model.gaussian_to_voxel import EMPTY_SCALAR_INIT, PAIRS_PER_CHUNK, GaussianToVoxel
 from sqs.model.gaussians import Gaussians
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
 from sqs.model.interaction_config import InteractionConfig
@@ -48,7 +48,7 @@ class OccupancyConfig:
     net: ModelConfig = field(default_factory=lambda: replace(PRESETS["paper"], num_layers=4))
     interaction: InteractionConfig = InteractionConfig()
     empty_scalar_init: float = EMPTY_SCALAR_INIT
-    pairs_per_chunk: int = 1 << 20
+    pairs_per_chunk: int = PAIRS_PER_CHUNK
 
     @property
     def gaussian_net(self) -> ModelConfig:
