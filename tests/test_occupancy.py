@@ -27,6 +27,7 @@ from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import PRESETS
 from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, descending_order, lovasz_grad,
                                       lovasz_softmax, occupancy_loss)  # fmt: skip
+from sqs.train.occupancy_loss_config import OccupancyLossConfig
 
 OPTICAL_TO_LIDAR = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 H, W = 32, 88
@@ -242,24 +243,25 @@ def sorted_lovasz(probs, labels, ignore=(0, 255)):
     return torch.stack(losses).mean()
 
 
-def masked_loss(logits, labels):
+def masked_loss(logits, labels, weighted=True):
     """The earlier occupancy loss, restated: CE over a copy of the non-noise rows, Lovász by `sorted_lovasz`."""
     flat, lab = logits.reshape(-1, 17), labels.reshape(-1).long()
     valid = lab != 255
-    ce = torch.nn.functional.cross_entropy(flat[valid], lab[valid], weight=class_weights().double())
+    weight = class_weights().double() if weighted else None
+    ce = torch.nn.functional.cross_entropy(flat[valid], lab[valid], weight=weight)
     keep = valid & (lab != 0)
     return 10 * ce + sorted_lovasz(flat[keep].softmax(-1), lab[keep])
 
 
-@pytest.mark.parametrize("noise", [0, 7])
-def test_the_loss_equals_its_earlier_formulation_in_values_and_gradients(noise):
+@pytest.mark.parametrize("noise,weighted", [(0, True), (7, True), (7, False)])
+def test_the_loss_equals_its_earlier_formulation_in_values_and_gradients(noise, weighted):
     torch.manual_seed(5)
     labels = torch.randint(0, 17, (1, 6, 5, 4), dtype=torch.uint8)
     labels.view(-1)[torch.randperm(labels.numel())[:noise]] = 255
     logits = (torch.randn(1, 6, 5, 4, 17, dtype=torch.float64) * 3).requires_grad_()
-    ours = occupancy_loss(logits, labels)["loss"]
+    ours = occupancy_loss(logits, labels, OccupancyLossConfig(class_weighted=weighted))["loss"]
     (grad,) = torch.autograd.grad(ours, logits)
-    ref = masked_loss(logits, labels)
+    ref = masked_loss(logits, labels, weighted)
     (ref_grad,) = torch.autograd.grad(ref, logits)
     torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(grad, ref_grad, atol=1e-12, rtol=1e-12)
@@ -271,6 +273,14 @@ def test_the_loss_equals_its_earlier_formulation_in_values_and_gradients(noise):
     torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
     torch.testing.assert_close(torch.autograd.grad(ours, probs)[0], torch.autograd.grad(ref, probs)[0], atol=1e-12,
                                rtol=1e-12)  # fmt: skip
+
+
+def test_an_all_noise_batch_gives_a_zero_loss_with_zero_gradients():
+    logits = torch.randn(1, 3, 2, 2, 17, dtype=torch.float64, requires_grad=True)
+    terms = occupancy_loss(logits, torch.full((1, 3, 2, 2), 255, dtype=torch.uint8))
+    assert terms["loss"].item() == 0.0
+    terms["loss"].backward()
+    assert torch.equal(logits.grad, torch.zeros_like(logits))
 
 
 def test_the_descending_order_is_a_stable_descending_float_sort():

@@ -92,11 +92,42 @@ def lovasz_softmax(probs: Tensor, labels: Tensor, ignore: tuple[int, ...] = (EMP
     return (errors * weights).sum(1).mean()
 
 
+class _CrossEntropyAndRows(torch.autograd.Function):
+    """The class-weighted CE over every voxel and a copy of some rows of the same logits (Lovász's voxels), with
+    one backward for both: apart, each branch's backward zero-fills its own (P, C) gradient and autograd adds
+    the two; here the CE gradient is written once and the rows' gradient added into it in place.
+
+    forward(logits (P, C), labels (P,) int64 (NOISE rows ignored), weight (C,) or None, rows (R,) int64)
+        -> (ce: Σ w_y (-log softmax(x)_y) / Σ w_y over the non-noise voxels, logits[rows] (R, C)).
+    Same value as `F.cross_entropy(weight=..., ignore_index=NOISE)`; its gradient (softmax - onehot) w_y / Σ w_y.
+    """
+
+    @staticmethod
+    def forward(ctx, logits, labels, weight, rows):
+        counted = labels != NOISE
+        target = labels.masked_fill(~counted, 0)
+        w = counted.to(logits.dtype) if weight is None else weight[target] * counted
+        log_probs = logits.log_softmax(-1)
+        w = w / w.sum()
+        ce = -(log_probs.gather(1, target[:, None]).squeeze(1) * w).sum()
+        ctx.save_for_backward(log_probs, target, w, rows)
+        return ce, logits.index_select(0, rows)
+
+    @staticmethod
+    def backward(ctx, grad_ce, grad_rows):
+        log_probs, target, w, rows = ctx.saved_tensors
+        scale = (grad_ce * w)[:, None]
+        grad = log_probs.exp().mul_(scale).scatter_add_(1, target[:, None], -scale)
+        if grad_rows is not None:
+            grad.index_add_(0, rows, grad_rows)
+        return grad, None, None, None
+
+
 def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = OccupancyLossConfig()) -> dict:
     """logits (B, X, Y, Z, C) raw head sums; labels (B, X, Y, Z) uint8/int in the shard's labels.
 
     Returns {"loss": weighted total, "ce": CE term, "lovasz": Lovász term} (unweighted terms, for logging).
-    Noise voxels leave CE through `ignore_index`, not a copy of the kept rows (the same weighted mean).
+    CE and the copy of the Lovász voxels' logits share one backward (`_CrossEntropyAndRows`).
     """
     if logits.shape[:-1] != labels.shape:
         raise ValueError(f"logits {tuple(logits.shape)} and labels {tuple(labels.shape)}: expected (B, X, Y, Z, C) "
@@ -107,14 +138,11 @@ def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = Oc
     if weight is not None and weight.numel() != flat_logits.shape[1]:
         raise ValueError(f"logits have {flat_logits.shape[1]} channels; the class weights cover {weight.numel()} "
                          f"(0 empty + 16 classes)")  # fmt: skip
-    valid = flat_labels != NOISE
-    if valid.all():
-        ce = F.cross_entropy(flat_logits, flat_labels, weight=weight)
-    elif valid.any():
-        ce = F.cross_entropy(flat_logits, flat_labels, weight=weight, ignore_index=NOISE)
-    else:
-        ce = flat_logits.sum() * 0.0
     # Softmax only where Lovász looks (non-empty, non-noise voxels, a few percent of the grid): same value.
-    keep = _kept(flat_labels, (EMPTY, NOISE))
-    lovasz = lovasz_softmax(flat_logits[keep].softmax(-1), flat_labels[keep])
+    rows = _kept(flat_labels, (EMPTY, NOISE)).nonzero().squeeze(1)
+    if (flat_labels != NOISE).any():
+        ce, kept_logits = _CrossEntropyAndRows.apply(flat_logits, flat_labels, weight, rows)
+    else:
+        ce, kept_logits = flat_logits.sum() * 0.0, flat_logits[rows]
+    lovasz = lovasz_softmax(kept_logits.softmax(-1), flat_labels[rows])
     return {"loss": cfg.ce_weight * ce + cfg.lovasz_weight * lovasz, "ce": ce, "lovasz": lovasz}
