@@ -18,15 +18,16 @@ from sqs.data.ingest import SAMPLES_SCHEMA
 from sqs.data.surroundocc import GRID
 from sqs.data.shard import write_shard
 from sqs.eval.occupancy_metric import OccupancyMetric
-from sqs.model.gaussian_to_voxel import GaussianToVoxel, inverse_covariance, splat_semantics
+from sqs.model.gaussian_to_voxel import GaussianToVoxel, _chunks, inverse_covariance, splat_semantics, voxel_radius
 from sqs.model.gaussians import AnchorLayout, Gaussians, decode_anchor
 from sqs.model.interaction import PretrainedQueries
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OCCUPANCY_PRESETS, OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import PRESETS
-from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, lovasz_softmax,
-                                      occupancy_loss)  # fmt: skip
+from sqs.train.occupancy_loss import (GAUSSIANFORMER_CLASS_WEIGHTS, class_weights, descending_order, lovasz_grad,
+                                      lovasz_softmax, occupancy_loss)  # fmt: skip
+from sqs.train.occupancy_loss_config import OccupancyLossConfig
 
 OPTICAL_TO_LIDAR = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 H, W = 32, 88
@@ -82,6 +83,62 @@ def test_splatting_gradients_are_exact():
     inputs = [t.requires_grad_() for t in random_gaussians(8, (3.0, 2.5, 2.0), pc_min, 0.5)]
     assert torch.autograd.gradcheck(lambda *t: splat_semantics(*t, pc_min, 0.5, grid, pairs_per_chunk=40), inputs,
                                    fast_mode=True)
+
+
+def autograd_splat(means, scales, quats, opacities, semantics, pc_min, voxel_size, grid, pairs_per_chunk):
+    """The splatting's earlier formulation, restated: each chunk's (n x O, C) contributions built and summed with
+    plain autograd (the hand-written backward of `_Splat` must equal its gradients)."""
+    lo = means.new_tensor(pc_min)
+    cov_inv = inverse_covariance(scales, quats)
+    radius = voxel_radius(scales, voxel_size)
+    centre = torch.minimum(torch.floor((means.detach() - lo) / voxel_size).long().clamp_min(0),
+                           torch.tensor(grid) - 1)  # fmt: skip
+    out = means.new_zeros(math.prod(grid), semantics.shape[1])
+    for rows, offsets, flat, valid in _chunks(centre, radius, grid, voxel_size, pairs_per_chunk):
+        a = cov_inv[rows]
+        d0 = lo + (centre[rows].to(means.dtype) + 0.5) * voxel_size - means[rows]
+        a_d0 = (a @ d0[:, :, None]).squeeze(-1)
+        o = offsets.to(means.dtype)
+        quad = torch.stack([o[:, 0] ** 2, o[:, 1] ** 2, o[:, 2] ** 2, 2 * o[:, 0] * o[:, 1], 2 * o[:, 1] * o[:, 2],
+                            2 * o[:, 0] * o[:, 2]])  # fmt: skip
+        a6 = torch.stack([a[:, 0, 0], a[:, 1, 1], a[:, 2, 2], a[:, 0, 1], a[:, 1, 2], a[:, 0, 2]], 1)
+        maha = (d0 * a_d0).sum(-1, keepdim=True) + 2 * a_d0 @ o.T + a6 @ quad
+        weight = opacities[rows][:, None] * torch.exp(-0.5 * maha) * valid
+        out = out.index_add(0, flat.flatten(), (weight[..., None] * semantics[rows][:, None]).flatten(0, 1))
+    return out
+
+
+def test_the_hand_written_splatting_backward_equals_autograd_of_the_pair_sum():
+    torch.manual_seed(4)
+    grid, pc_min, vs = (10, 8, 6), (-2.5, -2.0, -1.5), 0.5
+    gaussians = random_gaussians(40, (5.0, 4.0, 3.0), pc_min, 0.9, classes=5)
+    gaussians[0][0] = torch.tensor([-2.5, -2.0, -1.5], dtype=torch.float64)  # pairs outside the grid
+    upstream = torch.randn(math.prod(grid), 5, dtype=torch.float64)
+    for chunk in (1, 97, 1 << 20):
+        for wanted in ((True,) * 5, (True, False, False, False, False), (False, True, True, False, False),
+                       (False, False, False, True, False), (False, False, False, False, True)):  # fmt: skip
+            ours = [t.clone().requires_grad_(w) for t, w in zip(gaussians, wanted)]
+            ref = [t.clone().requires_grad_(w) for t, w in zip(gaussians, wanted)]
+            out = splat_semantics(*ours, pc_min, vs, grid, pairs_per_chunk=chunk)
+            expected = autograd_splat(*ref, pc_min, vs, grid, chunk)
+            torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+            (out * upstream).sum().backward()
+            (expected * upstream).sum().backward()
+            for a, b, w in zip(ours, ref, wanted):
+                assert (a.grad is None) == (not w)
+                if w:
+                    torch.testing.assert_close(a.grad, b.grad, atol=1e-10, rtol=1e-10)
+    # With a lead channel (the head's empty logits) written as column 0: the concatenation, values and gradients.
+    ours = [t.clone().requires_grad_() for t in (*gaussians, upstream[:, 0])]
+    ref = [t.clone().requires_grad_() for t in (*gaussians, upstream[:, 0])]
+    out = splat_semantics(*ours[:5], pc_min, vs, grid, pairs_per_chunk=97, lead=ours[5])
+    expected = torch.cat([ref[5][:, None], autograd_splat(*ref[:5], pc_min, vs, grid, 97)], 1)
+    torch.testing.assert_close(out, expected, atol=1e-12, rtol=0)
+    weights = torch.randn_like(out)
+    (out * weights).sum().backward()
+    (expected * weights).sum().backward()
+    for a, b in zip(ours, ref):
+        torch.testing.assert_close(a.grad, b.grad, atol=1e-10, rtol=1e-10)
 
 
 def test_the_head_adds_a_learnable_empty_gaussian_to_channel_zero():
@@ -170,6 +227,67 @@ def test_the_loss_is_gaussianformers_in_its_own_label_convention():
     assert ours["lovasz"].item() == pytest.approx(lov.item())
     assert ours["loss"].item() == pytest.approx(10 * ce.item() + lov.item())
     assert class_weights()[0].item() == pytest.approx(18 * 0.5 / sum(GAUSSIANFORMER_CLASS_WEIGHTS))
+
+
+def sorted_lovasz(probs, labels, ignore=(0, 255)):
+    """The earlier Lovász-softmax, restated: one float sort per class, the sorted errors dotted with lovasz_grad."""
+    keep = torch.ones_like(labels, dtype=torch.bool)
+    for value in ignore:
+        keep &= labels != value
+    probs, labels = probs[keep], labels[keep]
+    losses = []
+    for c in labels.unique().tolist():
+        fg = (labels == c).to(probs.dtype)
+        errors_sorted, perm = (fg - probs[:, c]).abs().sort(descending=True)
+        losses.append(errors_sorted @ lovasz_grad(fg[perm]))
+    return torch.stack(losses).mean()
+
+
+def masked_loss(logits, labels, weighted=True):
+    """The earlier occupancy loss, restated: CE over a copy of the non-noise rows, Lovász by `sorted_lovasz`."""
+    flat, lab = logits.reshape(-1, 17), labels.reshape(-1).long()
+    valid = lab != 255
+    weight = class_weights().double() if weighted else None
+    ce = torch.nn.functional.cross_entropy(flat[valid], lab[valid], weight=weight)
+    keep = valid & (lab != 0)
+    return 10 * ce + sorted_lovasz(flat[keep].softmax(-1), lab[keep])
+
+
+@pytest.mark.parametrize("noise,weighted", [(0, True), (7, True), (7, False)])
+def test_the_loss_equals_its_earlier_formulation_in_values_and_gradients(noise, weighted):
+    torch.manual_seed(5)
+    labels = torch.randint(0, 17, (1, 6, 5, 4), dtype=torch.uint8)
+    labels.view(-1)[torch.randperm(labels.numel())[:noise]] = 255
+    logits = (torch.randn(1, 6, 5, 4, 17, dtype=torch.float64) * 3).requires_grad_()
+    ours = occupancy_loss(logits, labels, OccupancyLossConfig(class_weighted=weighted))["loss"]
+    (grad,) = torch.autograd.grad(ours, logits)
+    ref = masked_loss(logits, labels, weighted)
+    (ref_grad,) = torch.autograd.grad(ref, logits)
+    torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(grad, ref_grad, atol=1e-12, rtol=1e-12)
+    # Lovász alone, over voxels it must drop itself (empty and noise passed in): values and gradients.
+    probs = torch.randn(300, 17, dtype=torch.float64).softmax(-1).requires_grad_()
+    lab = torch.randint(0, 17, (300,))
+    lab[:noise] = 255
+    ours, ref = lovasz_softmax(probs, lab), sorted_lovasz(probs, lab)
+    torch.testing.assert_close(ours, ref, atol=1e-12, rtol=1e-12)
+    torch.testing.assert_close(torch.autograd.grad(ours, probs)[0], torch.autograd.grad(ref, probs)[0], atol=1e-12,
+                               rtol=1e-12)  # fmt: skip
+
+
+def test_an_all_noise_batch_gives_a_zero_loss_with_zero_gradients():
+    logits = torch.randn(1, 3, 2, 2, 17, dtype=torch.float64, requires_grad=True)
+    terms = occupancy_loss(logits, torch.full((1, 3, 2, 2), 255, dtype=torch.uint8))
+    assert terms["loss"].item() == 0.0
+    terms["loss"].backward()
+    assert torch.equal(logits.grad, torch.zeros_like(logits))
+
+
+def test_the_descending_order_is_a_stable_descending_float_sort():
+    for dtype in (torch.float32, torch.float64):
+        errors = torch.rand(500, dtype=dtype).round(decimals=2)  # many ties
+        errors[:4] = 0.0
+        assert torch.equal(descending_order(errors), errors.sort(descending=True, stable=True).indices)
 
 
 # -- metrics ----------------------------------------------------------------------------------------------------
