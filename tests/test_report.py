@@ -173,3 +173,12 @@ def test_finetune_curves_and_the_flattening_check_from_the_branches_metrics(tmp_
     # steps 7, 8: mean (4 + 3 + 5 + 4) / 4 = 4.0; steps 9, 10: (2 + 1 + 3 + 2) / 4 = 2.0; change -50 %
     assert table[2] == [["occupancy", "scratch", "-", "100 %", "2", "4.0000", "2.0000", "-50.0 %"]]
     assert (out / "finetune_curves.png").stat().st_size > 1000
+
+
+def test_a_setting_run_under_seed_labels_is_named_without_the_seed():
+    from sqs.eval.report import _setting_label
+
+    assert _setting_label(["sqs-100-s0", "sqs-100-s1", "sqs-100-s2"]) == "sqs-100"
+    assert _setting_label(["model-e-10-s0", "model-e-10-s1"]) == "model-e-10"
+    assert _setting_label(["sqs-s0", "sqs-s1"]) == "sqs"
+    assert _setting_label(["sqs", "sqs"]) == "sqs"  # the demo's seeds run under one label

@@ -20,6 +20,7 @@ import base64
 import html
 import json
 import math
+import os
 import shutil
 import statistics
 import time
@@ -267,13 +268,15 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
     if not occupancy and not detection:
         return blocks + [("p", "Absent: the report's inputs have no evaluate_occupancy or evaluate_detection "
                                "stages.")]
-    keyed, labels = {}, {}
+    keyed, seed_labels = {}, {}
     for task, rows in (("occ", occupancy), ("det", detection)):
         for r in rows:
             keyed.setdefault((r.setting, r.seed), {})[task] = r.metrics
-            labels.setdefault(r.setting, r.label)
+            seed_labels.setdefault((r.setting, r.seed), r.label)
+    labels = {setting: _setting_label([label for (s, _), label in seed_labels.items() if s == setting])
+              for setting, _ in seed_labels}
     cols = _columns(bool(occupancy), bool(detection))
-    rows = [[labels[setting]] + _result_row(setting, f"{seed}", values,
+    rows = [[seed_labels[setting, seed]] + _result_row(setting, f"{seed}", values,
                                             keyed.get((("scratch", "-", setting[2]), seed), {}), cols)
             for (setting, seed), values in keyed.items()]
     blocks.append(("table", ["branch", "mode", "pre-training", "labels", "seed"] + _headers(cols), rows))
@@ -348,6 +351,16 @@ def _last_fifths(records: list[dict]) -> tuple[float | None, float | None]:
         return statistics.mean(values) if values else None
 
     return mean(last - fifth, last), mean(last - 2 * fifth, last - fifth)
+
+
+def _setting_label(labels: list[str]) -> str:
+    """One name for a setting's branches: their shared label, or what their labels share before a seed suffix
+    ("sqs-100-s0", "sqs-100-s1" -> "sqs-100")."""
+    if len(set(labels)) == 1:
+        return labels[0]
+    prefix = os.path.commonprefix(labels).rstrip("0123456789")
+    prefix = prefix[:-2] if prefix.endswith(("-s", "_s")) else prefix
+    return prefix.rstrip("-_") or labels[0]
 
 
 def seed_blocks(keyed: dict, labels: dict, cols: list) -> list:
