@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sqs.model.box_coder import decode_boxes, to_metric_code
-from sqs.model.deformable import project
+from sqs.model.deformable import bilinear_taps, project
 
 PRIOR_PROB = 0.01  # initial foreground probability of the classification branch (mmcv bias_init_with_prob)
 
@@ -107,6 +107,11 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
     feature_maps: L x (B, N, D, H_l, W_l); strides: L pixel strides; points (B, Q, G, P, 3) metres;
     lidar2img (B, N, 3, 4); image_hw (H, W); level_weights (B, Q, G, P, L) (zero where no camera sees a point is
     applied here). Group g reads channels [g D/G, (g+1) D/G). Returns (B, Q, G, P, D/G).
+
+    One `embedding_bag` reads every point's 4 bilinear neighbours on every level from a channels-last table of
+    all the levels whose rows are (level, b, camera, pixel, group) with D/G channels, the level weights folded
+    into the neighbours' weights: no per-level dense volume or sample. grid_sample's rule (align_corners=False,
+    zeros outside): level pixel (i, j) of stride s has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
     """
     b, q, g, p, _ = points.shape
     n = lidar2img.shape[1]
@@ -114,21 +119,28 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
     view = valid.to(torch.uint8).argmax(dim=1)  # (B, Q, GP): the first camera that sees the point (0 if none)
     seen = valid.any(dim=1)
     uv = uv.gather(1, view[:, None, :, :, None].expand(b, 1, q, g * p, 2))[:, 0]  # (B, Q, GP, 2)
-    # The view becomes the depth axis of a 5-D grid_sample; with align_corners=False camera i sits at
-    # (2i + 1) / N - 1, so trilinear interpolation there reads that camera alone.
-    z = (2 * view.to(uv.dtype) + 1) / n - 1
+    table = feature_table(feature_maps, num_groups)
     weights = level_weights * seen.reshape(b, q, g, p, 1).to(level_weights.dtype)
-    out = None
+    u, v = uv.reshape(-1, 2).unbind(-1)  # (B Q G P,) pixels, float32 under autocast too
+    camera = (torch.arange(b, device=view.device)[:, None, None] * n + view).reshape(-1)  # (B Q G P,) b N + n
+    group = torch.arange(g, device=view.device).repeat_interleave(p).repeat(b * q)  # (B Q G P,)
+    taps, tap_weights, first_row = [], [], 0
     for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
-        c, h, w = fmap.shape[2:]
-        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1, z], -1)
-        grid = grid.reshape(b, q, g, p, 3).permute(0, 2, 1, 3, 4).reshape(b * g, q, p, 1, 3)
-        volume = fmap.reshape(b, n, g, c // g, h, w).permute(0, 2, 3, 1, 4, 5).reshape(b * g, c // g, n, h, w)
-        sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        sampled = sampled.reshape(b, g, c // g, q, p).permute(0, 3, 1, 4, 2)  # (B, Q, G, P, D/G)
-        term = sampled * weights[..., level, None]
-        out = term if out is None else out + term
-    return out
+        h, w = fmap.shape[-2:]
+        index, weight = bilinear_taps(u / stride - 0.5, v / stride - 0.5, h, w)  # (B Q G P, 4)
+        taps.append((first_row + camera * (h * w))[:, None] + index)
+        tap_weights.append(weight * weights[..., level].reshape(-1, 1).to(table.dtype))
+        first_row += b * n * h * w
+    rows = torch.cat(taps, 1) * g + group[:, None]  # (B Q G P, 4 L) rows of the table
+    out = F.embedding_bag(rows, table, mode="sum", per_sample_weights=torch.cat(tap_weights, 1))
+    return out.view(b, q, g, p, -1)
+
+
+def feature_table(feature_maps: Sequence[Tensor], num_groups: int) -> Tensor:
+    """L x (B, N, D, H_l, W_l) -> (Σ_l B N H_l W_l G, D/G): the levels channels-last, one row per (level, b,
+    camera, pixel, group), stacked in level order."""
+    rows = [f.permute(0, 1, 3, 4, 2).reshape(-1, f.shape[2] // num_groups) for f in feature_maps]
+    return torch.cat(rows)
 
 
 class AdaptiveSampling(nn.Module):
