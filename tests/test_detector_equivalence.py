@@ -6,11 +6,13 @@ of the fast path that alters the maths fails here.
 
 import math
 
+import pytest
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from sqs.model.deformable import lidar_to_image, project
-from sqs.model.sparsebev import sample_one_view
+from sqs.model.sparsebev import ScaleAdaptiveSelfAttention, sample_one_view
 
 H, W = 64, 176
 
@@ -75,3 +77,44 @@ def test_sampling_equals_the_grid_sample_formulation_in_values_and_gradients():
     for name, a, e in zip(["points", "level_weights", *[f"level {s}" for s in strides]], grads_got, grads_want):
         assert e.abs().sum() > 0, name
         torch.testing.assert_close(a, e, rtol=1e-9, atol=1e-9, msg=name)
+
+
+def multihead_sasa(sasa: ScaleAdaptiveSelfAttention, queries, centers_xy, blocked=None):
+    """The earlier ScaleAdaptiveSelfAttention.forward: nn.MultiheadAttention with a masked_fill-ed float mask."""
+    dist = torch.cdist(centers_xy.float(), centers_xy.float()).to(queries.dtype).detach()
+    tau = sasa.gen_tau(queries).transpose(1, 2)
+    bias = -dist[:, None] * tau[..., None]
+    if blocked is not None:
+        bias = bias.masked_fill(blocked, float("-inf"))
+    out, _ = sasa.attention(queries, queries, queries, attn_mask=bias.flatten(0, 1), need_weights=False)
+    return queries + out
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 2e-5)])
+def test_self_attention_equals_multihead_attention_with_the_same_dropout(dtype, tol):
+    """Training mode, dropout on: the same seed gives the same draw, so values and gradients agree (float64:
+    to rounding; float32, the training dtype: the draw is the same there too)."""
+    torch.manual_seed(0)
+    b, q, d = 2, 30, 32
+    sasa = ScaleAdaptiveSelfAttention(d, num_heads=4, dropout=0.3).to(dtype).train()
+    nn.init.normal_(sasa.gen_tau.weight, std=0.1)  # τ depends on the query (its start is a constant)
+    x = torch.randn(b, q, d, dtype=dtype, requires_grad=True)
+    centers = (torch.rand(b, q, 2, dtype=dtype) * 20).requires_grad_()
+    blocked = torch.zeros(q, q, dtype=torch.bool)
+    blocked[10:, :10] = True  # as the denoising mask: matching queries 10.. never see 0..9, groups see themselves
+    blocked[:5, 5:10] = blocked[5:10, :5] = True
+    for mask in (None, blocked):
+        params = [x, *sasa.parameters()]
+        torch.manual_seed(1)
+        got = sasa(x, centers, mask)
+        grads_got = torch.autograd.grad(got.square().sum(), params)
+        torch.manual_seed(1)
+        want = multihead_sasa(sasa, x, centers, mask)
+        grads_want = torch.autograd.grad(want.square().sum(), params)
+        torch.testing.assert_close(got, want, rtol=tol, atol=tol)
+        for i, (a, e) in enumerate(zip(grads_got, grads_want)):
+            torch.testing.assert_close(a, e, rtol=tol, atol=tol, msg=f"gradient {i}")
+        assert torch.autograd.grad(got.sum(), centers, allow_unused=True)[0] is None  # distances carry no gradient
+    torch.manual_seed(2)
+    other = sasa(x, centers, blocked)
+    assert (other - got).abs().max() > 1e-3  # another draw differs: the comparison above saw the dropout

@@ -63,26 +63,47 @@ def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
 
 
 class ScaleAdaptiveSelfAttention(nn.Module):
-    """forward(queries (B, Q, D), centers_xy (B, Q, 2) metres, blocked (Q, Q) bool or None) -> (B, Q, D) = q + attn."""
+    """forward(queries (B, Q, D), centers_xy (B, Q, 2) metres, blocked (Q, Q) bool or None) -> (B, Q, D) = q + attn.
+
+    `attention` holds nn.MultiheadAttention's parameters (in_proj, out_proj); the attention itself is written
+    out (`biased_attention`) because nn.MultiheadAttention's path costs more: its float mask goes through a
+    masked_fill and a "safe" softmax that scans every row for all -inf (no row here is: each query sees itself).
+    """
 
     def __init__(self, embed_dims: int, num_heads: int = 8, dropout: float = 0.1):
         super().__init__()
-        self.num_heads = num_heads
+        self.num_heads, self.dropout = num_heads, dropout
         self.attention = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
         self.gen_tau = nn.Linear(embed_dims, num_heads)
         nn.init.zeros_(self.gen_tau.weight)
         nn.init.uniform_(self.gen_tau.bias, 0.0, 2.0)
 
     def forward(self, queries: Tensor, centers_xy: Tensor, blocked: Tensor | None = None) -> Tensor:
-        b, q = queries.shape[:2]
         with torch.no_grad():
             dist = torch.cdist(centers_xy.float(), centers_xy.float()).to(queries.dtype)  # (B, Q, Q)
         tau = self.gen_tau(queries).transpose(1, 2)  # (B, heads, Q): one scale per head and query
-        bias = -dist[:, None] * tau[..., None]  # (B, heads, Q, Q), row i uses query i's τ
-        if blocked is not None:
-            bias = bias.masked_fill(blocked, float("-inf"))
-        out, _ = self.attention(queries, queries, queries, attn_mask=bias.flatten(0, 1), need_weights=False)
-        return queries + out
+        # bias (B, heads, Q, Q) = -τ_i d_ij, row i uses query i's τ; blocked pairs -inf (added: exp gives them 0,
+        # and the softmax's backward then gives them no gradient, as masked_fill would)
+        if blocked is None:
+            bias = -dist[:, None] * tau[..., None]
+        else:
+            blocked_bias = torch.zeros(blocked.shape, dtype=queries.dtype, device=queries.device)
+            bias = torch.addcmul(blocked_bias.masked_fill_(blocked, float("-inf")), tau[..., None], -dist[:, None])
+        return queries + self.biased_attention(queries, bias)
+
+    def biased_attention(self, x: Tensor, bias: Tensor) -> Tensor:
+        """Multi-head self-attention of x (B, Q, D) with additive logit bias (B, heads, Q, Q) -> (B, Q, D): what
+        nn.MultiheadAttention(x, x, x, attn_mask=bias.flatten(0, 1), need_weights=False) computes, with the same
+        dropout draw (one `dropout` of the (B, heads, Q, Q) weights, in training)."""
+        b, q, d = x.shape
+        h = self.num_heads
+        mha = self.attention
+        qkv = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).view(b, q, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        query, key, value = qkv.flatten(1, 2).unbind(0)  # (B heads, Q, D / heads)
+        logits = torch.baddbmm(bias.flatten(0, 1), query, key.transpose(1, 2), alpha=(d // h) ** -0.5)
+        weights = F.dropout(logits.softmax(-1), self.dropout, self.training)
+        out = torch.bmm(weights, value).view(b, h, q, d // h).transpose(1, 2).reshape(b, q, d)
+        return mha.out_proj(out)
 
 
 def sample_points(box_code: Tensor, offsets: Tensor) -> Tensor:
@@ -129,10 +150,10 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
         h, w = fmap.shape[-2:]
         index, weight = bilinear_taps(u / stride - 0.5, v / stride - 0.5, h, w)  # (B Q G P, 4)
         taps.append((first_row + camera * (h * w))[:, None] + index)
-        tap_weights.append(weight * weights[..., level].reshape(-1, 1).to(table.dtype))
+        tap_weights.append(weight * weights[..., level].reshape(-1, 1))
         first_row += b * n * h * w
     rows = torch.cat(taps, 1) * g + group[:, None]  # (B Q G P, 4 L) rows of the table
-    out = F.embedding_bag(rows, table, mode="sum", per_sample_weights=torch.cat(tap_weights, 1))
+    out = F.embedding_bag(rows, table, mode="sum", per_sample_weights=torch.cat(tap_weights, 1).to(table.dtype))
     return out.view(b, q, g, p, -1)
 
 
