@@ -38,7 +38,9 @@ Departures, all deliberate:
   bilinear padding gives nearly zeros);
 - feature maps are sampled as this project's deformable aggregation does (align_corners=False, level of stride s
   sampled at (u / s, v / s)), where SparseBEV stretches normalised image coordinates over each level with
-  align_corners=True;
+  align_corners=True; the bilinear taps of every level are read by one embedding bag (`sample_one_view`), and
+  the attention is written out over nn.MultiheadAttention's parameters (`ScaleAdaptiveSelfAttention`), both
+  equal to the grid_sample / nn.MultiheadAttention formulation (tests/test_detector_equivalence.py);
 - no gradient checkpointing and no CUDA sampling kernel.
 """
 
@@ -129,7 +131,7 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
     lidar2img (B, N, 3, 4); image_hw (H, W); level_weights (B, Q, G, P, L) (zero where no camera sees a point is
     applied here). Group g reads channels [g D/G, (g+1) D/G). Returns (B, Q, G, P, D/G).
 
-    One `embedding_bag` reads every point's 4 bilinear neighbours on every level from a channels-last table of
+    One weighted gather (`WeightedGather`, an embedding bag) reads every point's 4 bilinear neighbours on every level from a channels-last table of
     all the levels whose rows are (level, b, camera, pixel, group) with D/G channels, the level weights folded
     into the neighbours' weights: no per-level dense volume or sample. grid_sample's rule (align_corners=False,
     zeros outside): level pixel (i, j) of stride s has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
@@ -153,8 +155,33 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
         tap_weights.append(weight * weights[..., level].reshape(-1, 1))
         first_row += b * n * h * w
     rows = torch.cat(taps, 1) * g + group[:, None]  # (B Q G P, 4 L) rows of the table
-    out = F.embedding_bag(rows, table, mode="sum", per_sample_weights=torch.cat(tap_weights, 1).to(table.dtype))
+    out = WeightedGather.apply(table, rows, torch.cat(tap_weights, 1).to(table.dtype))
     return out.view(b, q, g, p, -1)
+
+
+class WeightedGather(torch.autograd.Function):
+    """apply(table (R, C), rows (M, T) int64, weights (M, T)) -> (M, C) = Σ_t weights[m, t] table[rows[m, t]].
+
+    The forward is F.embedding_bag(mode="sum"); the backward is written out because embedding_bag's sorts the
+    M T rows first (its dense backward), which costs more than scattering them: the table's gradient is one
+    index_add_ of the weighted output gradients, the weights' one gather of the table rows.
+    """
+
+    @staticmethod
+    def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> Tensor:
+        ctx.save_for_backward(table, rows, weights)
+        return F.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        table, rows, weights = ctx.saved_tensors
+        grad_table = grad_weights = None
+        if ctx.needs_input_grad[0]:
+            spread = (weights[..., None] * grad[:, None]).flatten(0, 1)  # (M T, C)
+            grad_table = torch.zeros_like(table).index_add_(0, rows.flatten(), spread)
+        if ctx.needs_input_grad[2]:
+            grad_weights = (F.embedding(rows, table) * grad[:, None]).sum(-1)
+        return grad_table, None, grad_weights
 
 
 def feature_table(feature_maps: Sequence[Tensor], num_groups: int) -> Tensor:
