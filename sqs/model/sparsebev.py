@@ -38,7 +38,9 @@ Departures, all deliberate:
   bilinear padding gives nearly zeros);
 - feature maps are sampled as this project's deformable aggregation does (align_corners=False, level of stride s
   sampled at (u / s, v / s)), where SparseBEV stretches normalised image coordinates over each level with
-  align_corners=True;
+  align_corners=True; the bilinear taps of every level are read by one embedding bag (`sample_one_view`), and
+  the attention is written out over nn.MultiheadAttention's parameters (`ScaleAdaptiveSelfAttention`), both
+  equal to the grid_sample / nn.MultiheadAttention formulation (tests/test_detector_equivalence.py);
 - no gradient checkpointing and no CUDA sampling kernel.
 """
 
@@ -52,7 +54,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sqs.model.box_coder import decode_boxes, to_metric_code
-from sqs.model.deformable import project
+from sqs.model.deformable import bilinear_taps, project
 
 PRIOR_PROB = 0.01  # initial foreground probability of the classification branch (mmcv bias_init_with_prob)
 
@@ -63,26 +65,47 @@ def inverse_sigmoid(x: Tensor, eps: float = 1e-5) -> Tensor:
 
 
 class ScaleAdaptiveSelfAttention(nn.Module):
-    """forward(queries (B, Q, D), centers_xy (B, Q, 2) metres, blocked (Q, Q) bool or None) -> (B, Q, D) = q + attn."""
+    """forward(queries (B, Q, D), centers_xy (B, Q, 2) metres, blocked (Q, Q) bool or None) -> (B, Q, D) = q + attn.
+
+    `attention` holds nn.MultiheadAttention's parameters (in_proj, out_proj); the attention itself is written
+    out (`biased_attention`) because nn.MultiheadAttention's path costs more: its float mask goes through a
+    masked_fill and a "safe" softmax that scans every row for all -inf (no row here is: each query sees itself).
+    """
 
     def __init__(self, embed_dims: int, num_heads: int = 8, dropout: float = 0.1):
         super().__init__()
-        self.num_heads = num_heads
+        self.num_heads, self.dropout = num_heads, dropout
         self.attention = nn.MultiheadAttention(embed_dims, num_heads, dropout=dropout, batch_first=True)
         self.gen_tau = nn.Linear(embed_dims, num_heads)
         nn.init.zeros_(self.gen_tau.weight)
         nn.init.uniform_(self.gen_tau.bias, 0.0, 2.0)
 
     def forward(self, queries: Tensor, centers_xy: Tensor, blocked: Tensor | None = None) -> Tensor:
-        b, q = queries.shape[:2]
         with torch.no_grad():
             dist = torch.cdist(centers_xy.float(), centers_xy.float()).to(queries.dtype)  # (B, Q, Q)
         tau = self.gen_tau(queries).transpose(1, 2)  # (B, heads, Q): one scale per head and query
-        bias = -dist[:, None] * tau[..., None]  # (B, heads, Q, Q), row i uses query i's τ
-        if blocked is not None:
-            bias = bias.masked_fill(blocked, float("-inf"))
-        out, _ = self.attention(queries, queries, queries, attn_mask=bias.flatten(0, 1), need_weights=False)
-        return queries + out
+        # bias (B, heads, Q, Q) = -τ_i d_ij, row i uses query i's τ; blocked pairs -inf (added: exp gives them 0,
+        # and the softmax's backward then gives them no gradient, as masked_fill would)
+        if blocked is None:
+            bias = -dist[:, None] * tau[..., None]
+        else:
+            blocked_bias = torch.zeros(blocked.shape, dtype=queries.dtype, device=queries.device)
+            bias = torch.addcmul(blocked_bias.masked_fill_(blocked, float("-inf")), tau[..., None], -dist[:, None])
+        return queries + self.biased_attention(queries, bias)
+
+    def biased_attention(self, x: Tensor, bias: Tensor) -> Tensor:
+        """Multi-head self-attention of x (B, Q, D) with additive logit bias (B, heads, Q, Q) -> (B, Q, D): what
+        nn.MultiheadAttention(x, x, x, attn_mask=bias.flatten(0, 1), need_weights=False) computes, with the same
+        dropout draw (one `dropout` of the (B, heads, Q, Q) weights, in training)."""
+        b, q, d = x.shape
+        h = self.num_heads
+        mha = self.attention
+        qkv = F.linear(x, mha.in_proj_weight, mha.in_proj_bias).view(b, q, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        query, key, value = qkv.flatten(1, 2).unbind(0)  # (B heads, Q, D / heads)
+        logits = torch.baddbmm(bias.flatten(0, 1), query, key.transpose(1, 2), alpha=(d // h) ** -0.5)
+        weights = F.dropout(logits.softmax(-1), self.dropout, self.training)
+        out = torch.bmm(weights, value).view(b, h, q, d // h).transpose(1, 2).reshape(b, q, d)
+        return mha.out_proj(out)
 
 
 def sample_points(box_code: Tensor, offsets: Tensor) -> Tensor:
@@ -107,6 +130,11 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
     feature_maps: L x (B, N, D, H_l, W_l); strides: L pixel strides; points (B, Q, G, P, 3) metres;
     lidar2img (B, N, 3, 4); image_hw (H, W); level_weights (B, Q, G, P, L) (zero where no camera sees a point is
     applied here). Group g reads channels [g D/G, (g+1) D/G). Returns (B, Q, G, P, D/G).
+
+    One weighted gather (`WeightedGather`, an embedding bag) reads every point's 4 bilinear neighbours on every level from a channels-last table of
+    all the levels whose rows are (level, b, camera, pixel, group) with D/G channels, the level weights folded
+    into the neighbours' weights: no per-level dense volume or sample. grid_sample's rule (align_corners=False,
+    zeros outside): level pixel (i, j) of stride s has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
     """
     b, q, g, p, _ = points.shape
     n = lidar2img.shape[1]
@@ -114,21 +142,53 @@ def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], poin
     view = valid.to(torch.uint8).argmax(dim=1)  # (B, Q, GP): the first camera that sees the point (0 if none)
     seen = valid.any(dim=1)
     uv = uv.gather(1, view[:, None, :, :, None].expand(b, 1, q, g * p, 2))[:, 0]  # (B, Q, GP, 2)
-    # The view becomes the depth axis of a 5-D grid_sample; with align_corners=False camera i sits at
-    # (2i + 1) / N - 1, so trilinear interpolation there reads that camera alone.
-    z = (2 * view.to(uv.dtype) + 1) / n - 1
+    table = feature_table(feature_maps, num_groups)
     weights = level_weights * seen.reshape(b, q, g, p, 1).to(level_weights.dtype)
-    out = None
+    u, v = uv.reshape(-1, 2).unbind(-1)  # (B Q G P,) pixels, float32 under autocast too
+    camera = (torch.arange(b, device=view.device)[:, None, None] * n + view).reshape(-1)  # (B Q G P,) b N + n
+    group = torch.arange(g, device=view.device).repeat_interleave(p).repeat(b * q)  # (B Q G P,)
+    taps, tap_weights, first_row = [], [], 0
     for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
-        c, h, w = fmap.shape[2:]
-        grid = torch.stack([uv[..., 0] * (2.0 / (stride * w)) - 1, uv[..., 1] * (2.0 / (stride * h)) - 1, z], -1)
-        grid = grid.reshape(b, q, g, p, 3).permute(0, 2, 1, 3, 4).reshape(b * g, q, p, 1, 3)
-        volume = fmap.reshape(b, n, g, c // g, h, w).permute(0, 2, 3, 1, 4, 5).reshape(b * g, c // g, n, h, w)
-        sampled = F.grid_sample(volume, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        sampled = sampled.reshape(b, g, c // g, q, p).permute(0, 3, 1, 4, 2)  # (B, Q, G, P, D/G)
-        term = sampled * weights[..., level, None]
-        out = term if out is None else out + term
-    return out
+        h, w = fmap.shape[-2:]
+        index, weight = bilinear_taps(u / stride - 0.5, v / stride - 0.5, h, w)  # (B Q G P, 4)
+        taps.append((first_row + camera * (h * w))[:, None] + index)
+        tap_weights.append(weight * weights[..., level].reshape(-1, 1))
+        first_row += b * n * h * w
+    rows = torch.cat(taps, 1) * g + group[:, None]  # (B Q G P, 4 L) rows of the table
+    out = WeightedGather.apply(table, rows, torch.cat(tap_weights, 1).to(table.dtype))
+    return out.view(b, q, g, p, -1)
+
+
+class WeightedGather(torch.autograd.Function):
+    """apply(table (R, C), rows (M, T) int64, weights (M, T)) -> (M, C) = Σ_t weights[m, t] table[rows[m, t]].
+
+    The forward is F.embedding_bag(mode="sum"); the backward is written out because embedding_bag's sorts the
+    M T rows first (its dense backward), which costs more than scattering them: the table's gradient is one
+    index_add_ of the weighted output gradients, the weights' one gather of the table rows.
+    """
+
+    @staticmethod
+    def forward(ctx, table: Tensor, rows: Tensor, weights: Tensor) -> Tensor:
+        ctx.save_for_backward(table, rows, weights)
+        return F.embedding_bag(rows, table, mode="sum", per_sample_weights=weights)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        table, rows, weights = ctx.saved_tensors
+        grad_table = grad_weights = None
+        if ctx.needs_input_grad[0]:
+            spread = (weights[..., None] * grad[:, None]).flatten(0, 1)  # (M T, C)
+            grad_table = torch.zeros_like(table).index_add_(0, rows.flatten(), spread)
+        if ctx.needs_input_grad[2]:
+            grad_weights = (F.embedding(rows, table) * grad[:, None]).sum(-1)
+        return grad_table, None, grad_weights
+
+
+def feature_table(feature_maps: Sequence[Tensor], num_groups: int) -> Tensor:
+    """L x (B, N, D, H_l, W_l) -> (Σ_l B N H_l W_l G, D/G): the levels channels-last, one row per (level, b,
+    camera, pixel, group), stacked in level order."""
+    rows = [f.permute(0, 1, 3, 4, 2).reshape(-1, f.shape[2] // num_groups) for f in feature_maps]
+    return torch.cat(rows)
 
 
 class AdaptiveSampling(nn.Module):
