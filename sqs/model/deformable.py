@@ -9,12 +9,17 @@ GaussianFormer's `DeformableFeatureAggregation` with its CUDA op re-stated in pl
    `cam2lidar`): (u, v) = (x, y) / z in pixels of the input image; a projection is valid iff z > eps and
    0 < u < W, 0 < v < H (behind or outside a camera is masked);
 3. attention weights: Linear(query + anchor embedding + camera embedding) -> (levels, points, groups) logits per
-   camera; the camera embedding is an MLP of the raw 12 numbers of the camera's 3x4 lidar2img; masked and
-   (in training) randomly dropped entries get -inf; softmax jointly over points x cameras x levels per group;
-   a group with no valid entry gets all-zero weights; `weights_fc` starts at zero (uniform attention);
-4. bilinear sampling of every level at every valid projection (`F.grid_sample`, align_corners=False,
-   zeros outside: the CUDA kernel's exact rule, with pixel centres at +0.5 as in the renderer), weighted and
-   summed over points, cameras and levels, each group of C / G channels with its own weights;
+   camera; the camera embedding is an MLP of the raw 12 numbers of the camera's 3x4 lidar2img; softmax jointly
+   over points x cameras x levels per group, over the valid projections only (`Entries`; about one camera in
+   five to six sees a key point of the demo's ring): the others are left out as the dense formulation's -inf would
+   leave them, and (in training) dropped entries get -inf, drawn over the dense (B, K, N, L, P, G) shape so the
+   draws do not depend on which entries are valid; a group with no entry left gets all-zero weights;
+   `weights_fc` starts at zero (uniform attention);
+4. bilinear sampling of every level at every valid projection (grid_sample's rule, align_corners=False,
+   zeros outside: the CUDA kernel's exact rule, with pixel centres at +0.5 as in the renderer) by one
+   `F.embedding_bag` over a channels-last table of all the levels, weighted and summed over points, cameras
+   and levels, each group of C / G channels with its own weights. tests/test_deformable.py checks both
+   against the dense grid_sample / softmax formulation, in values and gradients;
 5. output = cat([Linear(aggregated), query]) (GaussianFormer's residual_mode="cat"), width 2D.
 
 Departures, both deliberate:
@@ -23,11 +28,12 @@ Departures, both deliberate:
 - a level of stride s and size (H_l, W_l) is sampled at (u / s, v / s) of its own pixels, where GaussianFormer
   stretches (u / W, v / H) over the whole map; the two agree when the image size divides by s.
 
-Memory: the samples of one level, (B, N, D, K, P) floats, are kept for backward, i.e. 4 N L D K P bytes per
-layer in total (2.8 GB for 6 cameras, 4 levels, D = 128, K = 25,600, P = 9); a fused kernel (GaussianFormer's
-DAF) avoids that. `sampling_chunk` > 0 samples that many Gaussians at a time and, under autograd, recomputes
-each chunk's samples in backward (torch.utils.checkpoint) instead of keeping them: the step then holds one
-chunk's samples at a time, 4 N L D chunk P bytes, for one more sampling pass in backward.
+Memory: the valid entries' samples, (M, L, C) floats for M valid (Gaussian, point, camera) entries, are kept for
+backward, 4 M L C bytes per layer (M is about K P N / 5.5 on a six-camera ring: about 0.5 GB for 6 cameras,
+4 levels, C = 128, K = 25,600, P = 9), besides the table, a channels-last copy of the maps; a fused kernel
+(GaussianFormer's DAF) keeps neither. `sampling_chunk` > 0 samples that many Gaussians at a time and, under
+autograd, recomputes each chunk's samples in backward (torch.utils.checkpoint) instead of keeping them: the
+step then holds one chunk's samples at a time, for one more sampling pass in backward.
 """
 
 from __future__ import annotations
