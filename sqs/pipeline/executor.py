@@ -1,8 +1,9 @@
 """Run a stage graph on Ray: one task per stage to compute, ObjectRefs to manifests as the edges.
 
-The driver decides from the cache what must run, submits every stage that must run at once with its inputs'
-ObjectRefs as arguments, and lets Ray order them: a stage starts when its inputs' manifests exist, and
-independent branches run side by side as far as resources allow. A failing stage fails its dependants without
+The driver decides from the cache what must run, submits the stages that must run with their inputs' ObjectRefs
+as arguments, and lets Ray order them: a stage starts when its inputs' manifests exist, and independent branches
+run side by side as far as resources allow. Training stages are submitted only as far as the cluster can run
+their workers (admission.py); the stages downstream of one wait with it. A failing stage fails its dependants without
 running them; every other stage still finishes and is cached, so the rerun computes only the failed stage and
 what depends on it.
 
@@ -20,6 +21,7 @@ import ray
 from ray.util.queue import Queue
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+from sqs.pipeline.admission import Admission
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
 from sqs.pipeline.graph import Graph
@@ -96,26 +98,42 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     queue = Queue(actor_options={"num_cpus": 0, "scheduling_strategy": NodeAffinitySchedulingStrategy(
         current_node(), soft=True)}) if None in steps.values() else None
     worker = worker_resource_in_use(ray.cluster_resources()) if queue is not None else ""
-    refs, manifests, states = {}, {}, {}
+    refs, manifests, states, waiting, pending = {}, {}, {}, [], {}
     for node_id, manifest in steps.items():
-        node = graph.nodes[node_id]
         if manifest is not None:
             refs[node_id] = manifests[node_id] = manifest  # a plain value: Ray passes it through
             states[node_id] = "cached"
-            _log_cached(log, node, manifest)
-            continue
-        options = node.resources.task_options(node.train is not None, worker)
-        task = _stage_task.options(name=f"sqs:{node_id}", **options)
-        refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
-                                    node.id not in forced, lock_timeout_s, list(node.inputs),
-                                    *[refs[up] for up in node.inputs.values()])
+            _log_cached(log, graph.nodes[node_id], manifest)
+        else:
+            waiting.append(node_id)
+    admission = Admission(ray.cluster_resources)
+
+    def submit_ready() -> None:
+        """Submit, in graph order, each waiting stage whose inputs are submitted (a training stage: when the
+        cluster holds its workers beside those already admitted, admission.py)."""
+        for node_id in list(waiting):
+            node = graph.nodes[node_id]
+            if any(up not in refs for up in node.inputs.values()):
+                continue
+            if node.train is not None and not admission.admit(node_id, node.train):
+                continue
+            waiting.remove(node_id)
+            options = node.resources.task_options(node.train is not None, worker)
+            task = _stage_task.options(name=f"sqs:{node_id}", **options)
+            refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
+                                        node.id not in forced, lock_timeout_s, list(node.inputs),
+                                        *[refs[up] for up in node.inputs.values()])
+            pending[refs[node_id]] = node_id
+
+    submit_ready()
     log.show()
-    pending = {ref: n for n, ref in refs.items() if isinstance(ref, ray.ObjectRef)}
     order = list(graph.nodes)
     errors = {}
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
+            for ref in ready:
+                admission.release(pending[ref])
             try:
                 reports = _drain(queue)
             except ray.exceptions.RayActorError:  # lost with a node: later `started` events go unreported
@@ -146,10 +164,11 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
                 news.append((manifest["timings"]["finished"], "finished", node.id, _finished(node, manifest)))
             for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
                 log.emit(event, node_id, **fields)
+            submit_ready()
     except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
         for ref in pending:
             ray.cancel(ref)
-        log.emit("run_interrupted", pending=list(pending.values()))
+        log.emit("run_interrupted", pending=list(pending.values()) + waiting)
         raise
     else:
         if errors:
