@@ -3,9 +3,10 @@
     python bench/finetune.py [--steps 8] [--data DIR]
 
 Prints one JSON line per branch. The settings are pipelines/demo.toml's (occupancy: 600 Gaussians; detection:
-64 wide, 196 queries; 128 x 352 inputs; one sample per step, one torch thread, one process): each branch runs
-`sqs.train.loop.train` for `--steps` steps, and the figure is the median of metrics.jsonl's step_s after the
-first step (data loading, forward, backward, clipping and the optimiser included; checkpointing not).
+64 wide, 196 queries, batch 2; 128 x 352 inputs; one torch thread, one process): each branch takes `--steps`
+training steps as sqs.train.loop does (loading the batch, forward and loss, backward, clipping, the optimiser;
+no Ray, no checkpoints), and the figures are the medians after the first step of each step's wall time and of
+its CPU time (this process's: on a shared machine the figure that time-sharing does not inflate).
 The data are the demo's ingest and an export of a 4-step pre-training (`sqs run pipelines/demo.toml --only
 export`), made under `--data` once and reused (a temporary folder without it). Which `sqs` is measured: the
 one under $SQS_SOURCE if set, else this checkout (bench/compare.py sets it to measure a baseline commit).
@@ -20,6 +21,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -59,11 +61,33 @@ def branches(steps: int):
             **common)  # fmt: skip
 
 
-def step_seconds(head, cfg, ingest: Path, export: Path | None, folder: Path) -> list[float]:
-    from sqs.train.loop import train
+def step_seconds(head, cfg, ingest: Path, export: Path | None, steps: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU seconds of `steps` training steps of one branch: batch loading, forward and loss, backward,
+    gradient clipping and the optimiser step, as sqs.train.loop runs them (one process, no Ray)."""
+    from sqs.data.dataset import ShardDataset
+    from sqs.train.optim import build_optimizer, clip_gradients
 
-    train(head, cfg, ingest, export, folder)
-    return [json.loads(line)["step_s"] for line in (folder / "metrics.jsonl").read_text().splitlines()]
+    dataset = ShardDataset(ingest, split="train", seed=cfg.seed, **head.dataset_options(cfg))
+    torch.manual_seed(cfg.seed)
+    model, _ = head.build(cfg, export)
+    samples = head.samples(cfg, dataset, list(range(len(dataset))), export, model)
+    optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
+    step_fn = head.losses(cfg, model)
+    model.train()
+    samples.set_epoch(0)
+    wall, cpu = [], []
+    for step in range(steps):
+        t, c = time.perf_counter(), time.process_time()
+        items = [samples[(step * cfg.batch_size + i) % len(samples)] for i in range(cfg.batch_size)]
+        batch = head.to_device(samples.collate(items), "cpu")
+        terms, _ = step_fn(model, batch)
+        optimizer.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        clip_gradients(model.parameters(), cfg.clip_grad_norm)
+        optimizer.step()
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return wall, cpu
 
 
 def main() -> None:
@@ -75,9 +99,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="sqs-bench-finetune-") as tmp:
         ingest, export = make_data(args.data or Path(tmp))
         for task, mode, head, cfg in branches(args.steps):
-            seconds = step_seconds(head, cfg, ingest, export if mode == "sqs" else None, Path(tmp) / f"{task}-{mode}")
+            wall, cpu = step_seconds(head, cfg, ingest, export if mode == "sqs" else None, args.steps)
             print(json.dumps({"bench": "finetune_step", "task": task, "mode": mode, "steps": args.steps,
-                              "threads": 1, "median_step_s": round(statistics.median(seconds[1:]), 4)}), flush=True)
+                              "batch": cfg.batch_size, "threads": 1,
+                              "median_step_s": round(statistics.median(wall[1:]), 4),
+                              "median_step_cpu_s": round(statistics.median(cpu[1:]), 4)}), flush=True)
 
 
 if __name__ == "__main__":

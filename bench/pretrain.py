@@ -13,6 +13,8 @@ Prints JSON lines. The data are synthetic keyframes (1 scene, 4 samples, 450 x 8
 - split: one process, `--threads` torch threads, the demo model on one sample; forward hooks time the encoder
   (backbone + FPN) and the decoder (anchors + decoder layers + Gaussian decoding); render = the loss (render
   into 6 cameras + targets); backward; optimiser step. Medians over `--repeats` steps after one warm-up step.
+  total_cpu_s is the step's CPU time (this process): on a shared machine the figure that time-sharing does not
+  inflate.
 `--data DIR` makes the data there once and reuses it. The `sqs` measured is the one under $SQS_SOURCE if set,
 else this checkout's (bench/compare.py sets it to measure a baseline commit in the same run).
 """
@@ -138,6 +140,7 @@ def bench_split(data: Path, repeats: int, threads: int) -> dict:
     model.fpn.register_forward_hook(mark("encoder_end"))
     rows = []
     for _ in range(repeats + 1):
+        c0 = time.process_time()
         t0 = time.perf_counter()
         images, intrinsics = network_inputs(b["images"], b["intrinsics"], cfg.input_size)
         out = model(images, intrinsics, b["cam2lidar"])
@@ -149,7 +152,8 @@ def bench_split(data: Path, repeats: int, threads: int) -> dict:
         t_backward = time.perf_counter()
         optimizer.step()
         t_end = time.perf_counter()
-        rows.append({"input_resize": marks["encoder_start"] - t0,
+        c_end = time.process_time()
+        rows.append({"total_cpu": c_end - c0,"input_resize": marks["encoder_start"] - t0,
                      "encoder": marks["encoder_end"] - marks["encoder_start"],
                      "decoder": t_forward - marks["encoder_end"], "render": t_loss - t_forward,
                      "backward": t_backward - t_loss, "optimizer": t_end - t_backward,
