@@ -22,7 +22,6 @@ our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of clas
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
