@@ -80,7 +80,8 @@ def main() -> None:
     for key, by_name in figures.items():
         for name, sides in by_name.items():
             base, cur = statistics.median(sides["baseline"]), statistics.median(sides["current"])
-            print(json.dumps({"bench": "comparison", **{k: json.loads(v) for k, v in key}, "figure": name, "baseline_rev": rev,
+            fields = {k: json.loads(v) for k, v in key}
+            print(json.dumps({**fields, "bench": "comparison", "of": fields.get("bench"), "figure": name, "baseline_rev": rev,
                               "current_rev": head.strip() + ("+" if _dirty() else ""), "runs": args.runs,
                               "baseline": round(base, 4), "current": round(cur, 4),
                               "baseline_over_current": round(base / cur, 3) if cur else None,
