@@ -305,11 +305,14 @@ def finetune_section(tasks: dict, store, out: Path) -> list:
     blocks = [("h2", "Fine-tuning curves")]
     panels, rows = {}, []
     for task, task_rows in tasks.items():
-        settings = {}
+        settings, names = {}, {}
+        for r in task_rows:
+            names.setdefault(r.setting, []).append(r.label or r.mode)
         for r in task_rows:
             records = _finetune_records(r, store)
             if records:
-                panels.setdefault(f"{task}, {100 * r.fraction:g} % labels", {})[f"{r.label or r.mode} s{r.seed}"] = \
+                line = f"{_setting_label(names[r.setting])} s{r.seed}"  # a branch's seeds share a colour
+                panels.setdefault(f"{task}, {100 * r.fraction:g} % labels", {})[line] = \
                     [(rec["step"], rec["loss"]) for rec in records]
                 settings.setdefault(r.setting, []).append(records)
         for setting, runs in settings.items():
