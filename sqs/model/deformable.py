@@ -296,7 +296,7 @@ class DeformableAggregation(nn.Module):
         group = e.b * k + e.k  # (M,) the entry's Gaussian
         top = logits.new_full((b * k, self.num_groups), float("-inf"))
         top = top.scatter_reduce(0, group[:, None].expand(-1, self.num_groups), logits.detach().amax(1), "amax")
-        missing = torch.isinf(top)  # (B K, G): no entry left in the group
+        missing = torch.isneginf(top)  # (B K, G): no entry left in the group
         exp = torch.exp(logits - top.masked_fill(missing, 0.0)[group][:, None])
         total = exp.new_zeros(b * k, self.num_groups).index_add_(0, group, exp.sum(1))
         return exp / total.masked_fill(missing, 1.0)[group][:, None]
