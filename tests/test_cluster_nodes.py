@@ -69,10 +69,12 @@ def test_killing_the_node_writing_shards_mid_ingest_lets_the_run_finish_with_eve
     (finished,) = [e for e in events if e["event"] == "finished" and e["node"] == "ingest"]
     assert kill["killed"] in report["workers"] and kill["killed"] != finished["ray_node"]
     assert kill["shards_before_kill"] < kill["shards"] and kill["killed_at"] < finished["finished"]
-    # The survivor wrote at least what was missing when the other node died; every shard counted once.
+    # The survivor wrote at least what was missing when the other node died; every shard counted once. The count
+    # is taken when remove_node returns, and the killed node (1 CPU: one shard task at a time) can still publish
+    # the shard it was writing while it dies: one shard of slack, seen under load.
     assert sum(finished["task_nodes"].values()) == kill["shards"]
-    assert finished["task_nodes"].get(finished["ray_node"], 0) >= kill["shards"] - kill["shards_before_kill"]
-    assert finished["task_nodes"].get(kill["killed"], 0) <= kill["shards_before_kill"]
+    assert finished["task_nodes"].get(finished["ray_node"], 0) >= kill["shards"] - kill["shards_before_kill"] - 1
+    assert finished["task_nodes"].get(kill["killed"], 0) <= kill["shards_before_kill"] + 1
     dataset = Path(kill["output"]) / "dataset"
     names = json.loads((dataset / "manifest.json").read_text())["shards"]
     assert sorted(p.name for p in (dataset / "shards").iterdir()) == sorted(names)  # no `.tmp-` leftovers
@@ -157,7 +159,7 @@ def kill_run(root: Path, cluster, workers: dict) -> dict:
             killed_at = time.time()
             cluster.remove_node(workers[victim], allow_graceful=False)
             killed = victim
-            # Counted once the node is gone: it can have completed no more shards than this.
+            # Counted once remove_node returns: the node can publish at most the one shard in flight after.
             before = len([p for p in work.glob("shard_*.zarr") if ".tmp-" not in p.name])
             print(f"killed node {victim[:8]} with {before} of {shards} shards complete", file=sys.stderr)
     runner.join(timeout=300)
