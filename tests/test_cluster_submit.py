@@ -59,7 +59,10 @@ def head(tmp_path_factory):
     gcs, dash, manager, objects, client, agent, agent_grpc, runtime_env, metrics, workers = free_ports(10)
     env = {k: v for k, v in os.environ.items()
            if not k.startswith(("RAY_ADDRESS", "RAY_API_SERVER", "RAY_AUTH", "PYTHONPATH", "SQS_"))}
+    # RAY_raylet_start_wait_time_s: on a loaded machine the raylet can take longer than Ray's default 60 s to
+    # register, and `ray start` then gives up.
     env.update(RAY_AUTH_MODE="token", RAY_AUTH_TOKEN_PATH=str(token), RAY_USAGE_STATS_ENABLED="0",
+               RAY_raylet_start_wait_time_s="180",
                PATH=os.pathsep.join([str(Path(sys.executable).parent), env.get("PATH", "")]))
     log = open(tmp / "head.log", "w")
     ray_cli = str(Path(sys.executable).parent / "ray")
