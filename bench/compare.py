@@ -67,7 +67,8 @@ def main() -> None:
     rev = subprocess.run(["git", "rev-parse", "--short", args.baseline], cwd=ROOT, check=True, capture_output=True,
                          text=True).stdout.strip()  # fmt: skip
     head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
-    figures: dict[tuple, dict[str, dict[str, list[float]]]] = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
+    # kind -> figure -> side -> the runs' values
+    figures: dict = defaultdict(lambda: defaultdict(lambda: defaultdict(list)))
     with tempfile.TemporaryDirectory(prefix="sqs-baseline-") as tmp:
         sources = {"baseline": unpack(rev, Path(tmp)), "current": ROOT}
         for run in range(args.runs):
@@ -81,7 +82,8 @@ def main() -> None:
         for name, sides in by_name.items():
             base, cur = statistics.median(sides["baseline"]), statistics.median(sides["current"])
             fields = {k: json.loads(v) for k, v in key}
-            print(json.dumps({**fields, "bench": "comparison", "of": fields.get("bench"), "figure": name, "baseline_rev": rev,
+            print(json.dumps({**fields, "bench": "comparison", "of": fields.get("bench"), "figure": name,
+                              "baseline_rev": rev,
                               "current_rev": head.strip() + ("+" if _dirty() else ""), "runs": args.runs,
                               "baseline": round(base, 4), "current": round(cur, 4),
                               "baseline_over_current": round(base / cur, 3) if cur else None,

@@ -31,8 +31,8 @@ REDUCED = [
     "finetune_detection.train.cpus_per_worker=0.5",
     "evaluate_detection.resources.num_cpus=0.5",
 ]  # fmt: skip
-SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results", "## Fine-tuning curves",
-            "## Per-class occupancy IoU", "## Data efficiency"]
+SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results",
+            "## Fine-tuning curves", "## Per-class occupancy IoU", "## Data efficiency"]
 
 
 def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_session, tmp_path):

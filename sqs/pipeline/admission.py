@@ -19,22 +19,22 @@ EPS = 1e-9  # fractional CPUs add up with rounding
 
 def demand(train: TrainResources) -> dict[str, float]:
     """The CPUs and GPUs a training stage's workers take."""
-    gpus = (1 if train.gpus_per_worker is None else train.gpus_per_worker) if train.use_gpu else 0
-    return {"CPU": train.num_workers * train.cpus_per_worker, "GPU": train.num_workers * gpus}
+    per_worker = train.per_worker()
+    return {kind: train.num_workers * per_worker.get(kind, 0) for kind in ("CPU", "GPU")}
 
 
 @dataclass
 class Admission:
-    """capacity() -> the cluster's resources now (`ray.cluster_resources`); admit(node, train) says whether
-    that training stage may start now and, if so, counts its workers until release(node)."""
+    """admit(node, train, capacity) says whether that training stage may start now, given capacity() -> the
+    cluster's resources now (`ray.cluster_resources`, read only when something is already admitted), and if so
+    counts its workers until release(node)."""
 
-    capacity: Callable[[], dict]
     admitted: dict[str, dict[str, float]] = field(default_factory=dict)
 
-    def admit(self, node_id: str, train: TrainResources) -> bool:
+    def admit(self, node_id: str, train: TrainResources, capacity: Callable[[], dict]) -> bool:
         want = demand(train)
         if self.admitted:
-            have = self.capacity()
+            have = capacity()
             for kind, amount in want.items():
                 used = sum(d[kind] for d in self.admitted.values())
                 if amount > 0 and used + amount > have.get(kind, 0.0) + EPS:

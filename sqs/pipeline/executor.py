@@ -3,9 +3,9 @@
 The driver decides from the cache what must run, submits the stages that must run with their inputs' ObjectRefs
 as arguments, and lets Ray order them: a stage starts when its inputs' manifests exist, and independent branches
 run side by side as far as resources allow. Training stages are submitted only as far as the cluster can run
-their workers (admission.py); the stages downstream of one wait with it. A failing stage fails its dependants without
-running them; every other stage still finishes and is cached, so the rerun computes only the failed stage and
-what depends on it.
+their workers (admission.py); the stages downstream of one wait with it. A failing stage fails its dependants
+without running them; every other stage still finishes and is cached, so the rerun computes only the failed
+stage and what depends on it.
 
 Two runs on one root may overlap: each stage takes its key's lock before computing (lock.py), so the second run
 waits (a `waiting` event names the holder) and then serves the first run's output as `cached`. SIGTERM is
@@ -13,6 +13,7 @@ turned into the same interruption as Ctrl-C by the command line (cli.py): queued
 cancelled, `run_interrupted` is logged and the event log is uploaded.
 """
 
+import functools
 import time
 import uuid
 from dataclasses import dataclass
@@ -106,16 +107,18 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             _log_cached(log, graph.nodes[node_id], manifest)
         else:
             waiting.append(node_id)
-    admission = Admission(ray.cluster_resources)
+    admission = Admission()
 
     def submit_ready() -> None:
         """Submit, in graph order, each waiting stage whose inputs are submitted (a training stage: when the
-        cluster holds its workers beside those already admitted, admission.py)."""
+        cluster holds its workers beside those already admitted, admission.py; the cluster's resources are read
+        at most once per pass)."""
+        capacity = functools.cache(ray.cluster_resources)
         for node_id in list(waiting):
             node = graph.nodes[node_id]
             if any(up not in refs for up in node.inputs.values()):
                 continue
-            if node.train is not None and not admission.admit(node_id, node.train):
+            if node.train is not None and not admission.admit(node_id, node.train, capacity):
                 continue
             waiting.remove(node_id)
             options = node.resources.task_options(node.train is not None, worker)

@@ -79,14 +79,18 @@ class TrainResources:
     # FailureConfig: restarts of the worker group from the last checkpoint
     max_failures: Annotated[int, NON_NEGATIVE] = 0
 
+    def per_worker(self) -> dict[str, float]:
+        """What one worker takes: its CPUs, and its GPUs when use_gpu."""
+        per_worker = {"CPU": self.cpus_per_worker}
+        if self.use_gpu:
+            per_worker["GPU"] = 1 if self.gpus_per_worker is None else self.gpus_per_worker
+        return per_worker
+
     def scaling_config(self):
         """A `ray.train.ScalingConfig` for these workers."""
         from ray.train import ScalingConfig
 
-        per_worker = {"CPU": self.cpus_per_worker}
-        if self.use_gpu:
-            per_worker["GPU"] = 1 if self.gpus_per_worker is None else self.gpus_per_worker
-        return ScalingConfig(num_workers=self.num_workers, use_gpu=self.use_gpu, resources_per_worker=per_worker)
+        return ScalingConfig(num_workers=self.num_workers, use_gpu=self.use_gpu, resources_per_worker=self.per_worker())
 
     def failure_config(self):
         """A `ray.train.FailureConfig` allowing `max_failures` restarts."""
