@@ -153,7 +153,7 @@ def bench_split(data: Path, repeats: int, threads: int) -> dict:
         optimizer.step()
         t_end = time.perf_counter()
         c_end = time.process_time()
-        rows.append({"total_cpu": c_end - c0,"input_resize": marks["encoder_start"] - t0,
+        rows.append({"total_cpu": c_end - c0, "input_resize": marks["encoder_start"] - t0,
                      "encoder": marks["encoder_end"] - marks["encoder_start"],
                      "decoder": t_forward - marks["encoder_end"], "render": t_loss - t_forward,
                      "backward": t_backward - t_loss, "optimizer": t_end - t_backward,
