@@ -172,10 +172,18 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Da
                        finetune_occupancy: OccupancyModel, export: Export | None = None) -> dict:
     """Geometric IoU and mIoU (SurroundOcc / GaussianFormer definitions, sqs.eval.occupancy_metric) of the upstream
     finetune_occupancy model on `split`: the numbers go into the manifest, the per-class table into
-    `out/per_class.csv`. Needs the export input when the model uses the query interaction."""
+    `out/per_class.csv`. Needs the export input when the model uses the query interaction.
+
+    `floors` holds what predictors that never look at the cameras score on the same samples
+    (sqs.eval.occupancy_floors): the per-voxel frequency prior and the ground layer alone, both counted over
+    the training samples whose labels the fine-tuning saw (its labelled_samples.json: the label fraction's
+    share of its training split)."""
+    import json
     import math
 
+    from sqs.eval.occupancy_floors import dataset_floors
     from sqs.infer.evaluate_occupancy import evaluate
+    from sqs.train.labels import SUBSET
 
     data = ingest.root()
     metric = evaluate(finetune_occupancy.dir(), data,
@@ -185,8 +193,18 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Da
     clean = lambda v: None if isinstance(v, float) and math.isnan(v) else v  # noqa: E731  (manifests are strict JSON)
     ctx.log.info("evaluate_occupancy: IoU %.2f, mIoU %.2f over %d samples", result["iou"], result["miou"],
                  metric.samples)
+    labelled = finetune_occupancy.dir() / SUBSET
+    if not labelled.is_file():
+        raise FileNotFoundError(f"stage {ctx.node.id}: {labelled} is missing; the occupancy floors are counted "
+                                f"over the samples it lists (rerun the finetune_occupancy stage to write it)")
+    floors = dataset_floors(data, json.loads(labelled.read_text())["tokens"], p.split or None, p.max_samples)
+    ctx.log.info("evaluate_occupancy: floors: frequency prior IoU %.2f, mIoU %.2f; ground only IoU %.2f, "
+                 "mIoU %.2f", floors["frequency_prior"]["iou"], floors["frequency_prior"]["miou"],
+                 floors["ground_only"]["iou"], floors["ground_only"]["miou"])
+    floors = {name: {k: clean(v) for k, v in value.items()} if isinstance(value, dict) else value
+              for name, value in floors.items()}
     return {"iou": result["iou"], "miou": result["miou"], "miou_present": clean(result["miou_present"]),
-            "per_class": result["per_class"], "samples": metric.samples, "split": p.split}
+            "per_class": result["per_class"], "samples": metric.samples, "split": p.split, "floors": floors}
 
 
 def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Dataset,
