@@ -1,6 +1,6 @@
 """The torch backend against gsplat on one CUDA GPU: output parity and step times, one JSON line per size.
 
-    pip install 'sqs[gpu]'          # gsplat; its CUDA code is built on first use (needs nvcc) or prebuilt
+    pip install 'sqs[cuda]'         # gsplat; its CUDA code is built on first use (needs nvcc) or prebuilt
     python bench/render_gpu.py      # 25,600 Gaussians x 6 cameras at 128x352 and 256x704, ~1 minute
 
 Both backends get the same float32 CUDA inputs (bench/render.py's driving scene). Parity: mean and max

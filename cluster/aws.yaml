@@ -86,7 +86,12 @@ initialization_commands:
 # (cluster/constraints.txt), so that all nodes run the same versions; each job's working dir
 # (`ray job submit --working-dir .`) then brings the code of the commit you submit from.
 setup_commands:
-  - pip install -q -c /home/ray/sqs/cluster/constraints.txt /home/ray/sqs
+  - pip install -q -c /home/ray/sqs/cluster/constraints.txt "/home/ray/sqs[cuda]"
+  # gsplat's CUDA extension, built once on each GPU node before Ray starts (not by the first training step);
+  # a build error fails the node's setup here, where it is seen
+  - >-
+    if nvidia-smi -L > /dev/null 2>&1; then TORCH_CUDA_ARCH_LIST="7.5;8.0;8.6;8.9;9.0" python -c "from
+    gsplat.cuda._backend import _C; assert _C is not None, 'gsplat found no CUDA toolkit on this GPU node'"; fi
   - umask 0002 && mkdir -p /mnt/shared/runs /mnt/shared/scratch
 
 # SQS_SCRATCH and SQS_WORKER_RESOURCE reach the driver and every stage task through the environment `ray start`

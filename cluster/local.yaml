@@ -37,7 +37,12 @@ rsync_exclude: [".git", ".venv*", "runs", "out", "**/*.zarr", "**/__pycache__"]
 # The shared filesystem must be writable by group 100 (`users`, the group of the image's `ray` user), not by
 # everyone: `chgrp 100 /mnt/shared && chmod 2775 /mnt/shared` once, on the file server.
 setup_commands:
-  - pip install -q -c /home/ray/sqs/cluster/constraints.txt /home/ray/sqs
+  - pip install -q -c /home/ray/sqs/cluster/constraints.txt "/home/ray/sqs[cuda]"
+  # gsplat's CUDA extension, built once on each GPU node before Ray starts (not by the first training step);
+  # a build error fails the node's setup here, where it is seen
+  - >-
+    if nvidia-smi -L > /dev/null 2>&1; then TORCH_CUDA_ARCH_LIST="7.5;8.0;8.6;8.9;9.0" python -c "from
+    gsplat.cuda._backend import _C; assert _C is not None, 'gsplat found no CUDA toolkit on this GPU node'"; fi
   - umask 0002 && mkdir -p /mnt/shared/runs /mnt/shared/scratch
 
 # The head only schedules (0 CPUs), as on AWS; drop --num-cpus=0 to let it run stages too. Workers advertise

@@ -199,14 +199,32 @@ def test_nodes_install_the_project_with_the_pinned_constraints_and_keep_the_root
     for name in ("aws.yaml", "local.yaml"):
         raw = launcher(name)
         setup = " ".join(raw["setup_commands"])
-        assert "pip install -q -c /home/ray/sqs/cluster/constraints.txt /home/ray/sqs" in setup
+        assert 'pip install -q -c /home/ray/sqs/cluster/constraints.txt "/home/ray/sqs[cuda]"' in setup
+        assert "gsplat.cuda._backend" in setup and "TORCH_CUDA_ARCH_LIST=" in setup  # built before Ray starts
         assert raw["file_mounts"]["/home/ray/sqs"] == "."
         everything = yaml.safe_dump(raw)
         assert "1777" not in everything and "a+w" not in everything
     assert "chmod 2775 /mnt/shared" in " ".join(launcher("aws.yaml")["initialization_commands"])
     docker = (CLUSTER / "Dockerfile").read_text()
     assert "COPY --chown=ray:users cluster/constraints.txt" in docker
-    assert "pip install --no-cache-dir -c cluster/constraints.txt -e ." in docker and "\nUSER ray" in docker
+    assert 'pip install --no-cache-dir -c cluster/constraints.txt -e ".[cuda]"' in docker and "\nUSER ray" in docker
+    # the arch list for the whole image (not one RUN step), and gsplat built as `ray`, after USER, into the
+    # extensions folder the nodes read
+    assert re.search(r"^ENV TORCH_CUDA_ARCH_LIST=", docker, re.M) and "TORCH_EXTENSIONS_DIR=/home/ray/" in docker
+    assert docker.index("\nUSER ray") < docker.index("gsplat.cuda._backend")
+
+
+def test_the_cuda_extra_pins_gsplat_exactly_and_brings_torchvision():
+    import tomllib
+
+    from packaging.requirements import Requirement
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["optional-dependencies"]
+    reqs = {Requirement(r).name: Requirement(r) for r in extras["cuda"]}
+    assert set(reqs) == {"torchvision", "gsplat"}
+    (gsplat_pin,) = reqs["gsplat"].specifier
+    assert gsplat_pin.operator == "==" and gsplat_pin.version.startswith("1.5")  # the extension the image builds
+    assert "torchvision" not in " ".join(extras["test"])  # CI's CPU install never pulls it
 
 
 def test_workers_and_only_workers_advertise_the_worker_resource_in_the_local_launcher():

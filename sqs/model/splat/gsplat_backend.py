@@ -1,4 +1,4 @@
-"""Adapter to gsplat's CUDA rasterizer (optional extra `gpu`). gsplat is imported here, lazily, and only
+"""Adapter to gsplat's CUDA rasterizer (optional extra `cuda`). gsplat is imported here, lazily, and only
 when this backend is called: on a CPU path it is never imported (its CUDA build cannot run there anyway).
 
 gsplat from the package index is pure Python: its CUDA extension is a prebuilt `gsplat.csrc` (a source build,
@@ -35,7 +35,7 @@ def gsplat_extension() -> str | None:
     import, the build and a failure happen at most once per process.
     """
     if not gsplat_installed():
-        return "gsplat is not installed (pip install 'sqs[gpu]')"
+        return "gsplat is not installed (pip install 'sqs[cuda]')"
     with open(BUILD_LOCK, "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, or when the process dies
         try:
