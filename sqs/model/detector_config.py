@@ -76,12 +76,14 @@ PRESETS: dict[str, DetectorConfig] = {
     # SparseBEV R101 1408 x 512 (the paper's second row) with its 5 FPN levels; the fifth comes from this FPN's
     # stride-2 extra conv where mmdet's FPN (no extra convs) max-pools the stride-32 output.
     "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), image_size=(512, 1408)),
-    # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps.
-    "demo": DetectorConfig(depth=18, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
+    # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps. Its backbone
+    # is the demo pre-training's (trained BatchNorm, nothing frozen), so the scratch branch trains every layer the
+    # SQS branch loads, rather than keeping a random stem and layer1 frozen.
+    "demo": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
                            ffn_dims=256, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
-    # Tests and the smoke pipeline: tiny everything.
-    "tiny": DetectorConfig(depth=18, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
+    # Tests and the smoke pipeline: tiny everything, the demo's backbone options.
+    "tiny": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
                            ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
                            denoising_groups=2, image_size=(64, 176),

@@ -14,7 +14,8 @@ from sqs.model.interaction_config import InteractionConfig
 from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
-from sqs.train.recipe import Recipe, as_tuples, resolve_preset
+from sqs.train.recipe import (PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR, Recipe, as_tuples, lr_for_batch,
+                              resolve_preset)
 
 
 @dataclass(frozen=True)
@@ -92,7 +93,8 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                photometric=PhotometricConfig())
 # SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
 # 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.
-_SPARSEBEV = dict(steps=0, batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1 / 3 * 2e-4, min_lr_ratio=1e-3,
+_SPARSEBEV = dict(steps=0, batch_size=PAPER_BATCH, lr=PAPER_LR, warmup_steps=500, warmup_init_lr=1 / 3 * PAPER_LR,
+                  min_lr_ratio=1e-3,
                   checkpoint_every=2000, log_every=10, flip_prob=0.0, loader_workers=2)
 # fp16 with a loss scaler starting at 512, SparseBEV's Fp16OptimizerHook (CUDA only; float32 on CPU)
 _SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True),
@@ -102,25 +104,30 @@ _R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8, grad_
 PRESETS.update({
     # SparseBEV R50 704 x 256, 900 queries, 24 epochs (configs/r50_nuimg_704x256.py).
     "paper": DetectionFinetuneConfig(
-        preset="paper", model=_R50, epochs=24.0, backbone_lr_mult=0.1, **_SPARSEBEV,
+        preset="paper", model=_R50, epochs=24.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT, **_SPARSEBEV,
         **(_COMMON | _SPARSEBEV_AUG)),
     # The paper's Table 2 R50 row: 400 queries, 36 epochs (configs/r50_nuimg_704x256_400q_36ep.py).
     "r50_400q_36ep": DetectionFinetuneConfig(
-        preset="r50_400q_36ep", model=dataclasses.replace(_R50, num_queries=400), epochs=36.0, backbone_lr_mult=0.1,
-        **_SPARSEBEV, **(_COMMON | _SPARSEBEV_AUG)),
-    # The R101 row at 1408 x 512 (configs/r101_nuimg_1408x512.py): twice the resize, 5 levels, backbone x 0.2.
+        preset="r50_400q_36ep", model=dataclasses.replace(_R50, num_queries=400), epochs=36.0,
+        backbone_lr_mult=PAPER_BACKBONE_LR_MULT, **_SPARSEBEV, **(_COMMON | _SPARSEBEV_AUG)),
+    # The R101 row at 1408 x 512 (configs/r101_nuimg_1408x512.py): twice the resize, 5 levels; its backbone trains
+    # at 0.2 x (that config's `img_backbone` lr_mult), the one recipe whose upstream ratio is not 0.1.
     "r101_1408x512": DetectionFinetuneConfig(
         preset="r101_1408x512", model=_R101, epochs=24.0, backbone_lr_mult=0.2, **_SPARSEBEV,
         **(_COMMON | _SPARSEBEV_AUG | {"augment": DetectionAugmentConfig(enabled=True, resize=(0.76, 1.1),
                                                                      final_hw=(512, 1408))})),
-    # Minutes on 2 CPU cores on 256 x 704 shards; the random-init backbone trains at the full LR.
+    # Minutes on 2 CPU cores on 256 x 704 shards, at SparseBEV's optimiser: its peak LR scaled to the batch of 2
+    # (5e-5) and the backbone at 0.1 x in every mode, scratch included, so a loaded backbone keeps what
+    # pre-training learnt (issue 27). Its detector trains every backbone layer and BatchNorm in both branches
+    # (detector_config's "demo"), as the demo pre-training does: scratch gets no frozen random stem.
     "demo": DetectionFinetuneConfig(
-        preset="demo", model=detectors.PRESETS["demo"], steps=300, epochs=0.0, batch_size=2, lr=1e-3,
-        warmup_steps=30, warmup_init_lr=1 / 3 * 1e-3, min_lr_ratio=1e-2, backbone_lr_mult=1.0, checkpoint_every=100,
-        log_every=1, flip_prob=0.5, loader_workers=0, **_COMMON),
-    # Seconds: the tiny detector on 64 x 176 shards (tests, the smoke pipeline).
+        preset="demo", model=detectors.PRESETS["demo"], steps=300, epochs=0.0, batch_size=2, lr=lr_for_batch(2),
+        warmup_steps=30, warmup_init_lr=1 / 3 * lr_for_batch(2), min_lr_ratio=1e-2,
+        backbone_lr_mult=PAPER_BACKBONE_LR_MULT, checkpoint_every=100, log_every=1, flip_prob=0.5, loader_workers=0,
+        **_COMMON),
+    # Seconds: the tiny detector on 64 x 176 shards (tests, the smoke pipeline); the same optimiser at batch 1.
     "tiny": DetectionFinetuneConfig(
-        preset="tiny", model=detectors.PRESETS["tiny"], steps=4, epochs=0.0, batch_size=1, lr=2e-3,
-        warmup_steps=0, warmup_init_lr=2e-3, min_lr_ratio=0.1, backbone_lr_mult=1.0, checkpoint_every=4,
-        log_every=1, flip_prob=0.0, loader_workers=0, **_COMMON),
+        preset="tiny", model=detectors.PRESETS["tiny"], steps=4, epochs=0.0, batch_size=1, lr=lr_for_batch(1),
+        warmup_steps=0, warmup_init_lr=lr_for_batch(1), min_lr_ratio=0.1, backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
+        checkpoint_every=4, log_every=1, flip_prob=0.0, loader_workers=0, **_COMMON),
 })  # fmt: skip

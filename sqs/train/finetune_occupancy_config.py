@@ -13,7 +13,8 @@ from sqs.pipeline.config import POSITIVE
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
 from sqs.train.photometric_config import PhotometricConfig
-from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe, resolve_preset
+from sqs.train.recipe import (FCOS3D_WEIGHTS, PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR, TORCHVISION_WEIGHTS,
+                              Recipe, lr_for_batch, resolve_preset)
 
 # The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
 LAYOUT = {"has_color": False, "num_semantics": 16, "sh_degree": None}  # 16: NUM_SEMANTIC_CLASSES
@@ -58,8 +59,9 @@ _DEMO_NET = ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_
                         ffn_dims=256, image_size=(256, 704))  # fmt: skip
 MEMORY_SAVERS = dict(grad_checkpoint=True, sampling_chunk=4096)  # the paper presets' memory savers
 _PAPER = dict(
-    split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=8, lr=2e-4, warmup_steps=500,
-    warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=0.1,
+    split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=PAPER_BATCH, lr=PAPER_LR,
+    warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
+    backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
     backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
     loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(),
     loss=OccupancyLossConfig(),
@@ -84,13 +86,15 @@ PRESETS.update({
                                                    **MEMORY_SAVERS),
         **_PAPER),
     # Minutes on 2 CPU cores: the demo network with 1,000 Gaussians of 0.08-1.0 m on 128 x 352 inputs, 300 steps
-    # of 1 sample at a higher peak LR with a short warm-up. The high LR is what a few hundred steps need: the
-    # empty Gaussian starts at weight 10, so every voxel begins as "empty" and the class scores must grow by
-    # several units before any voxel flips (at 1e-3, 300 steps barely start; at 5e-3 the train-set IoU passes 45%).
+    # of 1 sample with a short warm-up, at the paper's optimiser: its peak LR scaled to the batch of 1 (2.5e-5)
+    # and the backbone at 0.1 x, in every mode, scratch included (issue 27: the former 5e-3 at backbone x 1 moved
+    # the conv weights by 0.99 of their norm in 100 steps and overwrote what pre-training had put there). The
+    # empty Gaussian starts at weight 10, so at this LR the class scores take longer to lift voxels off "empty".
     "demo": OccupancyFinetuneConfig(
         preset="demo", split="train", label_fraction=1.0, label_seed=0, steps=300, epochs=0.0, batch_size=1,
-        lr=5e-3, warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
-        backbone_lr_mult=1.0, backbone_weights="", **TORCHVISION_WEIGHTS, checkpoint_every=100, log_every=1,
+        lr=lr_for_batch(1), warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
+        clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT, backbone_weights="", **TORCHVISION_WEIGHTS,
+        checkpoint_every=100, log_every=1,
         seed=0, flip_prob=0.5, loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", model=_DEMO_NET,
         interaction=InteractionConfig(gaussian_dims=64, param_dims=14),
         loss=OccupancyLossConfig(), input_size=(128, 352), photometric=PhotometricConfig(enabled=False),

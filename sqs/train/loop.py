@@ -126,6 +126,11 @@ def read_export_config(export_dir: str | Path | None) -> dict | None:
     return read_config(export_dir) if export_dir else None
 
 
+def make_optimizer(head: Head, cfg: Recipe, model: torch.nn.Module) -> torch.optim.Optimizer:
+    """The run's AdamW (sqs/train/optim.py): the backbone at cfg.backbone_lr_mult, the head's name_mults."""
+    return build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
+
+
 def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Path | None = None,
           log_dir: str | Path | None = None, env: WorkerEnv | None = None) -> dict | None:  # fmt: skip
     """Run (or resume) training on one rank. Returns rank 0's summary (the last logged metrics, steps,
@@ -143,7 +148,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     model, loaded = head.build(cfg, export_root)
     samples = head.samples(cfg, dataset, positions, export_root, model)
     model.to(device)
-    optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
+    optimizer = make_optimizer(head, cfg, model)
     schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
     step_fn = head.losses(cfg, model)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None

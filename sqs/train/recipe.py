@@ -41,6 +41,17 @@ WEIGHTS_REQUIRED_PREFIX = "paper"
 FCOS3D_WEIGHTS = dict(backbone_format="mmdet", backbone_weights_style="caffe",
                       backbone_weights_dcn=(False, False, True, True),
                       backbone_weights_ignore=("neck.*", "bbox_head.*"))  # fmt: skip
+# Both papers' fine-tuning optimiser (GaussianFormer `config/_base_/misc.py`, SparseBEV
+# `configs/r50_nuimg_704x256.py`): AdamW peak 2e-4 at a global batch of 8, the image backbone at 0.1 x that.
+PAPER_LR, PAPER_BATCH, PAPER_BACKBONE_LR_MULT = 2e-4, 8, 0.1
+
+
+def lr_for_batch(batch_size: int, lr: float = PAPER_LR, batch: int = PAPER_BATCH) -> float:
+    """The paper's peak LR (`lr` at a global batch of `batch`) scaled linearly to `batch_size` (the linear scaling
+    rule that mmdet's `auto_scale_lr` applies): the LR of the presets that train on smaller batches."""
+    return lr * batch_size / batch
+
+
 # A torchvision ImageNet ResNet: pytorch style, no DCN, its classifier beside the trunk.
 TORCHVISION_WEIGHTS = dict(backbone_format="torchvision", backbone_weights_style="pytorch",
                            backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",))
