@@ -1,6 +1,7 @@
 """The `sqs` command line: one verb per job, each with --help.
 
     sqs synth  --out DIR [--scenes N] [--samples-per-scene M] [--seed S] [--image-size HxW] [--sweeps]
+               [--world classic|varied]
     sqs ingest --source DIR --format nuscenes|mmdet3d|mcap --out DIR [--image-size HxW] [--shard-size N]
                [--sweeps] [--image-codec jpeg|lossless] [--jpeg-quality Q] ...
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
@@ -71,6 +72,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=image_size, default=(900, 1600), metavar="HxW", help="camera images (900x1600)")
     p.add_argument("--sweeps", action="store_true",
                    help="also write 12 Hz camera sweeps between the 2 Hz keyframes (about 6x the rendering)")
+    # The names of sqs/data/synthetic/worlds.py WORLDS, spelt out so that `sqs --help` imports no generator.
+    p.add_argument("--world", choices=("classic", "varied"), default="classic",
+                   help="classic: one street for every scene, solids filled in the occupancy (the recorded "
+                        "results' world); varied: a street drawn per scene, surface occupancy as SurroundOcc's")
     p.set_defaults(func=cmd_synth)
 
     p = verbs.add_parser("ingest", help="dataset -> zarr shards with LiDAR depth",
@@ -232,12 +237,12 @@ def cmd_synth(args, stages=None) -> int:
     from sqs.data.synthetic import write_dataset
 
     summary = write_dataset(args.out, scenes=args.scenes, samples_per_scene=args.samples_per_scene, seed=args.seed,
-                            image_size=args.image_size, sweeps=args.sweeps)
+                            image_size=args.image_size, sweeps=args.sweeps, world=args.world)
     h, w = summary["image_size"]
     tables = ", ".join(f"{n} {summary['tables'][n]}" for n in ("scene", "sample", "sample_data", "sample_annotation"))
     print(f"synth: {summary['keyframes']} keyframes ({args.scenes} scenes x {args.samples_per_scene}), six {w}x{h} "
           f"cameras and LIDAR_TOP{', with ' + str(summary['sweeps']) + ' camera sweeps' if args.sweeps else ''}, "
-          f"in {summary['seconds']:.1f} s -> {args.out} ({summary['version']}: {tables})")
+          f"in the {args.world} world, in {summary['seconds']:.1f} s -> {args.out} ({summary['version']}: {tables})")
     return 0
 
 

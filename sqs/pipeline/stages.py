@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from sqs.infer.export_config import ExportConfig
-from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE
+from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
 from sqs.pipeline.context import StageContext
 from sqs.pipeline.outputs import (Dataset, DetectionModel, Evaluation, Export, OccupancyModel, Pretrained,
                                   SynthOutput)
@@ -35,6 +35,9 @@ class SynthParams:
     image_size: Annotated[tuple[int, int], POSITIVE] = (900, 1600)  # (H, W) of the generated camera images
     sweeps: bool = False  # also 12 Hz camera sweeps between the keyframes (about 6x the rendering)
     val_scenes: Annotated[int, POSITIVE] = 1  # the last scenes, the val split
+    # The world preset (sqs/data/synthetic/worlds.py): "classic", the world docs/results.md was measured on, or
+    # "varied", a street drawn per scene with surface occupancy labels.
+    world: Annotated[str, OneOf(("classic", "varied"))] = "classic"
 
 
 def synth(ctx: StageContext, p: SynthParams) -> dict:
@@ -44,7 +47,7 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
     version = ctx.card.version if ctx.card is not None and ctx.card.version else "v1.0-mini"
     return write_dataset(ctx.out / SynthOutput.DIR, scenes=p.scenes, samples_per_scene=p.samples_per_scene,
                          seed=p.seed, image_size=tuple(p.image_size), version=version, sweeps=p.sweeps,
-                         val_scenes=p.val_scenes)
+                         val_scenes=p.val_scenes, world=p.world)
 
 
 @dataclass

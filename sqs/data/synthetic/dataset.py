@@ -12,6 +12,9 @@ Every sample_data row has its own ego pose. Without `sweeps` only keyframes are 
 also writes its 12 Hz sweeps (5 between two keyframes, sqs/data/synthetic/scene.py), non-keyframe sample_data
 rows in the camera's prev/next chain, each ray cast at its own time with the actors moved on. The keyframes are
 the same either way (same files, same rows, same tokens).
+
+`world` names the world preset (worlds.py): "classic", one street for every scene with filled solids in the
+occupancy, or "varied", a street drawn per scene with surface occupancy as SurroundOcc's.
 """
 
 from __future__ import annotations
@@ -25,12 +28,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sqs.data.synthetic import occupancy_labels, rig as rigs
+from sqs.data.synthetic import rig as rigs
 from sqs.data.synthetic.classes import attribute_name, visibility_token
 from sqs.data.synthetic.road import drivable_mask
 from sqs.data.synthetic.scene import SWEEPS_PER_INTERVAL, SyntheticScene
 from sqs.data.synthetic.tables import (Tables, add_vocabulary, attribute_token, calibrated_sensor_row,
                                        category_token, link, pose_fields, token)
+from sqs.data.synthetic.worlds import WORLDS
 
 PARAMS_FILE = "sqs_synth.json"
 OCCUPANCY_DIR = "surroundocc/samples"
@@ -45,10 +49,11 @@ GROUND_MARGIN = 0.001
 
 def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: int = 4, seed: int = 0,
                   image_size: tuple[int, int] = (900, 1600), version: str = "v1.0-mini",
-                  sweeps: bool = False, val_scenes: int = 1) -> dict:
+                  sweeps: bool = False, val_scenes: int = 1, world: str = "classic") -> dict:
     """Generate `scenes` scenes of `samples_per_scene` keyframes into `out`; returns a JSON-able summary.
 
-    The last `val_scenes` scenes are the val split (none with a single scene), the others train.
+    The last `val_scenes` scenes are the val split (none with a single scene), the others train. `world` is
+    the world preset (worlds.WORLDS).
     `image_size` is (height, width) of every camera; the intrinsics scale with it from nuScenes' 1600 x 900.
     The same arguments give byte-identical files.
     """
@@ -57,6 +62,8 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
     if scenes < 1 or samples_per_scene < 1:
         raise ValueError(f"need at least one scene and one keyframe, got scenes={scenes}, "
                          f"samples_per_scene={samples_per_scene}")
+    if world not in WORLDS:
+        raise ValueError(f"world={world!r}: expected one of {WORLDS}")
     started = time.perf_counter()
     root = Path(out)
     tables = Tables()
@@ -66,7 +73,7 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
     threads = max(1, min(MAX_THREADS, cores))
     with ThreadPoolExecutor(threads) as pool:
         for index in range(scenes):
-            scene = SyntheticScene(seed, index, samples_per_scene, image_size)
+            scene = SyntheticScene(seed, index, samples_per_scene, image_size, world)
             SceneWriter(root, scene, tables, pool, sweeps).write()
             names.append(scene.name)
     tables.write(root / version)
@@ -80,11 +87,15 @@ def write_dataset(out: str | os.PathLike, scenes: int = 2, samples_per_scene: in
         params["sweeps"] = True
     if val_scenes != 1:  # likewise
         params["val_scenes"] = val_scenes
+    if world != "classic":  # likewise
+        params["world"] = world
     with open(root / PARAMS_FILE, "w") as f:
         json.dump(params, f, indent=1)
     summary = {"root": str(root), "version": version, "scenes": scenes, "keyframes": scenes * samples_per_scene,
                "image_size": list(image_size), "tables": tables.counts(), "splits": splits,
                "seconds": round(time.perf_counter() - started, 3)}
+    if world != "classic":
+        summary["world"] = world
     if sweeps:
         summary["sweeps"] = tables.counts()["sample_data"] - scenes * samples_per_scene * (len(rigs.CAMERAS) + 1)
     return summary
@@ -257,8 +268,7 @@ class SceneWriter:
         self._sample_data(k, rigs.LIDAR, sample, filename, 0, 0)
 
         lidar2global = scene.sensor2global(k, rigs.LIDAR)
-        shapes, materials, _ = scene.shapes(k)
-        voxels = occupancy_labels.voxelise(shapes[1:], [m.label for m in materials[1:]], scene.road, lidar2global)
+        voxels = scene.occupancy(k)
         occupancy_file = self.root / OCCUPANCY_DIR / (Path(filename).name + ".npy")
         occupancy_file.parent.mkdir(parents=True, exist_ok=True)
         np.save(occupancy_file, voxels)

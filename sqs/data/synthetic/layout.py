@@ -2,7 +2,8 @@
 
 Objects are laid out in lines parallel to the road (a lateral offset d each), one after another along s with random
 gaps. Every object of a line moves at the line's speed, so objects of one line never catch up with each other, and
-the lines' lateral extents are disjoint, so no two objects ever overlap (see road.py for the cross-section):
+each line has a band of the cross-section of its own that its objects fit across (`fits`), so no two objects ever
+overlap (see road.py for the cross-section, worlds.py for what a street plan varies). In the classic street:
 
     ego lane      d = -1.75   vehicles at the ego's speed, never within 14 m of it
     lanes         d = -5.25 (with the ego, maybe stopped), +1.75 and +5.25 (oncoming)
@@ -10,11 +11,15 @@ the lines' lateral extents are disjoint, so no two objects ever overlap (see roa
     sidewalks     d = +-11.25, +-12.75  pedestrians and cyclists, walking or standing
     verges        13.5 < |d| < 20: trees, poles and hedges
     buildings     |d| >= 21
+
+In general: one line per lane centre (the ego's lane, the others of its direction, the oncoming ones), one per
+shoulder at its middle, one per 1.5 m of sidewalk, the verge within VERGE_WIDTH beyond the sidewalk, buildings
+beyond the side's nearest facade.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,18 +27,16 @@ from sqs.data.synthetic import road as roads
 from sqs.data.synthetic.classes import LABELS, OBJECTS
 from sqs.data.synthetic.shading import Material
 from sqs.data.synthetic.shapes import Box, Cylinder, Ground, Sphere
+from sqs.data.synthetic.worlds import CLASSIC_PLAN, Side, StreetPlan
 
 ACTOR_RANGE = 100.0  # metres around the ego's path that actors populate (annotations reach 60 m)
 STATIC_RANGE = 160.0  # metres around the ego's path that buildings and trees populate
 EGO_CLEARANCE = 14.0  # metres of free lane ahead of and behind the ego
 SIZE_JITTER = 0.08  # relative, per dimension
-
-LANE_CLASSES = {"vehicle.car": 0.62, "vehicle.truck": 0.13, "vehicle.bus.rigid": 0.09, "vehicle.motorcycle": 0.08,
-                "vehicle.construction": 0.03, "vehicle.bicycle": 0.05}
-SHOULDER_CLASSES = {"vehicle.car": 0.36, "vehicle.trailer": 0.10, "vehicle.construction": 0.08,
-                    "movable_object.barrier": 0.16, "movable_object.trafficcone": 0.16, "vehicle.motorcycle": 0.07,
-                    "vehicle.bicycle": 0.07}
-SIDEWALK_CLASSES = {"human.pedestrian.adult": 0.85, "vehicle.bicycle": 0.15}
+WALK_LINE = 1.5  # metres of sidewalk per line of pedestrians and cyclists
+POLE_OFFSET = 0.4  # metres beyond the sidewalk that poles stand
+PARKED_WOBBLE = 0.2  # metres: how far a parked vehicle's askew yaw reaches across, both sides together
+BARRIER_ASKEW = 0.05  # radians: a barrier's yaw off square to the road
 
 VEHICLE_PAINT = [(0.85, 0.85, 0.86), (0.08, 0.08, 0.09), (0.55, 0.56, 0.58), (0.62, 0.08, 0.07),
                  (0.10, 0.22, 0.55), (0.32, 0.33, 0.35), (0.80, 0.65, 0.15), (0.12, 0.38, 0.20)]
@@ -72,12 +75,17 @@ class Actor:
 
 @dataclass
 class World:
-    """Everything in a scene: the road (the ground), static shapes with their materials, and the actors."""
+    """Everything in a scene: the road (the ground), static shapes with their materials, and the actors.
+
+    `screens` are the buildings, each with its side of the road (-1 right, +1 left): what hides the ground
+    behind it from the road (occupancy_labels.py).
+    """
 
     road: roads.Road
     statics: list[tuple[object, Material]]
     actors: list[Actor]
     ground_salt: int
+    screens: list[tuple[Box, float]] = field(default_factory=list)
 
     def shapes_at(self, t: float) -> tuple[list, list, np.ndarray]:
         """The world frozen at `t` seconds: (shapes, materials, actor index per shape or -1).
@@ -133,6 +141,23 @@ def _choose(rng, weights: dict) -> str:
     return names[rng.choice(len(names), p=p / p.sum())]
 
 
+def fits(category: str, band: float, parked: bool, standing: bool) -> bool:
+    """Whether every actor of `category` a line makes stays within a band `band` metres wide across the road.
+
+    The widest it can be across: its width, grown by SIZE_JITTER; a parked vehicle's askew yaw adds
+    PARKED_WOBBLE; a standing cone or pedestrian may face any way (its diagonal); a barrier stands across, its
+    length across and BARRIER_ASKEW of its width.
+    """
+    w, l, _ = OBJECTS[category][1]
+    if standing and category in ("movable_object.trafficcone", "human.pedestrian.adult"):
+        across = float(np.hypot(w, l))
+    elif category == "movable_object.barrier":
+        across = l + w * np.sin(BARRIER_ASKEW)
+    else:
+        across = w + (PARKED_WOBBLE if parked else 0.0)
+    return across * (1 + SIZE_JITTER) <= band
+
+
 def _actor_line(rng, d: float, speed: float, classes: dict, parked: bool, span: tuple[float, float],
                 gap: tuple[float, float]) -> list[Actor]:
     """Actors along one line; `span` is the s range the ego sees at some time, which the line covers over time."""
@@ -142,10 +167,10 @@ def _actor_line(rng, d: float, speed: float, classes: dict, parked: bool, span: 
         if category in ("movable_object.trafficcone", "human.pedestrian.adult") and speed == 0:
             yaw = float(rng.uniform(-np.pi, np.pi))
         elif category == "movable_object.barrier":
-            yaw = float(np.pi / 2 + rng.uniform(-0.05, 0.05))
+            yaw = float(np.pi / 2 + rng.uniform(-BARRIER_ASKEW, BARRIER_ASKEW))
         elif parked:
-            # Either way round, slightly askew; the lateral wobble stays under 0.2 m.
-            yaw = float(rng.choice([0.0, np.pi]) + rng.uniform(-0.2, 0.2) / l)
+            # Either way round, slightly askew; the lateral wobble stays under PARKED_WOBBLE.
+            yaw = float(rng.choice([0.0, np.pi]) + rng.uniform(-PARKED_WOBBLE, PARKED_WOBBLE) / l)
         else:
             yaw = 0.0 if speed >= 0 else float(np.pi)
         extent = abs(l * np.cos(yaw)) + abs(w * np.sin(yaw))
@@ -161,24 +186,35 @@ def _actor_span(ego_speed: float, duration: float, speed: float) -> tuple[float,
     return min(0.0, ends) - ACTOR_RANGE, max(0.0, ends) + ACTOR_RANGE
 
 
-def make_actors(rng: np.random.Generator, ego_speed: float, duration: float) -> list[Actor]:
+def make_actors(rng: np.random.Generator, ego_speed: float, duration: float,
+                plan: StreetPlan = CLASSIC_PLAN) -> list[Actor]:
     """Traffic, parked objects and pedestrians along the road, for an ego moving at `ego_speed` for `duration` s."""
     actors = []
+    section, gaps = plan.section, plan.gaps
 
-    def line(d, speed, classes, parked, gap):
-        actors.extend(_actor_line(rng, d, speed, classes, parked, _actor_span(ego_speed, duration, speed), gap))
+    def line(d, speed, classes, parked, gap, band):
+        classes = {c: w for c, w in classes.items() if fits(c, band, parked, speed == 0)}
+        if classes:
+            actors.extend(_actor_line(rng, d, speed, classes, parked, _actor_span(ego_speed, duration, speed), gap))
 
-    ego_lane = _actor_line(rng, roads.EGO_LANE, ego_speed, LANE_CLASSES, False,
-                           _actor_span(ego_speed, duration, ego_speed), (10.0, 40.0))
+    lanes = section.lane_centres()
+    ego_classes = {c: w for c, w in plan.lane_classes.items() if fits(c, section.lane_width, False, False)}
+    ego_lane = _actor_line(rng, plan.ego_lane, ego_speed, ego_classes, False,
+                           _actor_span(ego_speed, duration, ego_speed), gaps["ego_lane"])
     actors.extend(a for a in ego_lane if abs(a.s0) > EGO_CLEARANCE + 0.5 * a.size[1])
-    line(-5.25, 0.0 if rng.random() < 0.2 else ego_speed * rng.uniform(0.5, 1.3), LANE_CLASSES, False, (6.0, 30.0))
-    for d in (1.75, 5.25):
-        line(d, -rng.uniform(4.0, 12.0), LANE_CLASSES, False, (6.0, 35.0))
+    for d in (-c for c in lanes if -c != plan.ego_lane):
+        line(d, 0.0 if rng.random() < 0.2 else ego_speed * rng.uniform(0.5, 1.3), plan.lane_classes, False,
+             gaps["lane"], section.lane_width)
+    for d in lanes:
+        line(d, -rng.uniform(4.0, 12.0), plan.lane_classes, False, gaps["oncoming"], section.lane_width)
+    walks = [section.shoulder_out + (n + 0.5) * WALK_LINE for n in range(int(section.sidewalk // WALK_LINE))]
     for side in (-1.0, 1.0):
-        line(side * 8.75, 0.0, SHOULDER_CLASSES, True, (2.0, 18.0))
-        for d in (11.25, 12.75):
+        if gaps["shoulder"] is not None and section.shoulder > 0:
+            line(side * (section.road_half + 0.5 * section.shoulder), 0.0, plan.shoulder_classes, True,
+                 gaps["shoulder"], section.shoulder)
+        for d in walks:
             speed = 0.0 if rng.random() < 0.3 else float(rng.choice([-1, 1]) * rng.uniform(0.8, 1.6))
-            line(side * d, speed, SIDEWALK_CLASSES, False, (4.0, 30.0))
+            line(side * d, speed, plan.sidewalk_classes, False, gaps["sidewalk"], WALK_LINE)
     return actors
 
 
@@ -191,14 +227,15 @@ def _along(road: roads.Road, length: float, d_far: float) -> float:
     return length / min(1.0, 1.0 - road.curvature * d_far)
 
 
-def _verge_item(rng, s: float, side: float, road: roads.Road):
+def _verge_item(rng, s: float, side: float, road: roads.Road, kinds: dict):
     """A tree (trunk + crown), a pole or a hedge starting at arc length `s` on one side."""
-    kind = _choose(rng, {"tree": 0.55, "pole": 0.2, "hedge": 0.25})
+    kind = _choose(rng, kinds)
+    out = road.section.sidewalk_out
     green = Material(LABELS["vegetation"], (0.16, 0.34, 0.10), (0.30, 0.42, 0.14), "noise", 0.25, 18.0, new_salt(rng))
     if kind == "tree":
         crown = float(rng.uniform(1.2, 2.2))
         trunk_r, trunk_h = float(rng.uniform(0.2, 0.3)), float(rng.uniform(2.5, 3.5))
-        d = side * (roads.SIDEWALK_OUT + crown + rng.uniform(0.3, 1.5))
+        d = side * (out + crown + rng.uniform(0.3, 1.5))
         extent = _along(road, 2 * crown, d + side * crown)
         x, y = (float(v) for v in road.to_global(s + 0.5 * extent, d))
         bark = Material(LABELS["vegetation"], (0.30, 0.22, 0.14), (0.22, 0.16, 0.10), "noise", 0.1, 25.0, new_salt(rng))
@@ -206,19 +243,20 @@ def _verge_item(rng, s: float, side: float, road: roads.Road):
                   (Sphere((x, y, trunk_h + 0.6 * crown), crown), green)]
         return shapes, extent
     if kind == "pole":
-        x, y = (float(v) for v in road.to_global(s + 0.2, side * 13.9))
+        x, y = (float(v) for v in road.to_global(s + 0.2, side * (out + POLE_OFFSET)))
         metal = Material(LABELS["manmade"], (0.55, 0.56, 0.58), (0.40, 0.41, 0.43), "stripes", 0.5, 50.0, new_salt(rng))
         return [(Cylinder((x, y), 0.2, 0.0, float(rng.uniform(5.0, 8.0))), metal)], 0.4
     length, width, height = rng.uniform(3.0, 8.0), rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.4)
-    d = side * (roads.SIDEWALK_OUT + 0.5 * width + rng.uniform(0.3, 1.0))
+    d = side * (out + 0.5 * width + rng.uniform(0.3, 1.0))
     extent = _along(road, length, d + side * 0.5 * width)
     return [(_upright_box(road, s + 0.5 * extent, d, length, width, height), green)], extent
 
 
-def _building(rng, s: float, side: float, road: roads.Road):
-    """A building of 6 to 30 m with windows, its facade 21 to 29 m from the centreline, starting at arc length `s`."""
-    length, depth, height = rng.uniform(8.0, 30.0), rng.uniform(8.0, 20.0), rng.uniform(6.0, 30.0)
-    setback = 21.0 + rng.uniform(0.0, 8.0)
+def _building(rng, s: float, side: float, road: roads.Road, plan: Side):
+    """A building with windows starting at arc length `s`, of the side's sizes, its facade at the side's
+    distance from the centreline (classic: 6 to 30 m tall, the facade 21 to 29 m out)."""
+    length, depth, height = rng.uniform(*plan.length), rng.uniform(*plan.depth), rng.uniform(*plan.height)
+    setback = plan.facade[0] + rng.uniform(0.0, plan.facade[1])
     extent = _along(road, length, side * (setback + depth))
     wall = np.asarray(FACADES[rng.integers(len(FACADES))]) * rng.uniform(0.85, 1.1)
     glass = (0.16, 0.20, 0.26)
@@ -234,13 +272,19 @@ def _upright_box(road: roads.Road, s: float, d: float, length: float, width: flo
     return Box((float(x), float(y), 0.5 * height), (0.5 * length, 0.5 * width, 0.5 * height), float(road.heading(s)))
 
 
-def make_statics(rng: np.random.Generator, road: roads.Road, path_length: float) -> list[tuple[object, Material]]:
-    """Verges (trees, poles, hedges) and buildings on both sides over the ego's path +- STATIC_RANGE."""
+def make_statics(rng: np.random.Generator, road: roads.Road, path_length: float, plan: StreetPlan = CLASSIC_PLAN):
+    """Verges (trees, poles, hedges) and buildings on both sides over the ego's path +- STATIC_RANGE: (statics
+    as (shape, material) pairs, screens: the buildings with their side, as World keeps them)."""
     lo, hi = -STATIC_RANGE, path_length + STATIC_RANGE
-    statics = []
-    for side in (-1.0, 1.0):
-        for items in _line(rng, lo, hi, (1.0, 8.0), lambda s: _verge_item(rng, s, side, road)):
-            statics.extend(items)
-        for items in _line(rng, lo, hi, (2.0, 12.0), lambda s: _building(rng, s, side, road)):
-            statics.extend(items)
-    return statics
+    statics, screens = [], []
+    for side, plan_side in zip((-1.0, 1.0), plan.sides):
+        if plan_side.verge_gap is not None:
+            verge = _line(rng, lo, hi, plan_side.verge_gap,
+                          lambda s: _verge_item(rng, s, side, road, plan_side.verge_kinds))
+            for items in verge:
+                statics.extend(items)
+        if plan_side.building_gap is not None:
+            for items in _line(rng, lo, hi, plan_side.building_gap, lambda s: _building(rng, s, side, road, plan_side)):
+                statics.extend(items)
+                screens.extend((shape, side) for shape, _ in items)
+    return statics, screens

@@ -1,7 +1,8 @@
 """One synthetic scene: a road, its world, the ego's drive along it, the rig and every sensor's timestamps.
 
-A scene is rebuilt exactly from (seed, index, samples): `SyntheticScene(seed, index, samples)` draws everything
-from `numpy.random.default_rng([seed, index])`, so a written dataset can be re-rendered, e.g. for exact depth.
+A scene is rebuilt exactly from (seed, index, samples, world): `SyntheticScene(seed, index, samples, world=...)`
+draws its street plan from the world preset (worlds.py) and everything else from
+`numpy.random.default_rng([seed, index])`, so a written dataset can be re-rendered, e.g. for exact depth.
 
 Time. Keyframe k's LiDAR fires at `lidar_us[k]` (about 0.5 s apart) and its cameras tens of milliseconds earlier
 (rig.FIRING_OFFSETS_US). The ego moves continuously (each sensor sees it from its own pose), while the rest of the
@@ -23,10 +24,11 @@ from functools import lru_cache
 import numpy as np
 
 from sqs.data.geometry import invert
-from sqs.data.synthetic import layout, rig as rigs
+from sqs.data.synthetic import layout, occupancy_labels, rig as rigs
 from sqs.data.synthetic import road as roads
 from sqs.data.synthetic.raycast import Hits, camera_select, cast, groups, lidar_select, points_select
 from sqs.data.synthetic.shading import albedo, camera_pixels, ground_albedo, lidar_intensity
+from sqs.data.synthetic.worlds import street_plan
 
 KEYFRAME_INTERVAL_US = 500_000
 ANNOTATION_RANGE = 60.0  # metres from the ego (xy) within which actors are annotated
@@ -37,21 +39,25 @@ RAY_CACHE = 8  # camera ray grids kept per scene (the six cameras and a couple o
 
 
 class SyntheticScene:
-    """The scene `index` of the dataset of `seed`, with `samples` keyframes, rendered at `image_size` (H, W)."""
+    """The scene `index` of the dataset of `seed`, with `samples` keyframes, rendered at `image_size` (H, W), in
+    the world preset `world` (worlds.WORLDS)."""
 
-    def __init__(self, seed: int, index: int, samples: int, image_size: tuple[int, int] = rigs.NOMINAL_SIZE):
+    def __init__(self, seed: int, index: int, samples: int, image_size: tuple[int, int] = rigs.NOMINAL_SIZE,
+                 world: str = "classic"):
         if samples < 1:
             raise ValueError(f"a scene needs at least one keyframe, got samples={samples}")
         self.seed, self.index, self.samples = seed, index, samples
         self.image_size = tuple(int(v) for v in image_size)
+        self.plan = street_plan(world, seed, index)
         rng = np.random.default_rng([seed, index])
         self.rig = rigs.make_rig(rng, self.image_size)
         self.ego_speed = float(rng.uniform(5.0, 10.0))  # m/s
         self.duration = (samples - 1) * KEYFRAME_INTERVAL_US * 1e-6 + 0.1  # seconds, with the last keyframe's slack
         path = self.ego_speed * self.duration
         self.road = self._make_road(rng, path)
-        self.world = layout.World(self.road, layout.make_statics(rng, self.road, path),
-                                  layout.make_actors(rng, self.ego_speed, self.duration), layout.new_salt(rng))
+        statics, screens = layout.make_statics(rng, self.road, path, self.plan)
+        self.world = layout.World(self.road, statics, layout.make_actors(rng, self.ego_speed, self.duration, self.plan),
+                                  layout.new_salt(rng), screens)
         self.lidar_us, self.sensor_us = self._make_timestamps(rng)
         azimuth, elevation = rng.uniform(0, 2 * np.pi), np.deg2rad(rng.uniform(30.0, 60.0))
         self.sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
@@ -68,15 +74,18 @@ class SyntheticScene:
     # --- construction -------------------------------------------------------------------------------------------
 
     def _make_road(self, rng: np.random.Generator, path: float) -> roads.Road:
-        """A gentle arc; it starts where the map mask of its drivable band lies at small positive coordinates."""
+        """An arc of a radius in the plan's range (classic: a gentle one, 150 to 600+ m), of the plan's
+        cross-section; it starts where the map mask of its drivable band lies at small positive coordinates."""
         reach = path + layout.STATIC_RANGE + 12.0 * self.duration + layout.ACTOR_RANGE
         shortest = max(MIN_RADIUS, reach / 2.5)  # keeps every s well within half a circle
-        radius = rng.uniform(shortest, max(600.0, 2 * shortest)) * rng.choice([-1.0, 1.0])
-        draft = roads.Road((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), float(1.0 / radius))
+        lo, hi = self.plan.radius
+        radius = rng.uniform(max(lo, shortest), max(hi, 2 * shortest)) * rng.choice([-1.0, 1.0])
+        section = self.plan.section
+        draft = roads.Road((0.0, 0.0), float(rng.uniform(-np.pi, np.pi)), float(1.0 / radius), section)
         s = np.linspace(*self.map_s_range(path), 256)
-        band = np.concatenate([draft.to_global(s, -roads.ROAD_HALF), draft.to_global(s, roads.ROAD_HALF)])
+        band = np.concatenate([draft.to_global(s, -section.road_half), draft.to_global(s, section.road_half)])
         start = -band.min(axis=0) + rng.uniform(20.0, 80.0, 2)
-        return roads.Road((float(start[0]), float(start[1])), draft.start_heading, draft.curvature)
+        return roads.Road((float(start[0]), float(start[1])), draft.start_heading, draft.curvature, section)
 
     @staticmethod
     def map_s_range(path: float) -> tuple[float, float]:
@@ -103,7 +112,7 @@ class SyntheticScene:
     def ego_pose(self, timestamp_us: int) -> np.ndarray:
         """(4, 4) ego -> global at a timestamp: the ego drives in its lane at constant speed, z = 0."""
         s = self.ego_speed * self.seconds(timestamp_us)
-        x, y = self.road.to_global(s, roads.EGO_LANE)
+        x, y = self.road.to_global(s, self.plan.ego_lane)
         yaw = float(self.road.heading(s))
         c, si = np.cos(yaw), np.sin(yaw)
         T = np.eye(4)
@@ -232,6 +241,14 @@ class SyntheticScene:
         xyz = rays.transpose(0, 2, 1)[:, keep].astype(np.float64) * hits.t.T[keep]
         points = np.stack([xyz[0], xyz[1], xyz[2], intensity.T[keep], ring.T[keep]], axis=1)
         return points.astype(np.float32), hits.shape.T[keep].astype(np.int64)
+
+    def occupancy(self, k: int) -> np.ndarray:
+        """(N, 4) int64 [i, j, k, label] SurroundOcc occupancy of keyframe k in its LiDAR frame, by the world's
+        label rule (occupancy_labels.py); needs no rendering."""
+        shapes, materials, _ = self.shapes(k)
+        return occupancy_labels.voxelise(shapes[1:], [m.label for m in materials[1:]], self.road,
+                                         self.sensor2global(k, rigs.LIDAR), surfaces=self.plan.surfaces,
+                                         screens=self.world.screens)
 
     # --- annotations ----------------------------------------------------------------------------------------------
 

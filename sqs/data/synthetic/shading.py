@@ -94,7 +94,7 @@ def ground_albedo(road: roads.Road, points: np.ndarray, salt: int) -> tuple[np.n
     (float32 global coordinates resolve 0.1 mm at a kilometre, plenty for texture.)
     """
     s, d = road.to_road(points[0], points[1])
-    label = roads.ground_label(d)
+    label = road.section.ground_label(d)
     blotch = hash01(_cells(points, 0.6), salt)
     colour = np.empty((3, points.shape[1]), dtype=np.float32)
     refl = np.empty(points.shape[1], dtype=np.float32)
@@ -102,7 +102,7 @@ def ground_albedo(road: roads.Road, points: np.ndarray, salt: int) -> tuple[np.n
     asphalt = label == roads.LABELS["driveable_surface"]
     colour[:, asphalt] = (0.25 + 0.07 * blotch[asphalt]) * _rgb(1.0, 1.0, 1.03)
     refl[asphalt] = 8.0
-    white, yellow = roads.paint(s, d)
+    white, yellow = road.section.paint(s, d)
     colour[:, white & asphalt] = _rgb(0.86, 0.86, 0.84)
     colour[:, yellow & asphalt] = _rgb(0.86, 0.70, 0.22)
     refl[(white | yellow) & asphalt] = 90.0

@@ -27,8 +27,8 @@ def _params(root: str) -> dict:
 
 
 @lru_cache(maxsize=2)  # a scene holds its cameras' ray grids, ~140 MB at 1600 x 900
-def _scene(seed: int, index: int, samples: int, image_size: tuple[int, int]) -> SyntheticScene:
-    return SyntheticScene(seed, index, samples, image_size)
+def _scene(seed: int, index: int, samples: int, image_size: tuple[int, int], world: str) -> SyntheticScene:
+    return SyntheticScene(seed, index, samples, image_size, world)
 
 
 def load_scene(root: str | os.PathLike, sample: str) -> tuple[SyntheticScene, int]:
@@ -37,7 +37,8 @@ def load_scene(root: str | os.PathLike, sample: str) -> tuple[SyntheticScene, in
     for index in range(p["scenes"]):
         for k in range(p["samples_per_scene"]):
             if sample_token(p["seed"], index, k) == sample:
-                return _scene(p["seed"], index, p["samples_per_scene"], tuple(p["image_size"])), k
+                world = p.get("world", "classic")  # written only when not classic
+                return _scene(p["seed"], index, p["samples_per_scene"], tuple(p["image_size"]), world), k
     raise KeyError(f"{root}: sample token {sample!r} is not one of this synthetic dataset's keyframes")
 
 
