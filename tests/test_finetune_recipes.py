@@ -48,8 +48,8 @@ def test_every_pipelines_fine_tuning_keeps_the_ratio(path):
     nodes = [n for n in graph.nodes.values() if n.kind in FINETUNE_KINDS]
     for node in nodes:
         p = node.params
-        assert p["backbone_lr_mult"] == expected(p["preset"]), (path.name, node.name)
-        assert p["lr"] == pytest.approx(paper_lr(p["batch_size"]), rel=1e-12), (path.name, node.name)
+        assert p["backbone_lr_mult"] == expected(p["preset"]), (path.name, node.id)
+        assert p["lr"] == pytest.approx(paper_lr(p["batch_size"]), rel=1e-12), (path.name, node.id)
 
 
 def _backbone_lrs(model, cfg, step: int) -> tuple[set[float], set[float], int]:

@@ -143,7 +143,7 @@ def test_gradients_reach_the_backbone_the_anchors_and_every_layer():
 def test_presets():
     paper, demo = PRESETS["paper"], PRESETS["demo"]
     assert (paper.depth, paper.num_gaussians, paper.embed_dims, paper.num_layers) == (101, 25_600, 128, 2)
-    assert paper.fpn_strides == (4, 8, 16, 32) and paper.image_size == (864, 1600)
+    assert paper.fpn_strides == (8, 16, 32, 64) and paper.image_size == (864, 1600)  # GaussianFormer's FPN
     assert paper.backbone_norm == "frozen" and paper.frozen_stages == 1
     assert demo.depth == 18 and 2_000 <= demo.num_gaussians <= 4_000 and demo.image_size == (256, 704)
     model = SQSPretrainer(demo)

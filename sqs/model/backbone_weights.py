@@ -203,10 +203,10 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
 
 def neck_meta(fpn: FPN, in_channels: Sequence[int]) -> dict:
     """mmdet's FPN arguments that build this FPN (mmdet/models/necks/fpn.py)."""
-    extras = len(fpn.extra_convs)
+    convs = len(fpn.extra_convs)  # 0 for an FPN that max-pools its extra levels, or has none
     return {"type": "FPN", "in_channels": list(in_channels), "out_channels": fpn.fpn_convs[0].out_channels,
             "start_level": fpn.first, "num_outs": len(fpn.strides),
-            "add_extra_convs": "on_output" if extras else False, "relu_before_extra_convs": bool(extras),
+            "add_extra_convs": "on_output" if convs else False, "relu_before_extra_convs": bool(convs),
             "strides": list(fpn.strides)}  # fmt: skip
 
 

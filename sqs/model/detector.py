@@ -84,7 +84,7 @@ class SparseBEVDetector(ImageEncoder):
 
     def __init__(self, cfg: DetectorConfig):
         super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages,
-                         grad_checkpoint=cfg.grad_checkpoint)
+                         grad_checkpoint=cfg.grad_checkpoint, fpn_extra=cfg.fpn_extra)
         self.cfg = cfg
         self.init_boxes = nn.Parameter(grid_query_code(cfg.num_queries))  # (Q, 10) query code, learnable
         self.label_enc = nn.Embedding(cfg.num_classes + 1, cfg.embed_dims - 1)  # last row: "no class" content

@@ -16,7 +16,9 @@ class DetectorConfig:
     """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
     (`configs/r50_nuimg_704x256.py`).
 
-    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels);
+    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels, or 5 for
+        R101) and fpn_extra, how levels past stride 32 are made ("conv", or SparseBEV R101's "pool":
+        sqs/model/fpn.py);
         grad_checkpoint recomputes each residual block in backward (SparseBEV's `with_cp`: 8 frames x 6 cameras
         of backbone activations would not fit a GPU at batch 1 otherwise).
     Queries and decoder:
@@ -37,6 +39,7 @@ class DetectorConfig:
     backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
     frozen_stages: Annotated[int, NON_NEGATIVE] = 1
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
+    fpn_extra: Annotated[str, OneOf(("conv", "pool"))] = "conv"  # sqs.model.fpn.EXTRA_LEVELS
     embed_dims: Annotated[int, POSITIVE] = 256
     num_queries: Annotated[int, POSITIVE] = 900
     num_layers: Annotated[int, POSITIVE] = 6
@@ -73,18 +76,21 @@ class DetectorConfig:
 
 PRESETS: dict[str, DetectorConfig] = {
     "paper": DetectorConfig(),
-    # SparseBEV R101 1408 x 512 (the paper's second row) with its 5 FPN levels; the fifth comes from this FPN's
-    # stride-2 extra conv where mmdet's FPN (no extra convs) max-pools the stride-32 output.
-    "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), image_size=(512, 1408)),
+    # SparseBEV R101 1408 x 512 (the paper's second row, configs/r101_nuimg_1408x512.py) with its 5 FPN levels:
+    # mmdet's FPN with `num_outs=5` and no extra convs, so the fifth is max_pool2d(P5, 1, stride=2), no weights.
+    "paper_r101": DetectorConfig(depth=101, fpn_strides=(4, 8, 16, 32, 64), fpn_extra="pool",
+                                 image_size=(512, 1408)),
     # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps. Its backbone
     # is the demo pre-training's (trained BatchNorm, nothing frozen), so the scratch branch trains every layer the
     # SQS branch loads, rather than keeping a random stem and layer1 frozen.
-    "demo": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=128, num_queries=400, num_layers=3, mixing_out_points=32,
-                           ffn_dims=256, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
+    "demo": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=128, num_queries=400,
+                           num_layers=3, mixing_out_points=32, ffn_dims=256,
+                           pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
     # Tests and the smoke pipeline: tiny everything, the demo's backbone options.
-    "tiny": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=32, num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8,
-                           ffn_dims=64, pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
+    "tiny": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=32, num_queries=64,
+                           num_layers=2, num_heads=4, mixing_out_points=8, ffn_dims=64,
+                           pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
                            denoising_groups=2, image_size=(64, 176),
                            interaction=InteractionConfig(k=8, num_heads=4, shared=True, param_dims=14)),

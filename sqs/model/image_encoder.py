@@ -25,17 +25,17 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 class ImageEncoder(nn.Module):
     """backbone (ResNet of `depth`, `backbone_norm`, `frozen_stages`, `backbone_style`, `grad_checkpoint`,
-    `dcn_stages`, `deform_groups`; see sqs/model/backbone.py) and fpn (`embed_dims` wide at `fpn_strides`;
-    sqs/model/fpn.py), with the ImageNet
+    `dcn_stages`, `deform_groups`; see sqs/model/backbone.py) and fpn (`embed_dims` wide at `fpn_strides`, its
+    levels past stride 32 made by `fpn_extra`, "conv" or "pool"; sqs/model/fpn.py), with the ImageNet
     normalisation of uint8 or [0, 1] RGB images in front."""
 
     def __init__(self, depth: int, embed_dims: int, fpn_strides: Sequence[int], backbone_norm: str = "frozen",
                  frozen_stages: int = 1, backbone_style: str = "pytorch", grad_checkpoint: bool = False,
-                 dcn_stages: Sequence[bool] = NO_DCN, deform_groups: int = 1):  # fmt: skip
+                 dcn_stages: Sequence[bool] = NO_DCN, deform_groups: int = 1, fpn_extra: str = "conv"):  # fmt: skip
         super().__init__()
         self.backbone = ResNet(depth, backbone_norm, frozen_stages, backbone_style, grad_checkpoint,
                                tuple(dcn_stages), deform_groups)  # fmt: skip
-        self.fpn = FPN(self.backbone.out_channels, embed_dims, fpn_strides)
+        self.fpn = FPN(self.backbone.out_channels, embed_dims, fpn_strides, fpn_extra)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -57,7 +57,7 @@ class OccupancyConfig:
 
 
 # "paper": GaussianFormer-25600 (4 decoder layers, 25,600 Gaussians of 0.08-0.64 m, D = 128) on the paper's
-# image encoder (ResNet-101, FPN strides 4-32), so the paper preset's pre-trained backbone loads as it is;
+# image encoder (ResNet-101, FPN strides 8-64), so the paper preset's pre-trained backbone loads as it is;
 # "demo": the demo pre-training network's encoder and decoder sizes.
 OCCUPANCY_PRESETS: dict[str, OccupancyConfig] = {
     "paper": OccupancyConfig(),

@@ -7,7 +7,7 @@ rendered into the cameras for the reconstruction loss (sqs/train/reconstruction_
 sample's LiDAR frame.
 
 Configuration is plain data (`ModelConfig`, sqs/model/pretrainer_config.py, with `PRESETS`, the two named ones):
-- "paper": ResNet-101, K = 25,600, D = 128, 2 layers, FPN strides 4/8/16/32, 864 x 1600 input;
+- "paper": ResNet-101, K = 25,600, D = 128, 2 layers, FPN strides 8/16/32/64 (GaussianFormer's), 864 x 1600 input;
 - "demo": ResNet-18, K = 3,000, D = 64, 2 layers, 256 x 704 input, trainable BatchNorm (no pre-trained
   weights are assumed), larger Gaussians (0.1-2 m) so a few thousand of them cover the images.
 """

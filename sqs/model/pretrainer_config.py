@@ -87,9 +87,10 @@ class ModelConfig:
 
 
 # The paper's image encoder: FCOS3D's ResNet-101-DCN (caffe style, DCNv2 in stages 3 and 4), its BatchNorm and
-# stem + stage 1 frozen (GaussianFormer's config/_base_/model.py, docs/reference-model.md §2.1).
+# stem + stage 1 frozen, and GaussianFormer's FPN (start_level=1, one on_output extra conv: strides 8-64)
+# (GaussianFormer's config/_base_/model.py, docs/reference-model.md §2.1; sqs.model.fpn.GAUSSIANFORMER_STRIDES).
 PAPER_BACKBONE = {"depth": 101, "backbone_norm": "frozen", "frozen_stages": 1, "backbone_style": "caffe",
-                  "dcn_stages": (False, False, True, True)}
+                  "dcn_stages": (False, False, True, True), "fpn_strides": (8, 16, 32, 64)}
 
 PRESETS: dict[str, ModelConfig] = {
     "paper": ModelConfig(**PAPER_BACKBONE),

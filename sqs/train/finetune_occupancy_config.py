@@ -13,8 +13,8 @@ from sqs.pipeline.config import POSITIVE
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
 from sqs.train.photometric_config import PhotometricConfig
-from sqs.train.recipe import (FCOS3D_WEIGHTS, PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR, TORCHVISION_WEIGHTS,
-                              Recipe, lr_for_batch, resolve_preset)
+from sqs.train.recipe import (FCOS3D_WEIGHTS, PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR,
+                              TORCHVISION_WEIGHTS, Recipe, lr_for_batch, resolve_preset)
 
 # The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
 LAYOUT = {"has_color": False, "num_semantics": 16, "sh_degree": None}  # 16: NUM_SEMANTIC_CLASSES
@@ -69,8 +69,9 @@ _PAPER = dict(
 )  # fmt: skip
 PRESETS.update({
     # GaussianFormer-25600's recipe (4 decoder layers, 25,600 Gaussians of 0.08-0.64 m, D = 128) on the paper's
-    # image encoder (FCOS3D's ResNet-101-DCN, caffe style; FPN strides 4-32), so the paper pre-training's backbone
-    # loads as it is; batch 8 over the GPUs (1 per GPU in its config); GaussianFormer's photometric distortion.
+    # image encoder (FCOS3D's ResNet-101-DCN, caffe style; GaussianFormer's FPN, strides 8-64), so the paper
+    # pre-training's backbone and FPN load as they are; batch 8 over the GPUs (1 per GPU in its config);
+    # GaussianFormer's photometric distortion.
     # Backbone checkpointing and chunked sampling (GaussianFormer's with_cp): without them a step keeps 25 GiB for
     # backward, over a 24 GB GPU; with them 13 GiB (bench/memory.py, docs/scale.md).
     "paper": OccupancyFinetuneConfig(preset="paper", model=ModelConfig(num_layers=4, **PAPER_BACKBONE, **LAYOUT,
