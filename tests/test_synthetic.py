@@ -7,6 +7,7 @@ with a few lines of our own, following the devkit's conventions.
 import hashlib
 import json
 import re
+import typing
 from pathlib import Path
 
 import cv2
@@ -14,7 +15,10 @@ import numpy as np
 import pytest
 
 from sqs.data.synthetic import SyntheticScene, load_scene, raycast_depth, raycast_depth_at, write_dataset
+from sqs.data.synthetic import occupancy_labels
 from sqs.data.synthetic.classes import LABELS, OBJECTS
+from sqs.data.synthetic.dataset import PARAMS_FILE
+from sqs.data.synthetic.worlds import CLASSIC_PLAN, WORLDS, street_plan
 
 VERSION = "v1.0-mini"
 SIZE = (180, 320)  # (H, W): small, so the tests run in seconds
@@ -93,10 +97,11 @@ def in_box(points: np.ndarray, ann: dict, margin=0.01, ground=0.001) -> np.ndarr
             & (local[:, 2] > -h / 2 + ground) & (local[:, 2] <= h / 2 + margin))
 
 
-@pytest.fixture(scope="module")
-def db(tmp_path_factory) -> DB:
-    root = tmp_path_factory.mktemp("synth")
-    summary = write_dataset(root, scenes=2, samples_per_scene=3, seed=3, image_size=SIZE, version=VERSION)
+@pytest.fixture(scope="module", params=["classic", "varied"])
+def db(request, tmp_path_factory) -> DB:
+    root = tmp_path_factory.mktemp(f"synth-{request.param}")
+    summary = write_dataset(root, scenes=2, samples_per_scene=3, seed=3, image_size=SIZE, version=VERSION,
+                            world=request.param)
     assert summary["keyframes"] == 6 and summary["tables"]["sample"] == 6
     json.dumps(summary)  # JSON-able
     return DB(root)
@@ -322,7 +327,10 @@ def test_unknown_sample_token_is_named(db):
 
 
 def test_occupancy_holds_the_boxes_and_the_ground(db):
+    """Classic: each box's centre voxel holds its class. Varied (surfaces, as SurroundOcc's labels): its class is
+    in its centre column (the roof), and the labels are the filled ones less the interiors (test below)."""
     label_of = {name: label for name, (label, _) in OBJECTS.items()}
+    surfaces = _world(db) == "varied"
     checked = 0
     for sample in db.rows["sample"]:
         lidar_sd = db.data[sample["token"]]["LIDAR_TOP"]
@@ -340,15 +348,61 @@ def test_occupancy_holds_the_boxes_and_the_ground(db):
             index = np.floor((centre - [-50, -50, -5]) / 0.5).astype(int)
             if (index >= 0).all() and (index < [200, 200, 16]).all():
                 category = db.t["category"][db.t["instance"][ann["instance_token"]]["category_token"]]["name"]
-                assert grid[tuple(index)] == label_of[category], (category, ann["token"])
+                if surfaces:
+                    assert label_of[category] in grid[index[0], index[1]], (category, ann["token"])
+                else:
+                    assert grid[tuple(index)] == label_of[category], (category, ann["token"])
                 checked += 1
         # Under the ego (the LiDAR 1.84 m above the road): driveable surface where the plane z = 0 crosses the column.
         R, t = lidar2global[:3, :3], lidar2global[:3, 3]
         ground_z = -(R[2, 0] * 0.25 + R[2, 1] * 0.25 + t[2]) / R[2, 2]
         assert -1.95 < ground_z < -1.75
         assert grid[100, 100, int(np.floor((ground_z + 5) / 0.5))] == LABELS["driveable_surface"]
-        assert (grid == LABELS["manmade"]).sum() > 1000 and (grid == LABELS["vegetation"]).sum() > 50
+        assert (grid == LABELS["manmade"]).sum() > 1000
+        if not surfaces:  # a varied street may have no verge on either side
+            assert (grid == LABELS["vegetation"]).sum() > 50
     assert checked > 50
+
+
+def _world(db: DB) -> str:
+    return json.loads((db.root / PARAMS_FILE).read_text()).get("world", "classic")
+
+
+def _grid(voxels: np.ndarray) -> np.ndarray:
+    """(200, 200, 16) uint8 labels of an (N, 4) occupancy file, 0 empty: as ingest stores them."""
+    grid = np.zeros((200, 200, 16), dtype=np.uint8)
+    grid[tuple(voxels[:, :3].T)] = voxels[:, 3]
+    return grid
+
+
+def test_surface_labels_are_the_filled_ones_without_interiors(db):
+    """Under SurroundOcc's rule every labelled voxel is one the filled rule labels the same, no voxel inside a
+    building (all six face neighbours building in the filled grid) is labelled, and the ground behind
+    buildings is not; the classic world keeps the filled labels."""
+    for sample in db.rows["sample"][::2]:
+        scene, k = load_scene(db.root, sample["token"])
+        shapes, materials, _ = scene.shapes(k)
+        filled = _grid(occupancy_labels.voxelise(shapes[1:], [m.label for m in materials[1:]], scene.road,
+                                                 scene.sensor2global(k, "LIDAR_TOP")))
+        written = _grid(np.load(db.root / "surroundocc" / "samples"
+                                / (Path(db.data[sample["token"]]["LIDAR_TOP"]["filename"]).name + ".npy")))
+        if _world(db) == "classic":
+            assert (written == filled).all()
+            continue
+        labelled = written > 0
+        assert (written[labelled] == filled[labelled]).all()
+        building = filled == LABELS["manmade"]
+        inner = building[1:-1, 1:-1, 1:-1].copy()
+        for axis in range(3):
+            for step in (slice(0, -2), slice(2, None)):
+                neighbour = [slice(1, -1)] * 3
+                neighbour[axis] = step
+                inner &= building[tuple(neighbour)]
+        assert inner.sum() > 1000  # the buildings have insides to leave out
+        assert not labelled[1:-1, 1:-1, 1:-1][inner].any()
+        ground = [LABELS[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")]
+        assert 0.3 * np.isin(filled, ground).sum() < np.isin(written, ground).sum() < np.isin(filled, ground).sum()
+        assert labelled.sum() < 0.5 * (filled > 0).sum()
 
 
 def test_cameras_fire_around_the_lidar_while_the_ego_moves(db):
@@ -419,10 +473,86 @@ def test_same_seed_same_bytes(tmp_path):
 
 
 def test_val_scenes_are_the_last_scenes(tmp_path):
-    from sqs.data.synthetic.dataset import PARAMS_FILE
-
     summary = write_dataset(tmp_path / "a", scenes=3, samples_per_scene=1, seed=7, image_size=(45, 80), val_scenes=2)
     assert summary["splits"] == {"train": ["scene-0001"], "val": ["scene-0002", "scene-0003"]}
     assert json.loads((tmp_path / "a" / PARAMS_FILE).read_text())["val_scenes"] == 2
     with pytest.raises(ValueError, match="val_scenes=3"):
         write_dataset(tmp_path / "b", scenes=3, samples_per_scene=1, image_size=(45, 80), val_scenes=3)
+
+
+def _cross_section(voxels: np.ndarray) -> np.ndarray:
+    """(100,) the ground label most often met across the ego (LiDAR x from -25 to 25 m, |y| < 5 m), per 0.5 m of x;
+    0 where no ground is labelled there. The LiDAR's x points right, across the road."""
+    ground = np.isin(voxels[:, 3], [LABELS[n] for n in ("driveable_surface", "other_flat", "sidewalk", "terrain")])
+    near = voxels[ground & (np.abs(voxels[:, 1] - 99.5) < 10)]
+    profile = np.zeros(100, dtype=np.int64)
+    for n, i in enumerate(range(50, 150)):
+        labels = near[near[:, 0] == i, 3]
+        profile[n] = np.bincount(labels).argmax() if len(labels) else 0
+    return profile
+
+
+def test_varied_world_draws_each_scene_its_own_street():
+    """Scene 0 of seeds 0 and 1. Classic: one street, so the road's cross-section across the ego agrees over 94 %
+    of its 50 m (cars on the road and the curve make the rest) and buildings stand in the same strips (their
+    columns' IoU 0.26). Varied: 78 % (a 6.5 m and a 7.5 m road, other shoulders and sidewalks) and 0.02."""
+    assert all(street_plan("classic", seed, index) is CLASSIC_PLAN for seed in (0, 1) for index in (0, 3))
+    assert street_plan("varied", 0, 0) == street_plan("varied", 0, 0) != street_plan("varied", 1, 0)
+    assert street_plan("varied", 0, 0) != street_plan("varied", 0, 1)
+    measured = {}
+    for world in WORLDS:
+        occupancy = [SyntheticScene(seed, 0, 1, (18, 32), world).occupancy(0) for seed in (0, 1)]
+        profiles = [_cross_section(v) for v in occupancy]
+        buildings = [(_grid(v) == LABELS["manmade"]).any(axis=2) for v in occupancy]
+        measured[world] = ((profiles[0] == profiles[1]).mean(),
+                           (buildings[0] & buildings[1]).sum() / (buildings[0] | buildings[1]).sum())
+    assert measured["classic"][0] > 0.9 and measured["varied"][0] < 0.85, measured
+    assert measured["classic"][1] > 0.2 and measured["varied"][1] < 0.1, measured
+
+
+def _prior_iou(world: str, ground: bool = True) -> float:
+    """Geometric IoU (%) of the per-voxel frequency prior fitted on scenes 0-2 of seed 0 (one keyframe each)
+    and scored on scene 3; without the ground classes in either when `ground` is False."""
+    from sqs.eval.occupancy_floors import GROUND, LabelCounts, floors
+
+    grids = [_grid(SyntheticScene(0, index, 1, (18, 32), world).occupancy(0)) for index in range(4)]
+    if not ground:
+        grids = [np.where(np.isin(g, GROUND), 0, g).astype(np.uint8) for g in grids]
+    counts = LabelCounts()
+    for grid in grids[:3]:
+        counts.add(grid)
+    return floors(counts, grids[3:])["frequency_prior"]["iou"]
+
+
+def test_frequency_prior_cannot_find_the_varied_world():
+    """Fitted on three scenes and scored on a fourth, the image-blind prior scores 51.8 % IoU in the classic
+    world and 38.9 % in the varied one (measured; at 4 scenes x 4 keyframes, the demo's size: 52.3 and 37.6).
+    What is left of it in the varied world is the ground layer, which the ground-only floor scores too (40.0
+    here): without the ground classes the prior scores 35.2 % in the classic world, where buildings always
+    stand in the same strips, and 0.3 % in the varied one."""
+    classic, varied = _prior_iou("classic"), _prior_iou("varied")
+    assert varied < 45.0 and varied < classic - 10.0, (classic, varied)
+    classic, varied = _prior_iou("classic", ground=False), _prior_iou("varied", ground=False)
+    assert varied < 2.0 and classic > 25.0, (classic, varied)
+
+
+def test_world_is_a_synth_parameter(tmp_path):
+    """`sqs synth --world` and the synth stage's `world` reach the generator, and the params file records a
+    world other than classic (a classic dataset's files stay those written before worlds existed)."""
+    from sqs.cli import main
+    from sqs.pipeline.config import OneOf
+    from sqs.pipeline.stages import SynthParams
+
+    assert SynthParams().world == "classic"
+    checks = typing.get_type_hints(SynthParams, include_extras=True)["world"].__metadata__
+    assert next(c for c in checks if isinstance(c, OneOf)).values == WORLDS
+    args = ["--scenes", "1", "--samples-per-scene", "1", "--image-size", "18x32"]
+    assert main(["synth", "--out", str(tmp_path / "v"), "--world", "varied", *args]) == 0
+    assert main(["synth", "--out", str(tmp_path / "c"), *args]) == 0
+    assert json.loads((tmp_path / "v" / PARAMS_FILE).read_text())["world"] == "varied"
+    assert "world" not in json.loads((tmp_path / "c" / PARAMS_FILE).read_text())
+    with pytest.raises(SystemExit) as done:
+        main(["synth", "--out", str(tmp_path / "x"), "--world", "hilly", *args])
+    assert done.value.code == 2
+    with pytest.raises(ValueError, match="world='hilly'"):
+        write_dataset(tmp_path / "y", scenes=1, samples_per_scene=1, image_size=(18, 32), world="hilly")
