@@ -64,6 +64,7 @@ _PAPER = dict(
     backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
     backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
     loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(),
+    autocast_scope="model", loss_scale="dynamic",
     loss=OccupancyLossConfig(),
     input_size=(864, 1600), photometric=PhotometricConfig(enabled=True),
 )  # fmt: skip
@@ -97,6 +98,7 @@ PRESETS.update({
         clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT, backbone_weights="", **TORCHVISION_WEIGHTS,
         checkpoint_every=100, log_every=1,
         seed=0, flip_prob=0.5, loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", model=_DEMO_NET,
+        autocast_scope="model", loss_scale="dynamic",
         interaction=InteractionConfig(gaussian_dims=64, param_dims=14),
         loss=OccupancyLossConfig(), input_size=(128, 352), photometric=PhotometricConfig(enabled=False),
     ),

@@ -157,9 +157,9 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     step, last = resume(env, model, optimizer, run_log)
     resumed_from = step
     guard = NonFiniteGuard(head.name, cfg.skip_nonfinite, world, device)
-    amp = MixedPrecision(cfg.precision, device)
+    amp = MixedPrecision(cfg.precision, device, loss_scale=cfg.loss_scale, scope=cfg.autocast_scope, world_size=world)
     guard.skipped = int(last.get("nonfinite_steps", 0) or 0)
-    model = env.wrap(model)
+    model = env.wrap(amp.prepare(model))
     model.train()
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
     batches = iter(DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate,
@@ -181,7 +181,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
             raise InjectedFailure(f"{head.name}: fail_at_step={cfg.fail_at_step} on rank {rank} (test hook)")
         amp.unscale(optimizer)
         grad_norm = clip_gradients(model.parameters(), cfg.clip_grad_norm)
-        if amp.overflowed(grad_norm) or guard.check(step, terms, grad_norm, batch["tokens"]):
+        if amp.overflowed(step, terms, grad_norm) or guard.check(step, terms, grad_norm, batch["tokens"]):
             amp.step(optimizer)
         amp.update()
         step += 1

@@ -82,8 +82,12 @@ class Recipe:
         checkpoint's "neck.*", "bbox_head.*"); loading fails unless the unmatched keys are exactly these.
     checkpoint_every, log_every: intervals in steps (the last step always does both).
     seed: model init, data order, flips, dropout. flip_prob: the consistent horizontal flip's probability.
-    precision: "fp32" | "bf16" | "fp16", the autocast of forward and loss on CUDA (sqs/train/mixed_precision.py;
-        fp16 with a loss scaler from 512); on CPU the loop trains in float32 whatever it says.
+    precision: "fp32" | "bf16" | "fp16", the autocast on CUDA (sqs/train/mixed_precision.py; fp16 with a loss
+        scaler at 512); on CPU the loop trains in float32 whatever it says. bf16 is refused on a GPU without it.
+    autocast_scope: "model" (the forward and the loss under autocast) | "encoder" (the image encoder alone, its
+        features handed on in float32: mmcv's fp16 as SparseBEV runs it).
+    loss_scale: fp16's scaler: "static" (512 throughout, mmcv's Fp16OptimizerHook(loss_scale=512.)) | "dynamic"
+        (torch's GradScaler from 512).
     loader_workers: DataLoader processes per worker (0 = load in the training process; results do not change).
     fail_at_step: test hook, 0 = off. The last rank raises InjectedFailure in step `fail_at_step` (after its
         backward pass) on an attempt that did not start from a checkpoint, so with fail_at_step >
@@ -123,6 +127,8 @@ class Recipe:
     fail_at_step: Annotated[int, NON_NEGATIVE] | None = None
     skip_nonfinite: Annotated[int, NON_NEGATIVE] | None = None
     precision: Annotated[str, OneOf(("fp32", "bf16", "fp16"))] | None = None
+    autocast_scope: Annotated[str, OneOf(("model", "encoder"))] | None = None
+    loss_scale: Annotated[str, OneOf(("dynamic", "static"))] | None = None
 
     def total_steps(self, num_samples: int) -> int:
         return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
