@@ -126,3 +126,41 @@ def test_fpn_levels(strides, sizes):
 def test_fpn_rejects_bad_strides():
     with pytest.raises(ValueError, match="strides"):
         FPN((64, 128, 256, 512), 32, (4, 16, 32, 64))
+
+
+def _train_step(net: ResNet) -> None:
+    net.train()
+    torch.manual_seed(1)
+    x = torch.randn(2, 3, 32, 32) * 3 + 1  # statistics far from the initial (0, 1), so an update would show
+    sum(o.square().mean() for o in net(x)).backward()
+    with torch.no_grad():
+        for p in net.parameters():
+            if p.grad is not None:
+                p -= 0.1 * p.grad
+
+
+def _bn_state(net: ResNet, stage: str) -> dict[str, torch.Tensor]:
+    return {k: v.clone() for k, v in net.state_dict().items() if k.startswith(stage) and ".bn" in "." + k}
+
+
+@pytest.mark.parametrize("norm", ["batch_eval", "batch"])
+def test_norm_eval_trains_scale_and_shift_and_keeps_the_running_statistics(norm):
+    """SparseBEV's backbone (norm_cfg requires_grad=True, norm_eval=True, frozen_stages=1): after a training step
+    the running statistics of every BatchNorm are what they were, the affine parameters of stages 2-4 moved and
+    those of the frozen stem and layer1 did not. Plain "batch" (the control) updates its statistics."""
+    torch.manual_seed(0)
+    net = ResNet(18, norm=norm, frozen_stages=1)
+    before = {stage: _bn_state(net, stage) for stage in ("bn1", "layer1", "layer2", "layer4")}
+    _train_step(net)
+    after = {stage: _bn_state(net, stage) for stage in before}
+    assert all(not m.training for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d)) == (norm == "batch_eval")
+    for stage in before:
+        for key, old in before[stage].items():
+            new = after[stage][key]
+            statistic = key.endswith(("running_mean", "running_var", "num_batches_tracked"))
+            frozen = stage in ("bn1", "layer1")
+            if statistic:
+                assert torch.equal(old, new) == (norm == "batch_eval" or frozen), key
+            else:
+                assert torch.equal(old, new) == frozen, key
+    assert any(p.requires_grad for n, p in net.named_parameters() if n.startswith("layer2") and ".bn" in n)

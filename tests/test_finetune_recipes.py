@@ -2,14 +2,17 @@
 paper's ratio of the paper's peak LR scaled to its batch, scratch included, and the optimiser really gives the
 backbone's parameters that LR; a branch that starts from random weights freezes none of them."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
 import torch
 
 from sqs.model.backbone import FrozenBatchNorm2d
+from sqs.model.detector import SparseBEVDetector
 from sqs.pipeline.graph import load
 from sqs.train.finetune_detection import DETECTION
+from sqs.train.finetune_detection_config import PAPER_PRESETS
 from sqs.train.finetune_detection_config import PRESETS as DETECTION_PRESETS
 from sqs.train.finetune_detection_config import DetectionFinetuneConfig
 from sqs.train.finetune_occupancy import OCCUPANCY
@@ -97,3 +100,18 @@ def test_a_detection_branch_from_random_weights_trains_its_whole_backbone(name):
         model, _ = DETECTION.build(DetectionFinetuneConfig(preset=name, mode="scratch"), None)
         assert all(p.requires_grad for p in model.backbone.parameters())
         assert not any(isinstance(m, FrozenBatchNorm2d) for m in model.backbone.modules())
+
+
+def test_the_paper_detection_recipes_train_batchnorm_affine_with_fixed_statistics():
+    """SparseBEV's configs: frozen_stages=1 and BatchNorm with requires_grad=True, norm_eval=True, in both branches
+    (the SQS branch's backbone is the pre-training's, loaded into the same network)."""
+    for name in PAPER_PRESETS:
+        model = DETECTION_PRESETS[name].model
+        assert (model.backbone_norm, model.frozen_stages) == ("batch_eval", 1), name
+    tiny = dataclasses.replace(DETECTION_PRESETS["tiny"].model, backbone_norm="batch_eval", frozen_stages=1)
+    detector = SparseBEVDetector(tiny).train()  # what the loop calls
+    norms = [m for m in detector.backbone.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert norms and not any(m.training for m in norms) and detector.layers[0].training
+    trainable = {n for n, p in detector.backbone.named_parameters() if p.requires_grad}
+    assert "layer2.0.bn1.weight" in trainable
+    assert "layer1.0.bn1.weight" not in trainable and "bn1.weight" not in trainable  # frozen_stages=1

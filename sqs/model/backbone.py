@@ -7,7 +7,10 @@ sqs/model/backbone_weights.py, whose key maps are written out there.
 
 Options, as in GaussianFormer's and SQS's configs (docs/reference-model.md §2.1):
 - `norm="frozen"` replaces every BatchNorm by `FrozenBatchNorm2d` (fixed statistics and affine: mmdet's
-  `norm_cfg=dict(requires_grad=False)` with `norm_eval=True`); `norm="batch"` trains ordinary BatchNorm.
+  `norm_cfg=dict(requires_grad=False)` with `norm_eval=True`); `norm="batch"` trains ordinary BatchNorm;
+  `norm="batch_eval"` trains BatchNorm's scale and shift with the running statistics fixed (every BatchNorm stays
+  in eval mode, also in training: mmdet's `norm_cfg=dict(requires_grad=True)` with `norm_eval=True`, SparseBEV's
+  `configs/r50_nuimg_704x256.py`).
 - `frozen_stages=k` stops gradients into the stem and `layer1..layerk` and keeps their BatchNorm in eval mode.
   0 freezes nothing. (mmdet counts differently: its -1 is our 0, its 0 freezes the stem alone, its k >= 1 is
   our k.)
@@ -40,7 +43,7 @@ ARCHITECTURES = {
     50: ("bottleneck", (3, 4, 6, 3)),
     101: ("bottleneck", (3, 4, 23, 3)),
 }
-NORMS = ("batch", "frozen")
+NORMS = ("batch", "frozen", "batch_eval")
 NO_DCN = (False, False, False, False)
 FCOS3D_DCN = (False, False, True, True)  # mmdet's stage_with_dcn of FCOS3D's / GaussianFormer's R101
 STYLES = ("pytorch", "caffe")
@@ -148,7 +151,8 @@ class ResNet(nn.Module):
 
     Args:
         depth: 18, 34, 50 or 101.
-        norm: "batch" (trained BatchNorm2d) or "frozen" (FrozenBatchNorm2d).
+        norm: "batch" (trained BatchNorm2d), "frozen" (FrozenBatchNorm2d) or "batch_eval" (BatchNorm2d whose
+            affine trains and whose statistics stay fixed: eval mode whatever the model's mode).
         frozen_stages: 0..4; k > 0 freezes the stem and layer1..layerk (no gradients, BatchNorm in eval mode).
         style: "pytorch" (stride on the 3x3 conv) or "caffe" (stride on the first 1x1 conv of a bottleneck).
         dcn_stages: per stage (layer1..4), whether its bottlenecks' 3x3 convs are DCNv2; deform_groups: theirs.
@@ -177,7 +181,7 @@ class ResNet(nn.Module):
         if kind == "basic" and any(dcn_stages):
             raise ValueError(f"dcn_stages: deformable convolutions need a bottleneck ResNet (50 / 101), not {depth}")
         block = BasicBlock if kind == "basic" else Bottleneck
-        self.depth, self.frozen_stages, self.grad_checkpoint = depth, frozen_stages, grad_checkpoint
+        self.depth, self.norm, self.frozen_stages, self.grad_checkpoint = depth, norm, frozen_stages, grad_checkpoint
         self.style, self.dcn_stages = style, dcn_stages
 
         self.conv1 = nn.Conv2d(3, 64, kernel_size=7, stride=2, padding=3, bias=False)
@@ -226,9 +230,14 @@ class ResNet(nn.Module):
 
     def train(self, mode: bool = True) -> ResNet:
         super().train(mode)
-        # Frozen stages keep their BatchNorm statistics fixed, as mmdet's _freeze_stages does.
+        # Frozen stages keep their BatchNorm statistics fixed, as mmdet's _freeze_stages does; with norm_eval
+        # every BatchNorm does (mmdet's ResNet.train), while its weight and bias still get gradients.
         for module in self._frozen_modules():
             module.eval()
+        if mode and self.norm == "batch_eval":
+            for module in self.modules():
+                if isinstance(module, nn.BatchNorm2d):
+                    module.eval()
         return self
 
     def forward(self, images: Tensor) -> list[Tensor]:

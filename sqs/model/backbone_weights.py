@@ -215,7 +215,7 @@ def backbone_meta(backbone: ResNet, norm: str) -> dict:
     dcn = {"type": "DCNv2", "deform_groups": _deform_groups(backbone), "fallback_on_stride": False}
     return {"type": "ResNet", "depth": backbone.depth, "num_stages": 4, "out_indices": [0, 1, 2, 3],
             "style": backbone.style, "frozen_stages": backbone.frozen_stages or -1,
-            "norm_cfg": {"type": "BN", "requires_grad": norm != "frozen"}, "norm_eval": norm == "frozen",
+            "norm_cfg": {"type": "BN", "requires_grad": norm != "frozen"}, "norm_eval": norm != "batch",
             "dcn": dcn if any(backbone.dcn_stages) else None, "stage_with_dcn": list(backbone.dcn_stages)}  # fmt: skip
 
 

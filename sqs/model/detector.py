@@ -26,8 +26,10 @@ Everything 3D is in the sample's LiDAR frame; boxes are SparseBEV's 10-number co
 Configuration is plain data (`DetectorConfig`, sqs/model/detector_config.py, with `PRESETS`, the named ones).
 Frames: `cfg.num_frames` T; with T > 1 the decoder samples every frame with SparseBEV's velocity warp
 (sqs/model/sparsebev.py), and the caller hands in the T frames' images and cameras with their ages (forward).
-Departures from SparseBEV: no GridMask or colour augmentation, no BEV rotation/scale augmentation (flip only, from
-the dataset), FrozenBatchNorm where SparseBEV trains the BatchNorm affine parameters with fixed statistics.
+Training augmentations live outside the network, in the fine-tuning's data (sqs/train/finetune_detection.py):
+SparseBEV's image resize/crop/flip and BEV rotation/scale (sqs/train/detection_augment.py) and its colour
+distortion (sqs/train/photometric.py). The backbone's BatchNorm is SparseBEV's by default (`backbone_norm =
+"batch_eval"`: scale and shift trained, statistics fixed; sqs/model/backbone.py).
 """
 
 from __future__ import annotations

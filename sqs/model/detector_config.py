@@ -16,7 +16,9 @@ class DetectorConfig:
     """Every knob of the detector; defaults are SparseBEV's R50 704 x 256 configuration
     (`configs/r50_nuimg_704x256.py`).
 
-    Image encoder: depth, backbone_norm ("frozen" | "batch"), frozen_stages, fpn_strides (4 levels, or 5 for
+    Image encoder: depth, backbone_norm ("batch_eval": SparseBEV's BatchNorm, scale and shift trained with the
+        statistics fixed (`norm_eval=True`); "frozen": nothing trained; "batch": all trained;
+        sqs/model/backbone.py), frozen_stages (SparseBEV: 1, the stem and layer1), fpn_strides (4 levels, or 5 for
         R101) and fpn_extra, how levels past stride 32 are made ("conv", or SparseBEV R101's "pool":
         sqs/model/fpn.py);
         grad_checkpoint recomputes each residual block in backward (SparseBEV's `with_cp`: 8 frames x 6 cameras
@@ -36,7 +38,7 @@ class DetectorConfig:
     """
 
     depth: Annotated[int, POSITIVE] = 50
-    backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
+    backbone_norm: Annotated[str, OneOf(("batch", "frozen", "batch_eval"))] = "batch_eval"  # backbone.NORMS
     frozen_stages: Annotated[int, NON_NEGATIVE] = 1
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
     fpn_extra: Annotated[str, OneOf(("conv", "pool"))] = "conv"  # sqs.model.fpn.EXTRA_LEVELS
