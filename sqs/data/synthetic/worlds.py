@@ -8,8 +8,9 @@ sides, one density of traffic, parked objects and pedestrians; its occupancy lab
 world the project's recorded results were measured on, and the same seed gives the same bytes as before.
 
 In it a per-voxel frequency prior fitted on a few training scenes scores about half of the val scene's
-geometric IoU without looking at any image: the street is always in the same place. "varied" draws every
-scene's street, so that what is where has to be read from the cameras:
+geometric IoU without looking at any image: the street is always in the same place (docs/synthetic.md has
+the floors of both worlds). "varied" draws every scene's street, so that what is where has to be read from
+the cameras:
 
 - the road: 1-3 lanes per direction of 3.2-3.8 m, a shoulder of 2.4-3.8 m or none, a sidewalk of 1.5-5 m or
   none, a straight, gentle or tight curve, and the ego in any lane of its direction (so the street sits
