@@ -71,9 +71,11 @@ class FrozenBatchNorm2d(nn.Module):
                                       error_msgs)  # fmt: skip
 
     def forward(self, x: Tensor) -> Tensor:
+        # scale and shift computed in the buffers' float32, applied in the input's dtype: float32 buffers would
+        # promote a bfloat16 / float16 activation under autocast back to float32 (twice the memory downstream).
         scale = self.weight * (self.running_var + self.eps).rsqrt()
         shift = self.bias - self.running_mean * scale
-        return x * scale[None, :, None, None] + shift[None, :, None, None]
+        return x * scale.to(x.dtype)[None, :, None, None] + shift.to(x.dtype)[None, :, None, None]
 
     def extra_repr(self) -> str:
         return f"{self.weight.shape[0]}, eps={self.eps}"
