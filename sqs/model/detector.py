@@ -28,8 +28,10 @@ Frames: `cfg.num_frames` T; with T > 1 the decoder samples every frame with Spar
 (sqs/model/sparsebev.py), and the caller hands in the T frames' images and cameras with their ages (forward).
 Training augmentations live outside the network, in the fine-tuning's data (sqs/train/finetune_detection.py):
 SparseBEV's image resize/crop/flip and BEV rotation/scale (sqs/train/detection_augment.py) and its colour
-distortion (sqs/train/photometric.py). The backbone's BatchNorm is SparseBEV's by default (`backbone_norm =
-"batch_eval"`: scale and shift trained, statistics fixed; sqs/model/backbone.py).
+distortion (sqs/train/photometric.py); its GridMask is the network's, on the normalised images in training
+(`grid_mask_prob`, sqs/model/grid_mask.py), as in SparseBEV's `extract_img_feat`. The backbone's BatchNorm is
+SparseBEV's by default (`backbone_norm = "batch_eval"`: scale and shift trained, statistics fixed;
+sqs/model/backbone.py).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from torch import Tensor, nn
 from sqs.model.box_coder import CODE_SIZE, decode_boxes, grid_query_code, to_metric_code, to_query_code
 from sqs.model.deformable import lidar_to_image
 from sqs.model.detector_config import DetectorConfig
+from sqs.model.grid_mask import GridMask
 from sqs.model.image_encoder import ImageEncoder
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
 from sqs.model.sparsebev import SparseBEVLayer
@@ -88,6 +91,8 @@ class SparseBEVDetector(ImageEncoder):
         super().__init__(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages,
                          grad_checkpoint=cfg.grad_checkpoint, fpn_extra=cfg.fpn_extra)
         self.cfg = cfg
+        if cfg.grid_mask_prob > 0:
+            self.image_mask = GridMask(cfg.grid_mask_ratio, cfg.grid_mask_prob)
         self.init_boxes = nn.Parameter(grid_query_code(cfg.num_queries))  # (Q, 10) query code, learnable
         self.label_enc = nn.Embedding(cfg.num_classes + 1, cfg.embed_dims - 1)  # last row: "no class" content
         steps = 1 if cfg.share_layers else cfg.num_layers

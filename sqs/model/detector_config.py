@@ -23,6 +23,8 @@ class DetectorConfig:
         sqs/model/fpn.py);
         grad_checkpoint recomputes each residual block in backward (SparseBEV's `with_cp`: 8 frames x 6 cameras
         of backbone activations would not fit a GPU at batch 1 otherwise).
+    GridMask on the normalised training images (sqs/model/grid_mask.py): grid_mask_prob (0.7; 0 = off) and
+        grid_mask_ratio (0.5), SparseBEV's `GridMask(ratio=0.5, prob=0.7)`.
     Queries and decoder:
         embed_dims D (256); num_queries Q (900, a square: a 30 x 30 BEV grid); num_layers (6) and share_layers
         (one set of weights for every step); num_heads and attn_dropout of SASA (8, 0.1); num_groups G and
@@ -42,6 +44,8 @@ class DetectorConfig:
     frozen_stages: Annotated[int, NON_NEGATIVE] = 1
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
     fpn_extra: Annotated[str, OneOf(("conv", "pool"))] = "conv"  # sqs.model.fpn.EXTRA_LEVELS
+    grid_mask_prob: Annotated[float, PROBABILITY] = 0.7
+    grid_mask_ratio: Annotated[float, PROBABILITY] = 0.5
     embed_dims: Annotated[int, POSITIVE] = 256
     num_queries: Annotated[int, POSITIVE] = 900
     num_layers: Annotated[int, POSITIVE] = 6
@@ -85,13 +89,14 @@ PRESETS: dict[str, DetectorConfig] = {
     # A laptop-sized detector for the demo pipeline: ResNet-18, D = 128, 400 queries, 3 shared steps. Its backbone
     # is the demo pre-training's (trained BatchNorm, nothing frozen), so the scratch branch trains every layer the
     # SQS branch loads, rather than keeping a random stem and layer1 frozen.
-    "demo": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=128, num_queries=400,
-                           num_layers=3, mixing_out_points=32, ffn_dims=256,
+    "demo": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, grid_mask_prob=0.0, embed_dims=128,
+                           num_queries=400, num_layers=3, mixing_out_points=32, ffn_dims=256,
                            pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100),
-    # Tests and the smoke pipeline: tiny everything, the demo's backbone options.
-    "tiny": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=32, num_queries=64,
-                           num_layers=2, num_heads=4, mixing_out_points=8, ffn_dims=64,
+    # Tests and the smoke pipeline: tiny everything, the demo's backbone options. Neither laptop preset masks its
+    # images: GridMask is SparseBEV's regulariser for 24-36 epochs, the laptop runs are a few hundred steps.
+    "tiny": DetectorConfig(depth=18, backbone_norm="batch", frozen_stages=0, grid_mask_prob=0.0, embed_dims=32,
+                           num_queries=64, num_layers=2, num_heads=4, mixing_out_points=8, ffn_dims=64,
                            pc_range=(-40.0, -40.0, -5.0, 40.0, 40.0, 3.0),
                            post_center_range=(-50.0, -50.0, -10.0, 50.0, 50.0, 10.0), max_detections=100,
                            denoising_groups=2, image_size=(64, 176),

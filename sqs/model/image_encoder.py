@@ -38,6 +38,9 @@ class ImageEncoder(nn.Module):
         self.fpn = FPN(self.backbone.out_channels, embed_dims, fpn_strides, fpn_extra)
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        # A model that regularises its training images (the detector's GridMask, sqs/model/grid_mask.py) sets
+        # this to a module applied to the normalised images; it holds no weights, so state dicts are unchanged.
+        self.image_mask: nn.Module | None = None
 
     def normalise(self, images: Tensor) -> Tensor:
         """(B, N, H, W, 3) uint8 or [0, 1] float -> (B*N, 3, H, W) ImageNet-normalised, float32."""
@@ -49,9 +52,13 @@ class ImageEncoder(nn.Module):
         return (x - self.pixel_mean) / self.pixel_std
 
     def encode_images(self, images: Tensor) -> list[Tensor]:
-        """(B, N, H, W, 3) -> FPN levels [L x (B, N, D, H_l, W_l)], finest first."""
+        """(B, N, H, W, 3) -> FPN levels [L x (B, N, D, H_l, W_l)], finest first; `image_mask`, where set, masks
+        the normalised images (all B N of them at once) before the backbone."""
         b, n = images.shape[:2]
-        levels = self.fpn(self.backbone(self.normalise(images)))
+        x = self.normalise(images)
+        if self.image_mask is not None:
+            x = self.image_mask(x)
+        levels = self.fpn(self.backbone(x))
         return [x.unflatten(0, (b, n)) for x in levels]
 
     def load_encoder(self, state: dict[str, Tensor], source: str, fpn_if_fits: bool = False) -> bool:
