@@ -52,6 +52,7 @@ class ExportedQueries:
         self.pc_range = tuple(self.config["pc_range"])
         self.flip_views = "flipped" in self.config["views"]
         self._groups: dict = {}
+        self._index: dict[str, tuple[str, int]] | None = None  # token -> (shard, row), built on first need
         self._pid = os.getpid()
 
     def _group(self, shard: str):
@@ -68,13 +69,32 @@ class ExportedQueries:
     def __getstate__(self):  # opened stores stay in their process (DataLoader workers, Ray)
         return {**self.__dict__, "_groups": {}}
 
+    def _where(self, token: str) -> tuple[str, int] | None:
+        """(shard, row) of `token` in this export, or None; the index is read once, from the stores' tokens."""
+        if self._index is None:
+            self._index = {}
+            for path in sorted((self.root / QUERIES_DIR).glob("*.zarr")):
+                for row, t in enumerate(zarr.open_group(str(path), mode="r").attrs["tokens"]):
+                    self._index[t] = (path.name, row)
+        return self._index.get(token)
+
     def sample(self, shard: str, row: int, flipped: bool = False, token: str | None = None) -> dict:
         """{"means" (n, 3), "scales", "quats", "opacities" (n,), "colors" (n, C), "feats" (n, D), "index"}, numpy;
-        `token`, when given, is checked against the store's (the alignment with the shard)."""
+        `token`, when given, is checked against the store's (the alignment with the shard). A dataset ingested
+        apart from the export's (detection training reads shards at the augmentation's cover size, the export
+        the test-time crop's: sqs/train/detection_augment.py) names other shards: its sample is then found by
+        token."""
+        path = self.root / QUERIES_DIR / shard
+        aligned = path.exists() and (token is None or self._group(shard).attrs["tokens"][row] == token)
+        if not aligned and token is not None:
+            found = self._where(token)
+            if found is None:
+                held = f"{shard} row {row} holds {self._group(shard).attrs['tokens'][row]}" if path.exists() else \
+                    f"no {shard}"
+                raise ValueError(f"{self.root}/{QUERIES_DIR}: {held} and no store holds {token}: the export is of "
+                                 f"another dataset")  # fmt: skip
+            shard, row = found
         g = self._group(shard)
-        if token is not None and g.attrs["tokens"][row] != token:
-            raise ValueError(f"{self.root}/{QUERIES_DIR}/{shard} row {row}: token {g.attrs['tokens'][row]}, the "
-                             f"dataset has {token}: the export is of another dataset")  # fmt: skip
         view = 1 if flipped and self.flip_views else 0
         n = int(g["count"][row, view])
         out = {name: g[name][row, view, :n] for name in ("means", "scales", "quats", "opacities", "colors", "feats",

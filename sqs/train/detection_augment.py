@@ -10,6 +10,15 @@ Two transforms, drawn once per sample and applied alike to every camera of every
   The draw is made against the camera's source size `source_hw`, as SparseBEV draws it, and applied to the
   image the shards hold through the map ingest used (its resize and crop): a shard that holds SparseBEV's
   test-time crop already passes through the test-time transform unchanged.
+  Training reads shards that hold the augmentation's *cover* (`cover_hw`, what ingest is asked for with
+  `image_size`): the source's full width and every row any draw's crop reaches, at the largest resize (at most
+  the source's 1:1), so every draw is one downsampling of stored pixels (an upsampling only where SparseBEV's
+  own draw upsamples the source), and no crop reaches rows the shard lacks. SparseBEV's R50 range on 900 x 1600
+  cameras: 374 x 880 (scale 0.55, source rows 220-900); its R101 range: 680 x 1600 (scale 1, rows 220-900). A
+  test-time crop of 256 x 704 instead lacks the source rows above 582 px / 0.44 = 318: draws under 0.44 then
+  crop a black band of up to 35 rows at the top, and draws over it upsample the crop by up to 1.25. Draws
+  under 704 / 1600 = 0.44 are narrower than the crop: as in SparseBEV (PIL's crop), the right-hand columns
+  beyond the resized image are zero.
 - BEV: rotate about the LiDAR z axis by a ~ U(±rotation) and scale by s ~ U(scale): boxes move with the world
   (centre and velocity -> s R(a) x, sizes x s, yaw + a), and every camera moves with it (cam2lidar' = M cam2lidar,
   M = diag(s, s, s, 1) R(a)), so the images need no change.
@@ -54,6 +63,49 @@ def draw_image_transform(cfg: DetectionAugmentConfig, rng: np.random.Generator |
     new_w, new_h = int(w * resize), int(h * resize)
     x0 = int(max(0, new_w - fw) / 2) if rng is None else int(rng.uniform(0, max(0, new_w - fw)))
     return ImageTransform((new_h, new_w), (x0, new_h - fh), (fh, fw), flip)
+
+
+COVER_MARGIN_PX = 6  # source pixels above the highest crop row, for the resampling's support
+
+
+def _top_source_row(cfg: DetectionAugmentConfig) -> float:
+    """The highest source row (pixels from the top) any draw's crop reads: the smallest resize's crop top."""
+    (h, w), (fh, _) = cfg.source_hw, cfg.final_hw
+    r = cfg.resize[0]
+    return max(0.0, (int(h * r) - fh) / r)
+
+
+def covers(stored_hw: tuple[int, int], cfg: DetectionAugmentConfig) -> bool:
+    """Whether an image that ingest stored at `stored_hw` (sqs/data/images.py `ResizeCrop.fit` of the source)
+    holds what every draw of `cfg` needs: all the source's columns, the rows from COVER_MARGIN_PX above the
+    highest crop row down, at a scale no smaller than the largest resize (or 1, the source's own)."""
+    (h, w), (out_h, out_w) = cfg.source_hw, stored_hw
+    rc = ResizeCrop.fit(h, w, out_h, out_w)
+    full_width = rc.crop_x == 0 and round(w * rc.scale) == out_w
+    top = rc.crop_y / rc.scale
+    return full_width and top <= _top_source_row(cfg) - COVER_MARGIN_PX and rc.scale >= min(cfg.resize[1], 1.0)
+
+
+def cover_hw(cfg: DetectionAugmentConfig) -> tuple[int, int]:
+    """The smallest (H, W) to ingest at for which `covers` holds: the shard size of a training ingest."""
+    (h, w) = cfg.source_hw
+    scale = min(cfg.resize[1], 1.0)
+    out_w = round(w * scale)
+    out_h = math.ceil((h - _top_source_row(cfg) + COVER_MARGIN_PX) * scale)
+    while not covers((out_h, out_w), cfg):
+        if out_h >= round(h * scale):
+            raise ValueError(f"finetune_detection.augment: no stored size covers {cfg}")
+        out_h += 1
+    return out_h, out_w
+
+
+def require_cover(stored_hw: tuple[int, int], cfg: DetectionAugmentConfig, where: str) -> None:
+    """ValueError, naming `where`, unless the stored images cover the training augmentation (`covers`)."""
+    if not covers(tuple(stored_hw), cfg):
+        raise ValueError(f"{where}: the shards hold {stored_hw[0]} x {stored_hw[1]} images, which lack source pixels "
+                         f"that SparseBEV's augmentation (resize {cfg.resize} of {cfg.source_hw}, crop "
+                         f"{cfg.final_hw}) crops; ingest the training split at image_size = {list(cover_hw(cfg))} "
+                         f"(sqs/train/detection_augment.py `cover_hw`)")
 
 
 def transform_images(images: Tensor, intrinsics: Tensor, t: ImageTransform, source_hw: tuple[int, int],

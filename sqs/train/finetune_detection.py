@@ -37,7 +37,7 @@ from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
 from sqs.train.detection_loss import DetectionLoss, make_targets
-from sqs.train.detection_augment import augment
+from sqs.train.detection_augment import augment, require_cover
 from sqs.train.photometric import distort_cameras
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
@@ -56,7 +56,8 @@ class DetectionSamples(TrainingSamples):
     """Training samples (sqs/train/samples.py) with their training targets (`make_targets`, in the detector's
     `pc_range`) kept as lists, with the frames needed for global-frame results. With `augment` enabled, each
     item gets SparseBEV's image and BEV augmentations (sqs/train/detection_augment.py), drawn from (the dataset's
-    seed, epoch, position) when `training`, the deterministic test-time resize and crop otherwise; with
+    seed, epoch, position) when `training` (from shards that cover the augmentation, `detection_augment.cover_hw`),
+    the deterministic test-time resize and crop otherwise; with
     `photometric` enabled and `training`, every image's colours distorted (its own draw; float images in [0, 1]
     scale, not clipped)."""
 
@@ -80,6 +81,8 @@ class DetectionSamples(TrainingSamples):
         d, position = self.dataset, self.positions[i]
         if self.augment is not None and self.augment.enabled:
             rng = np.random.default_rng([d.seed, d.epoch, position, AUGMENT_STREAM]) if self.training else None
+            if self.training:  # a crop must not reach source pixels the shard lacks
+                require_cover(tuple(item["images"].shape[1:3]), self.augment, f"{d.root}: sample {item['token']}")
             item = augment(item, self.augment, rng)
         if self.training and self.photometric is not None and self.photometric.enabled:
             item["images"] = distort_cameras(item["images"], self.photometric, d.seed, d.epoch, position)
