@@ -244,6 +244,9 @@ def pretrain_section(pretrains: list, store, out: Path, previews: int) -> list:
             _num(mm.get("samples_per_s"), 2)])
     blocks.append(("table", ["node", "objective", "Gaussians", "input", "steps", "final loss", "PSNR (dB)",
                              "depth AbsRel", "samples/s"], summary))
+    for m in pretrains:
+        if m["metrics"].get("evaluation"):
+            blocks += learnt_vs_floor(m["node"], m["metrics"]["evaluation"])
     if any(runs.values()):
         fig = report_plots.pretrain_curves(runs, out / FIGURES / "pretrain_curves.png")
         blocks.append(("img", fig, "Pre-training: loss terms, PSNR of the rendered RGB, AbsRel of the rendered "
@@ -258,6 +261,37 @@ def pretrain_section(pretrains: list, store, out: Path, previews: int) -> list:
     else:
         blocks.append(("p", "Absent: the pre-training output has no previews/."))
     return blocks
+
+
+def learnt_vs_floor(node: str, ev: dict) -> list:
+    """The pre-training evaluation (sqs/infer/evaluate_pretrain.py) as two tables: the network beside the floors a
+    network blind to its images reaches, and where its Gaussians are, with the gates."""
+    split = ev["split"]
+    rows = []
+    for name, label in (("network", "pre-trained network"), ("per_pixel_median", "per-pixel median of train"),
+                        ("mean_render", "the network's own mean render"), ("constant_depth", "best constant depth"),
+                        ("constant_colour", "best constant colour")):  # fmt: skip
+        held, train = ev[split][name], ev["train"][name]
+        rows.append([label, _num(held.get("l1"), 2), _num(held.get("abs_rel"), 3), _num(held.get("psnr"), 1),
+                     _num(train.get("l1"), 2), _num(train.get("psnr"), 1)])  # fmt: skip
+    blocks = [("h3", f"Learnt vs floor: `{node}`"),
+              ("p", f"Depth at the render size on {ev[split]['samples']} {split} samples and "
+                    f"{ev['train']['samples']} train samples (the floors are fitted on the latter)."),
+              ("table", ["", f"{split} depth L1 (m)", f"{split} AbsRel", f"{split} PSNR (dB)", "train depth L1 (m)",
+                         "train PSNR (dB)"], rows)]  # fmt: skip
+    geo = ev["geometry"]
+    share, auc = geo["surface_share"], geo["probe_auc"]
+    facts = [["position spread across samples (m, median)", _num(geo["position_spread_m"], 2)],
+             ["surface share: own scene / other scene", f"{_num(share['own'], 3)} / {_num(share['other_scene'], 3)}"],
+             ["surface share: untrained network / random points",
+              f"{_num(share['untrained'], 3)} / {_num(share['random'], 3)}"],
+             ["probe AUC: positions / + pre-trained features / + untrained",
+              f"{_num(auc['position'], 3)} / {_num(auc['pretrained'], 3)} / {_num(auc['untrained'], 3)}"]]
+    for name, gate in ev["gates"].items():
+        verdict = "pass" if gate["passed"] else "fail"
+        sign = "<=" if name == "depth" else ">="
+        facts.append([f"gate {name} ({sign} {gate['threshold']})", f"{_num(gate['value'], 3)}: {verdict}"])
+    return blocks + [("table", ["where the Gaussians are", ""], facts)]
 
 
 def results_section(occupancy: list[Row], detection: list[Row]) -> list:

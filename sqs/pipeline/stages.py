@@ -118,7 +118,27 @@ def pretrain(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
                   storage_path=ctx.work, storage_filesystem=ctx.store.fs)
     ctx.log.info("pretrain: step %s, loss %s, PSNR %s dB, %s samples/s", summary.get("step"), summary.get("loss"),
                  summary.get("psnr"), summary.get("samples_per_s"))
-    return summary
+    return summary | {"evaluation": evaluate_pretrained(ctx, p, ingest)}
+
+
+def evaluate_pretrained(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
+    """The frozen network against the image-blind floors, and where its Gaussians are (sqs.infer.evaluate_pretrain)
+    on the held-out split, or on the train split where there is none; written to `out/evaluation.json` too."""
+    import json
+
+    import pyarrow.parquet as pq
+
+    from sqs.infer.evaluate_pretrain import evaluate_pretrain
+
+    splits = set(pq.read_table(ingest.root() / "samples.parquet", columns=["split"])["split"].to_pylist())
+    split = "val" if "val" in splits else p.split
+    evaluation = evaluate_pretrain(ctx.out, ingest.root(), p.loss_config(), seed=p.seed, split=split,
+                                   progress=ctx.log.info)  # fmt: skip
+    (ctx.out / "evaluation.json").write_text(json.dumps(evaluation, indent=1) + "\n")
+    gates = ", ".join(f"{k} {v['value']:.3g} ({'pass' if v['passed'] else 'fail'})"
+                      for k, v in evaluation["gates"].items() if v["value"] is not None)  # fmt: skip
+    ctx.log.info("pretrain: gates on %s: %s", split, gates)
+    return evaluation
 
 
 def export(ctx: StageContext, p: ExportConfig, ingest: Dataset, pretrain: Pretrained) -> dict:
