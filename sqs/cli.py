@@ -22,6 +22,7 @@ stop`, a pod eviction; handled like Ctrl-C, the event log is finished and upload
 
 import argparse
 import json
+import math
 import shutil
 import signal
 import sys
@@ -57,6 +58,18 @@ def jpeg_quality(text: str) -> int:
     if not text.isdigit() or not 1 <= int(text) <= 100:
         raise argparse.ArgumentTypeError(f"expected a JPEG quality 1-100, got {text!r}")
     return int(text)
+
+
+def lock_timeout(text: str) -> float:
+    """Seconds, finite and > 0: with 0 a second run takes over a live lock at once, with NaN or infinity a dead
+    run's lock is never taken over (sqs.pipeline.lock.check_timeout says the same to callers in Python)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -141,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only this stage and what it needs; repeatable")
     p.add_argument("--force", action="append", default=[], metavar="STAGE",
                    help="recompute this stage and everything downstream of it; repeatable")
-    p.add_argument("--lock-timeout", type=float, default=120.0, metavar="SECONDS",
+    p.add_argument("--lock-timeout", type=lock_timeout, default=120.0, metavar="SECONDS",
                    help="take over a stage lock whose heartbeat is older than this (120)")
     p.set_defaults(func=cmd_run)
 
@@ -158,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cluster/aws.yaml or cluster/raycluster.yaml: check against the most nodes it can start")
     p.add_argument("--only", action="append", default=[], metavar="STAGE", help="as for run")
     p.add_argument("--force", action="append", default=[], metavar="STAGE", help="as for run (not used)")
-    p.add_argument("--lock-timeout", type=float, default=120.0, help=argparse.SUPPRESS)
+    p.add_argument("--lock-timeout", type=lock_timeout, default=120.0, help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_capacity)
 
     p = verbs.add_parser("stage", help="run one stage locally, in this process",

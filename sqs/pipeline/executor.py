@@ -26,6 +26,7 @@ from sqs.pipeline.admission import Admission
 from sqs.pipeline.cache import Store
 from sqs.pipeline.events import EventLog
 from sqs.pipeline.graph import Graph
+from sqs.pipeline.lock import check_timeout
 from sqs.pipeline.resources import current_node, worker_resource_in_use
 from sqs.pipeline.runner import LOCK_TIMEOUT_S, reusable, run_stage
 
@@ -87,6 +88,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     """Run what `only`/`force` and the cache say must run; raise StageFailed naming every stage that failed.
     `stages` defaults to the graph's own (those it was resolved with); a stage lock whose heartbeat is older
     than `lock_timeout_s` is taken over."""
+    check_timeout(lock_timeout_s, "lock_timeout_s")  # here, not in every stage task, so a bad one fails once
     stages = stages or graph.stages
     store = store or Store.from_uri(graph.root)
     steps = plan(graph, store, only, force)

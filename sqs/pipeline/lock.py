@@ -4,8 +4,12 @@
 unix seconds). A run takes it before computing the output and releases it after publishing; a thread rewrites
 the heartbeat every `timeout_s / 4` seconds while it is held. Another run that wants the key waits, saying who
 holds it, and then finds the output published (a cache hit) or computes it itself. A lock whose heartbeat is
-older than `timeout_s` (a killed run) is taken over. Temporary folders of a key (`.tmp-<key>-*`, the key's work
-folder) are touched only by the lock's holder, so a run never deletes what another live run is writing.
+older than `timeout_s` (a killed run) is taken over. A lock file that cannot be read (empty or half-written, as a
+crash or a full disk leaves it; not a JSON object; a heartbeat that is not a number, or further in the future than
+`timeout_s`) is dated by its file's mtime instead, so it too is taken over once it is older than `timeout_s`.
+`timeout_s` is a finite number of seconds > 0: with 0 a second run would take over a live lock at once.
+Temporary folders of a key (`.tmp-<key>-*`, the key's work folder) are touched only by the lock's holder, so a
+run never deletes what another live run is writing.
 
 How the lock is created:
 - local root: `os.open(O_CREAT | O_EXCL)`, atomic on one filesystem (NFS v3 and later too). A stale lock is
@@ -23,6 +27,7 @@ The same helper (`FileLock` on a local path) guards standalone `sqs ingest --out
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import threading
@@ -40,11 +45,19 @@ class LockLost(RuntimeError):
     """Another writer took the lock over while this one held it (its heartbeat looked stale)."""
 
 
+def check_timeout(timeout_s, what: str = "lock timeout") -> float:
+    """`timeout_s` as a float; ValueError unless it is a finite number of seconds > 0."""
+    if not _finite(timeout_s) or timeout_s <= 0:
+        raise ValueError(f"{what}: expected a finite number of seconds > 0, got {timeout_s!r}")
+    return float(timeout_s)
+
+
 class FileLock:
     """A lock file at `path` in `fs` (local, or any pyarrow filesystem)."""
 
     def __init__(self, fs: pafs.FileSystem, path: str, run_id: str = "", timeout_s: float = 120.0):
-        self.fs, self.path, self.run_id, self.timeout_s = fs, path, run_id, timeout_s
+        self.fs, self.path, self.run_id = fs, path, run_id
+        self.timeout_s = check_timeout(timeout_s, f"{path}: lock timeout")
         self.local = isinstance(fs, pafs.LocalFileSystem)
         self.token = uuid.uuid4().hex
         self.lost = False
@@ -62,17 +75,37 @@ class FileLock:
     # -- reading ---------------------------------------------------------------------------------------------
 
     def holder(self) -> dict | None:
-        """The lock file's record, or None when nobody holds it."""
+        """The lock file's record, or None when nobody holds it (see `parse` for one that cannot be read)."""
         try:
             with self.fs.open_input_stream(self.path) as f:
-                return json.loads(f.read() or b"null")
+                data = f.read()
+            return self.parse(data, lambda: self._mtime(self.path))
         except FileNotFoundError:
             return None
-        except ValueError:  # a half-written record: a taker is writing it right now
-            return {"run": "?", "host": "?", "pid": 0, "token": "", "heartbeat": time.time()}
+        except OSError as e:  # a folder in its place, no permission: nothing a wait would cure
+            raise OSError(f"{self.path}: cannot read the lock ({e})") from e
+
+    def parse(self, data: bytes, mtime) -> dict:
+        """The record in a lock file's bytes. One that is empty or half-written (a taker between create and write,
+        a crash, a full disk), not an object, or whose heartbeat is no number or lies more than `timeout_s` ahead
+        (a wrong clock) gets the file's `mtime()` as heartbeat and `unreadable` saying why: it then turns stale
+        like a dead holder's instead of blocking every later run."""
+        why = _unreadable(data, self.timeout_s)
+        if why is None:
+            return json.loads(data)
+        return {"run": "?", "host": "?", "pid": 0, "token": "", "heartbeat": mtime(), "unreadable": why}
 
     def is_stale(self, record: dict) -> bool:
-        return time.time() - float(record.get("heartbeat", 0)) > self.timeout_s
+        age = time.time() - record["heartbeat"]
+        # Dated more than timeout_s ahead: only an unreadable record can be (by its file's mtime: a wrong clock,
+        # a `touch`), and waiting for that date could be waiting for ever.
+        return age > self.timeout_s or age < -self.timeout_s
+
+    def _mtime(self, path: str) -> float:
+        """The file's modification time in unix seconds; 0 (stale) where the filesystem gives none: there a lock
+        is written whole in one request, so an unreadable one is not a write in progress."""
+        mtime = self.fs.get_file_info(path).mtime
+        return mtime.timestamp() if mtime is not None else 0.0
 
     # -- taking ----------------------------------------------------------------------------------------------
 
@@ -135,8 +168,12 @@ class FileLock:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
                 return False
-            with os.fdopen(fd, "wb") as f:
-                f.write(text)
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(text)
+            except OSError as e:  # a full disk: leave no empty lock behind for the next run to wait on
+                os.remove(self.path)
+                raise OSError(e.errno, f"{self.path}: cannot write the lock ({e.strerror or e})") from e
             return True
         self.fs.create_dir(self.path.rsplit("/", 1)[0], recursive=True)
         if self.holder() is not None:
@@ -165,11 +202,8 @@ class FileLock:
             os.rename(self.path, aside)
         except FileNotFoundError:  # another taker moved it first
             return
-        try:
-            moved = json.loads(Path(aside).read_text() or "null") or {}
-        except ValueError:
-            moved = {}
-        if moved.get("token") != record.get("token") and not self.is_stale(moved):
+        moved = self.parse(Path(aside).read_bytes(), lambda: os.stat(aside).st_mtime)  # a rename keeps the mtime
+        if not self.is_stale(moved):
             try:  # it was a fresh lock taken meanwhile: put it back unless yet another one is there
                 os.link(aside, self.path)
             except FileExistsError:
@@ -190,10 +224,38 @@ class FileLock:
             self._write(json.dumps(dict(self.record())).encode())
 
 
+def _unreadable(data: bytes, timeout_s: float) -> str | None:
+    """Why a lock file's bytes are no usable record, or None when they are one."""
+    try:
+        record = json.loads(data)
+    except ValueError:  # UnicodeDecodeError included
+        return "empty" if not data else "not JSON (half-written?)"
+    if not isinstance(record, dict):
+        return f"a JSON {type(record).__name__}, not an object"
+    beat = record.get("heartbeat")
+    if not _finite(beat):
+        return f"heartbeat {str(beat)[:40]!r} is not a number"
+    if beat - time.time() > timeout_s:
+        return f"heartbeat {beat - time.time():.0f} s in the future"
+    return None
+
+
+def _finite(value) -> bool:
+    """A finite real number (no bool, no NaN or infinity, no integer too large for a float)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def describe(holder: dict | None) -> str:
     if not holder:
         return "nobody"
     age = time.time() - float(holder.get("heartbeat", 0))
+    if holder.get("unreadable"):
+        return f"an unreadable lock ({holder['unreadable']}; file written {age:.0f} s ago)"
     return (f"run {holder.get('run') or '?'} (host {holder.get('host')}, pid {holder.get('pid')}, "
             f"heartbeat {age:.0f} s ago)")
 

@@ -1,0 +1,155 @@
+"""What a crash, a full disk or a hand edit leaves in a run root (issue 32, item 1): broken lock files are taken
+over once older than the timeout, and a lock timeout that could block for ever or take over a live lock is
+refused."""
+
+import errno
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sqs.cli import main
+from sqs.pipeline.executor import run_pipeline
+from sqs.pipeline.graph import load
+from sqs.pipeline.lock import FileLock, describe
+from sqs.pipeline.outputs import Output
+
+# -- toy stages ---------------------------------------------------------------------------------------------------
+
+
+def src(ctx, p: dict) -> dict:
+    """A top-level file and a folder (as a zarr store); `counter` counts the computations."""
+    (ctx.out / "value.txt").write_text("value")
+    (ctx.out / "store").mkdir()
+    for i in range(3):
+        (ctx.out / "store" / str(i)).write_bytes(bytes([i]) * (10 + i))
+    with open(p["counter"], "a") as f:
+        f.write("x")
+    return {}
+
+
+def after(ctx, p: dict, up: Output) -> dict:
+    (ctx.out / "copy.txt").write_text((up.dir() / "value.txt").read_text())
+    return {}
+
+
+TOY = {"src": src, "after": after}
+
+
+def _pipeline(tmp_path) -> Path:
+    path = tmp_path / "faults.toml"
+    path.write_text(f'name = "faults"\nroot = "{tmp_path / "root"}"\n[stages.src]\nkind = "src"\n'
+                    f'counter = "{tmp_path / "computed"}"\n[stages.after]\nkind = "after"\ninputs = ["src"]\n')
+    return path
+
+
+# -- 1. locks that block for ever ---------------------------------------------------------------------------------
+
+TIMEOUT_S = 0.6
+
+BROKEN_LOCKS = {
+    "zero-byte": b"",
+    "half-written": b'{"run": "run-a", "host": "h", "pid": 1, "tok',
+    "future heartbeat": json.dumps({"run": "run-a", "token": "t", "heartbeat": time.time() + 3600}).encode(),
+    "heartbeat not a number": json.dumps({"run": "run-a", "token": "t", "heartbeat": "soon"}).encode(),
+    "NaN heartbeat": b'{"run": "run-a", "token": "t", "heartbeat": NaN}',
+    "not an object": b"[1, 2, 3]",
+}
+
+
+def _take_within(lock: FileLock, seconds: float) -> float:
+    """Poll `lock` until it is taken; the seconds it took (fails after `seconds`, so a hang is a failure)."""
+    start = time.time()
+    while lock.try_acquire() is not None:
+        assert time.time() - start < seconds, f"{lock.path} not taken over in {seconds} s: {lock.holder()}"
+        time.sleep(0.05)
+    return time.time() - start
+
+
+@pytest.mark.parametrize("content", BROKEN_LOCKS.values(), ids=BROKEN_LOCKS.keys())
+def test_a_broken_lock_file_is_taken_over_once_older_than_the_timeout(tmp_path, content):
+    path = tmp_path / "k.lock"
+    path.write_bytes(content)
+    lock = FileLock.at(path, run_id="run-b", timeout_s=TIMEOUT_S)
+    holder = lock.try_acquire()  # just written: it could be a taker between create and write, so it waits
+    assert holder is not None
+    took = _take_within(lock, 5 * TIMEOUT_S)
+    assert TIMEOUT_S * 0.5 < took
+    assert describe(holder).startswith("an unreadable lock (")  # what the waiting run said of it
+    assert json.loads(path.read_text())["run"] == "run-b"
+    lock.release()
+    assert not path.exists()
+
+
+def test_a_lock_dated_far_ahead_by_its_mtime_is_taken_over_at_once(tmp_path):
+    path = tmp_path / "k.lock"
+    path.write_bytes(b"")
+    os.utime(path, (time.time() + 3600, time.time() + 3600))  # a wrong clock: waiting for it is waiting an hour
+    lock = FileLock.at(path, run_id="run-b", timeout_s=TIMEOUT_S)
+    assert lock.try_acquire() is None
+    lock.release()
+
+
+def test_a_live_lock_is_not_taken_over_and_a_lock_that_cannot_be_read_is_named(tmp_path):
+    live = FileLock.at(tmp_path / "k.lock", run_id="run-a", timeout_s=TIMEOUT_S)
+    assert live.try_acquire() is None
+    other = FileLock.at(tmp_path / "k.lock", run_id="run-b", timeout_s=TIMEOUT_S)
+    time.sleep(3 * TIMEOUT_S)  # the heartbeat keeps it fresh
+    assert other.try_acquire()["run"] == "run-a"
+    live.release()
+    (tmp_path / "d.lock").mkdir()  # a folder in its place: no wait cures that
+    with pytest.raises(OSError, match=f"{tmp_path / 'd.lock'}: cannot read the lock"):
+        FileLock.at(tmp_path / "d.lock", timeout_s=TIMEOUT_S).try_acquire()
+
+
+def test_a_lock_that_cannot_be_written_leaves_no_empty_file_behind(tmp_path, monkeypatch):
+    def disk_full(fd, mode):
+        os.close(fd)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("sqs.pipeline.lock.os.fdopen", disk_full)
+    lock = FileLock.at(tmp_path / "k.lock", timeout_s=TIMEOUT_S)
+    with pytest.raises(OSError, match=f"{tmp_path / 'k.lock'}: cannot write the lock"):
+        lock.try_acquire()
+    assert not (tmp_path / "k.lock").exists()
+
+
+def test_a_zero_byte_ingest_lock_from_a_full_disk_does_not_hang_the_rerun(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / ".lock").write_bytes(b"")
+    old = time.time() - 121  # older than standalone ingest's lock timeout (120 s)
+    os.utime(out / ".lock", (old, old))
+    calls = []
+    monkeypatch.setattr("sqs.data.ingest.ingest", lambda *a, **kw: calls.append(a))
+    monkeypatch.setattr("sqs.cli._init_ray", lambda: None)
+    result = []
+    rerun = threading.Thread(target=lambda: result.append(main(
+        ["ingest", "--source", str(tmp_path / "src"), "--format", "nuscenes", "--out", str(out)])), daemon=True)
+    rerun.start()
+    rerun.join(timeout=20)
+    assert not rerun.is_alive(), "sqs ingest waits for ever on a zero-byte DIR/.lock"
+    assert result == [0] and len(calls) == 1
+    assert not (out / ".lock").exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "nan", "inf", "-inf", "soon"])
+def test_a_lock_timeout_that_is_not_a_finite_positive_number_is_refused(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", str(tmp_path / "p.toml"), f"--lock-timeout={value}"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.endswith(f"argument --lock-timeout: expected a finite number of seconds > 0, got {value!r}")
+    number = float(value) if value != "soon" else value
+    with pytest.raises(ValueError, match=f"{tmp_path / 'k.lock'}: lock timeout: expected a finite number"):
+        FileLock.at(tmp_path / "k.lock", timeout_s=number)
+
+
+def test_run_pipeline_refuses_a_zero_lock_timeout_before_anything_runs(tmp_path):
+    g = load(_pipeline(tmp_path), stages=TOY)
+    with pytest.raises(ValueError, match="lock_timeout_s: expected a finite number of seconds > 0, got 0"):
+        run_pipeline(g, lock_timeout_s=0)
+    assert not (tmp_path / "root" / "_runs").exists()
