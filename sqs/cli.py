@@ -443,14 +443,19 @@ def cmd_status(args, stages=None) -> int:
 def cmd_verify(args, stages=None) -> int:
     from sqs.pipeline.cache import Store
     from sqs.pipeline.graph import load
-    from sqs.pipeline.verify import deep_problems, quick_problems
+    from sqs.pipeline.verify import ManifestUnreadable, deep_problems, quick_problems
 
     graph = load(args.pipeline, args.set, stages, root=args.root)
     store = Store.from_uri(graph.root)
     check = deep_problems if args.deep else quick_problems
     bad = checked = 0
     for node in graph.nodes.values():
-        manifest = store.manifest(node.stage, node.key)
+        try:
+            manifest = store.manifest(node.stage, node.key)
+        except ManifestUnreadable as e:
+            checked, bad = checked + 1, bad + 1
+            print(f"{node.id}: corrupt ({e})")
+            continue
         if manifest is None:
             print(f"{node.id}: not computed ({store.location(node.stage, node.key)})")
             continue

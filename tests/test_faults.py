@@ -1,6 +1,5 @@
-"""What a crash, a full disk or a hand edit leaves in a run root (issue 32, item 1): broken lock files are taken
-over once older than the timeout, and a lock timeout that could block for ever or take over a live lock is
-refused."""
+"""What a crash, a full disk or a hand edit leaves in a run root (issue 32, items 1 and 4): broken lock files are
+taken over once older than the timeout, damaged metadata is reported by file and recomputed."""
 
 import errno
 import json
@@ -12,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from sqs.cli import main
-from sqs.pipeline.executor import run_pipeline
+from sqs.pipeline.cache import Store
+from sqs.pipeline.executor import plan, run_local, run_pipeline
 from sqs.pipeline.graph import load
 from sqs.pipeline.lock import FileLock, describe
 from sqs.pipeline.outputs import Output
@@ -153,3 +153,92 @@ def test_run_pipeline_refuses_a_zero_lock_timeout_before_anything_runs(tmp_path)
     with pytest.raises(ValueError, match="lock_timeout_s: expected a finite number of seconds > 0, got 0"):
         run_pipeline(g, lock_timeout_s=0)
     assert not (tmp_path / "root" / "_runs").exists()
+
+
+# -- 4. damaged metadata ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def published(tmp_path):
+    """(pipeline file, graph, the src output folder) with src computed once."""
+    pipeline = _pipeline(tmp_path)
+    g = load(pipeline, stages=TOY)
+    run_local(g, "src", Store.from_uri(g.root), stream=open(os.devnull, "w"))
+    return pipeline, g, tmp_path / "root" / "src" / g.nodes["src"].key
+
+
+DAMAGED_MANIFESTS = {
+    "empty": b"",
+    "half-written": b'{"stage": "src", "key": "0123", "outp',
+    "not an object": b'["src"]',
+    "an object without the fields": b'{"stage": "src"}',
+}
+
+
+@pytest.mark.parametrize("content", DAMAGED_MANIFESTS.values(), ids=DAMAGED_MANIFESTS.keys())
+def test_an_unreadable_manifest_is_reported_as_corrupt_and_recomputed(published, capsys, content):
+    pipeline, g, out = published
+    (out / "manifest.json").write_bytes(content)
+    capsys.readouterr()
+    assert main(["status", str(pipeline)], stages=TOY) == 0
+    status = capsys.readouterr().out
+    line = next(s for s in status.splitlines() if s.startswith("src "))
+    assert "corrupt" in line and f"manifest unreadable: {out}/manifest.json (" in line
+    assert main(["verify", str(pipeline)], stages=TOY) == 1
+    assert f"src: corrupt (manifest unreadable: {out}/manifest.json (" in capsys.readouterr().out
+    store = Store.from_uri(g.root)
+    assert plan(g, store)["src"] is None  # what `sqs run` does: recompute it
+    run_local(g, "after", store, stream=open(os.devnull, "w"))
+    assert (out.parent.parent.parent / "computed").read_text() == "xx"
+    assert main(["verify", str(pipeline), "--deep"], stages=TOY) == 0
+
+
+def test_a_torn_last_event_line_is_skipped_and_a_broken_one_before_it_is_named(published, capsys):
+    pipeline, g, out = published
+    log = next((out.parent.parent / "_runs").glob("faults-*/events.jsonl"))
+    whole = log.read_text()
+    log.write_text(whole + '{"t": 1700000000.5, "run": "faults-x", "ev')  # the driver killed mid-write
+    capsys.readouterr()
+    assert main(["status", str(pipeline)], stages=TOY) == 0
+    assert next(s for s in capsys.readouterr().out.splitlines() if s.startswith("src ")).split()[1] == "done"
+    assert main(["graph", str(pipeline)], stages=TOY) == 0
+    assert 'src<br/>done' in capsys.readouterr().out
+
+    lines = whole.splitlines(keepends=True)
+    log.write_text(lines[0] + "{not json\n" + "".join(lines[1:]))
+    assert main(["status", str(pipeline)], stages=TOY) == 1
+    assert f"{log} line 2: not an event" in capsys.readouterr().err
+
+
+def test_a_broken_line_in_files_sha256_is_reported_by_file_and_line(published, capsys):
+    pipeline, g, out = published
+    lines = (out / "files.sha256").read_text().splitlines(keepends=True)
+    (out / "files.sha256").write_text(lines[0] + "no checksum here\n" + "".join(lines[1:]))
+    capsys.readouterr()
+    assert main(["verify", str(pipeline), "--deep"], stages=TOY) == 1
+    said = capsys.readouterr().out
+    assert f"src: {out}/files.sha256 line 2: expected '<sha256>  <path>', got 'no checksum here'" in said
+
+
+def _rewrite_line(out: Path, rel: str) -> None:
+    """Set the files.sha256 line of `rel` to the file's current checksum, as someone covering an edit would."""
+    import hashlib
+
+    digest = hashlib.sha256((out / rel).read_bytes()).hexdigest()
+    text = (out / "files.sha256").read_text()
+    lines = [f"{digest}  {rel}" if line.endswith(f"  {rel}") else line for line in text.splitlines()]
+    (out / "files.sha256").write_text("\n".join(lines) + "\n")
+
+
+def test_an_altered_file_with_its_checksum_line_rewritten_fails_deep_verify_against_the_manifest(published, capsys):
+    pipeline, g, out = published
+    (out / "value.txt").write_text("VALUE")  # same size: only checksums see it
+    _rewrite_line(out, "value.txt")
+    (out / "store" / "1").write_bytes(b"\x07" * 11)
+    _rewrite_line(out, "store/1")
+    capsys.readouterr()
+    assert main(["verify", str(pipeline)], stages=TOY) == 0  # sizes and file lists still agree
+    assert main(["verify", str(pipeline), "--deep"], stages=TOY) == 1
+    said = capsys.readouterr().out
+    assert f"src: {out}/value.txt: checksum in files.sha256 differs from the manifest's" in said
+    assert f"src: {out}/store: its files' lines in files.sha256 differ from the manifest's checksum" in said

@@ -38,7 +38,7 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from sqs.pipeline.verify import CHECKSUMS, MANIFEST, local_problems
+from sqs.pipeline.verify import CHECKSUMS, MANIFEST, ManifestUnreadable, local_problems, parse_manifest
 
 KEY_VERSION = 2  # bump when the key recipe or the manifest layout changes: every cached output is then a miss
 RUNS = "_runs"  # <root>/_runs/<run id>/: events.jsonl and logs/<node>.log (no stage is named like this)
@@ -138,16 +138,24 @@ class Store:
     def exists(self, path: str) -> bool:
         return self.fs.get_file_info(path).type != pafs.FileType.NotFound
 
-    def read_json(self, path: str) -> dict | None:
+    def manifest(self, stage: str, key: str) -> dict | None:
+        """The manifest of a finished stage output, or None (a cache miss). ManifestUnreadable (naming the file)
+        when one is there but is no manifest: the output is corrupt, and the caller reports or recomputes it."""
+        path = self.path(stage, key, MANIFEST)
         try:
             with self.fs.open_input_stream(path) as f:  # one request on an object store, not two
-                return json.loads(f.read())
+                data = f.read()
         except FileNotFoundError:
             return None
+        return parse_manifest(data, self.address(path))
 
-    def manifest(self, stage: str, key: str) -> dict | None:
-        """The manifest of a finished stage output, or None (a cache miss)."""
-        return self.read_json(self.path(stage, key, MANIFEST))
+    def published(self, stage: str, key: str) -> dict | None:
+        """`manifest`, with one that cannot be read counted as no output: what a run may serve (it then
+        recomputes the output and replaces the damaged folder)."""
+        try:
+            return self.manifest(stage, key)
+        except ManifestUnreadable:
+            return None
 
     def lock_path(self, stage: str, key: str) -> str:
         """`<root>/<stage>/<key>.lock`: who computes this output now (lock.py)."""
@@ -305,9 +313,10 @@ def file_sha256(path: Path) -> str:
 
 
 def _build_id(folder: Path) -> str | None:
+    path = folder / MANIFEST
     try:
-        return json.loads((folder / MANIFEST).read_text())["build"]
-    except (OSError, ValueError, KeyError):
+        return parse_manifest(path.read_bytes(), str(path))["build"]
+    except (OSError, ManifestUnreadable):
         return None
 
 

@@ -61,9 +61,8 @@ class EventLog:
 
 
 def read_events(path) -> list:
-    """The events of one run, oldest first."""
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    """The events of one run, oldest first (see `parse_events`)."""
+    return parse_events(Path(path).read_bytes(), str(path))
 
 
 def run_events(store, run_id: str) -> list:
@@ -72,8 +71,38 @@ def run_events(store, run_id: str) -> list:
     local = store.local_run_dir(run_id) / "events.jsonl"
     if local.is_file():
         return read_events(local)
+    path = store.run_path(run_id, "events.jsonl")
     try:
-        with store.fs.open_input_stream(store.run_path(run_id, "events.jsonl")) as f:
-            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+        with store.fs.open_input_stream(path) as f:
+            return parse_events(f.read(), store.address(path))
     except (FileNotFoundError, OSError):
         return []
+
+
+def parse_events(data: bytes, where: str) -> list:
+    """The events in the bytes of an event log. A last line that is not an event is skipped: the driver appends
+    one line per event, so a killed driver or a full disk leaves at most the last one torn. A bad line before it
+    is damage, not a torn write: ValueError naming the file and the line."""
+    lines = data.decode("utf-8", errors="replace").split("\n")
+    while lines and not lines[-1].strip():
+        lines.pop()
+    events = []
+    for number, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        event = _event(line)
+        if event is not None:
+            events.append(event)
+        elif number < len(lines):
+            raise ValueError(f"{where} line {number}: not an event (a JSON object with 't' and 'event'): "
+                             f"{line[:80]!r}")
+    return events
+
+
+def _event(line: str) -> dict | None:
+    try:
+        event = json.loads(line)
+    except ValueError:
+        return None
+    ok = isinstance(event, dict) and isinstance(event.get("t"), (int, float)) and isinstance(event.get("event"), str)
+    return event if ok else None

@@ -68,7 +68,7 @@ def plan(graph: Graph, store: Store, only=(), force=()) -> dict:
     forced |= graph.descendants(forced)
     hits = {}
     for node in graph.nodes.values():  # dependency order: every input is decided first
-        manifest = None if node.id in forced else store.manifest(node.stage, node.key)
+        manifest = None if node.id in forced else store.published(node.stage, node.key)
         ups = {name: hits[up] for name, up in node.inputs.items()}
         if manifest is not None and (None in ups.values() or not reusable(
                 store, manifest, {name: m["build"] for name, m in ups.items()})):

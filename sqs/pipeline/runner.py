@@ -48,7 +48,7 @@ def run_stage(node, fn, store: Store, inputs: dict, card=None, card_path: str = 
     lock = stage_lock(store, node.stage, node.key, run_id, lock_timeout_s)
     lock.acquire(on_wait=lambda h: report("waiting", holder=describe(h), holder_run=h.get("run", "")))
     try:
-        done = store.manifest(node.stage, node.key)
+        done = store.published(node.stage, node.key)
         if reuse and reusable(store, done, builds):
             return done
         return _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, lock)

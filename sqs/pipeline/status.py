@@ -2,8 +2,8 @@
 
 - done: its output for the current key exists, verifies, and the latest run of this pipeline computed it
 - cached: the same, from an earlier run
-- corrupt: its output for the current key exists but its files do not match the manifest's list and sizes
-  (`sqs verify --deep` checks every checksum); `sqs run` recomputes it
+- corrupt: its output for the current key exists but its files do not match the manifest's list and sizes, or
+  its manifest cannot be read (`sqs verify --deep` checks every checksum); `sqs run` recomputes it
 - stale (why): it would be recomputed, because of `code` (the fingerprint of the code it runs), `params`,
   `input` (an input's key, or an input rebuilt or missing since it was computed), `data` (the dataset card's
   data), or `key` (anything else in the key: variant, card fields, the key recipe). The reasons compare the
@@ -18,8 +18,9 @@ import re
 import pyarrow.fs as pafs
 
 from sqs.pipeline.cache import RUNS, Store
+from sqs.pipeline.events import parse_events
 from sqs.pipeline.graph import Graph
-from sqs.pipeline.verify import quick_problems
+from sqs.pipeline.verify import ManifestUnreadable, quick_problems
 
 REASONS = ("code", "params", "input", "data")
 
@@ -43,7 +44,7 @@ def _events(store: Store, run_id: str) -> list:
     path = store.run_path(run_id, "events.jsonl")
     try:
         with store.fs.open_input_stream(path) as f:
-            return [json.loads(line) for line in f.read().decode().splitlines() if line.strip()]
+            return parse_events(f.read(), store.address(path))
     except FileNotFoundError:
         return []
 
@@ -55,33 +56,47 @@ def pipeline_status(graph: Graph, store: Store) -> tuple[str, list]:
     failed = {e["node"] for e in events if e["event"] == "failed"}
     rows, usable = [], {}  # usable: node id -> the manifest a run would serve for it
     for node in graph.nodes.values():
-        manifest = store.manifest(node.stage, node.key)
         row = {"node": node.id, "key": node.key, "seconds": None, "location": store.location(node.stage, node.key),
                "other_keys": [], "reasons": [], "problems": []}
-        if manifest is not None:
-            row["seconds"] = manifest["timings"]["seconds"]
-            row["problems"] = quick_problems(store.fs, store.path(node.stage, node.key), manifest)
-            builds = {name: (usable.get(up) or {}).get("build") for name, up in node.inputs.items()}
-            if row["problems"]:
-                row["state"] = "corrupt"
-            elif manifest.get("input_builds", {}) != builds:
-                row["state"], row["reasons"] = "stale", ["input"]
-            else:
-                row["state"] = "done" if manifest.get("run") == run_id else "cached"
-                usable[node.id] = manifest
+        try:
+            manifest = store.manifest(node.stage, node.key)
+        except ManifestUnreadable as e:  # `sqs run` recomputes it, as any corrupt output
+            row["state"], row["problems"] = "corrupt", [str(e)]
         else:
-            others = [m for m in (store.manifest(node.stage, k) for k in store.keys(node.stage))
-                      if m is not None and m.get("node") == node.id]
-            row["other_keys"] = [m["key"] for m in others]
-            if node.id in failed:
-                row["state"] = "failed"
-            elif others:
-                latest = max(others, key=lambda m: m.get("timings", {}).get("finished", 0))
-                row["state"], row["reasons"] = "stale", stale_reasons(graph, node, latest)
+            if manifest is not None:
+                _published(row, store, node, manifest, run_id, usable)
             else:
-                row["state"] = "missing"
+                _unpublished(row, store, graph, node, failed)
         rows.append(row)
     return run_id, rows
+
+
+def _published(row: dict, store: Store, node, manifest: dict, run_id: str, usable: dict) -> None:
+    """Fill the row of a node whose output for the current key has a manifest: done, cached, corrupt or stale."""
+    row["seconds"] = manifest["timings"]["seconds"]
+    row["problems"] = quick_problems(store.fs, store.path(node.stage, node.key), manifest)
+    builds = {name: (usable.get(up) or {}).get("build") for name, up in node.inputs.items()}
+    if row["problems"]:
+        row["state"] = "corrupt"
+    elif manifest.get("input_builds", {}) != builds:
+        row["state"], row["reasons"] = "stale", ["input"]
+    else:
+        row["state"] = "done" if manifest.get("run") == run_id else "cached"
+        usable[node.id] = manifest
+
+
+def _unpublished(row: dict, store: Store, graph: Graph, node, failed: set) -> None:
+    """Fill the row of a node with no output for the current key: failed, stale (why) or missing."""
+    others = [m for m in (store.published(node.stage, k) for k in store.keys(node.stage))
+              if m is not None and m.get("node") == node.id]  # an unreadable one cannot say why
+    row["other_keys"] = [m["key"] for m in others]
+    if node.id in failed:
+        row["state"] = "failed"
+    elif others:
+        latest = max(others, key=lambda m: m.get("timings", {}).get("finished", 0))
+        row["state"], row["reasons"] = "stale", stale_reasons(graph, node, latest)
+    else:
+        row["state"] = "missing"
 
 
 def stale_reasons(graph: Graph, node, previous: dict) -> list[str]:
