@@ -1,16 +1,22 @@
-"""What a crash, a full disk or a hand edit leaves in a run root (issue 32, items 1 and 4): broken lock files are
-taken over once older than the timeout, damaged metadata is reported by file and recomputed."""
+"""What a crash, a full disk or a hand edit leaves in a run root, and numbers that overflow (issue 32, items 1, 4
+and 8): broken lock files are taken over once older than the timeout, damaged metadata is reported by file and
+recomputed, a huge quaternion is the rotation it says."""
 
 import errno
 import json
 import os
+import shutil
 import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sqs.cli import main
+from sqs.data import foxglove as fg
+from sqs.data import mcap_reader, nuscenes
+from sqs.data.geometry import quat_to_matrix, unit_quaternion
 from sqs.pipeline.cache import Store
 from sqs.pipeline.executor import plan, run_local, run_pipeline
 from sqs.pipeline.graph import load
@@ -242,3 +248,52 @@ def test_an_altered_file_with_its_checksum_line_rewritten_fails_deep_verify_agai
     said = capsys.readouterr().out
     assert f"src: {out}/value.txt: checksum in files.sha256 differs from the manifest's" in said
     assert f"src: {out}/store: its files' lines in files.sha256 differ from the manifest's checksum" in said
+
+
+# -- 8. numbers that overflow -------------------------------------------------------------------------------------
+
+HALF_TURN_X = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # 90 degrees about x: [1, 1, 0, 0] normalised
+
+
+def test_a_huge_or_tiny_quaternion_is_the_rotation_it_says():
+    for scale in (1e200, 1e-200, 1.0):
+        q = np.array([scale, scale, 0.0, 0.0])
+        np.testing.assert_allclose(unit_quaternion(q), [2**-0.5, 2**-0.5, 0, 0], atol=1e-15)
+        np.testing.assert_allclose(quat_to_matrix(q), HALF_TURN_X, atol=1e-15)
+    np.testing.assert_allclose(mcap_reader.slerp([1e200, 1e200, 0, 0], [1, 1, 0, 0], 0.5), [2**-0.5, 2**-0.5, 0, 0],
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("q", [[np.nan, 0, 0, 1], [np.inf, 0, 0, 0], [0, 0, 0, 0], [1, 0, 0]])
+def test_a_quaternion_that_is_no_rotation_is_refused_naming_the_field(q):
+    with pytest.raises(ValueError, match="^ego_pose.rotation: "):
+        unit_quaternion(q, "ego_pose.rotation")
+
+
+def test_an_mcap_transform_with_a_huge_rotation_is_read_as_that_rotation_and_a_nan_one_names_it(tmp_path):
+    rec = mcap_reader.Recording(tmp_path / "r.mcap")
+    mcap_reader._add_transform(rec, fg.frame_transform(fg.MAP_FRAME, fg.EGO_FRAME, 10, [1, 2, 3], [1e200, 1e200, 0, 0]))
+    np.testing.assert_allclose(rec.ego.at(10)[:3, :3], HALF_TURN_X, atol=1e-15)
+    nan = fg.frame_transform(fg.MAP_FRAME, fg.EGO_FRAME, 20, [1, 2, 3], [np.nan, 0, 0, 1])
+    with pytest.raises(ValueError, match=f"FrameTransform {fg.MAP_FRAME} -> {fg.EGO_FRAME} rotation: expected finite"):
+        mcap_reader._add_transform(rec, nan)
+
+
+def test_nuscenes_rotations_scaled_by_1e200_give_the_same_poses_and_boxes(tmp_path):
+    from sqs.data.synthetic import write_dataset
+
+    write_dataset(tmp_path / "plain", scenes=1, samples_per_scene=1, image_size=(18, 32))
+    shutil.copytree(tmp_path / "plain", tmp_path / "scaled")
+    for name in ("ego_pose", "sample_annotation", "calibrated_sensor"):
+        table = tmp_path / "scaled" / "v1.0-mini" / f"{name}.json"
+        rows = json.loads(table.read_text())
+        for row in rows:  # the same rotations, of norm 1e200: their squared norms overflow
+            row["rotation"] = [v * 1e200 for v in row["rotation"]]
+        table.write_text(json.dumps(rows))
+    plain, scaled = (next(iter(nuscenes.read_samples(tmp_path / d, "v1.0-mini"))) for d in ("plain", "scaled"))
+    assert np.ptp(plain.boxes.yaws) > 0.1  # boxes at several headings: the identity would not pass
+    np.testing.assert_allclose(scaled.boxes.yaws, plain.boxes.yaws, atol=1e-12)
+    np.testing.assert_allclose(scaled.ego2global, plain.ego2global, atol=1e-9)
+    np.testing.assert_allclose(scaled.lidar2ego, plain.lidar2ego, atol=1e-12)
+    for a, b in zip(plain.cameras, scaled.cameras):
+        np.testing.assert_allclose(b.cam2lidar, a.cam2lidar, atol=1e-9)

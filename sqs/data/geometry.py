@@ -5,9 +5,28 @@ from __future__ import annotations
 import numpy as np
 
 
-def quat_to_matrix(q) -> np.ndarray:
-    """(4,) quaternion w, x, y, z (any norm) -> (3, 3) rotation matrix, float64."""
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+def unit_quaternion(q, field: str = "quaternion") -> np.ndarray:
+    """(4,) quaternion w, x, y, z of any finite, non-zero norm -> the unit quaternion, float64; ValueError naming
+    `field` otherwise. Every quaternion read from input data is normalised here.
+
+    It is scaled by its largest absolute component before the norm is taken: the squared norm of
+    [1e200, 1e200, 0, 0] overflows to inf, q / inf is the zero quaternion, and its matrix is the identity.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (4,):
+        raise ValueError(f"{field}: expected a quaternion of 4 numbers w, x, y, z, got shape {q.shape}")
+    if not np.isfinite(q).all():
+        raise ValueError(f"{field}: expected finite numbers, got {q.tolist()}")
+    largest = np.abs(q).max()
+    if largest == 0:
+        raise ValueError(f"{field}: the zero quaternion is no rotation")
+    q = q / largest
+    return q / np.linalg.norm(q)
+
+
+def quat_to_matrix(q, field: str = "quaternion") -> np.ndarray:
+    """(4,) quaternion w, x, y, z (any finite, non-zero norm) -> (3, 3) rotation matrix, float64."""
+    w, x, y, z = unit_quaternion(q, field)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],

@@ -59,7 +59,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from sqs.data import foxglove as fg
 from sqs.data.card import NUSCENES_CAMERAS
-from sqs.data.geometry import invert, transform
+from sqs.data.geometry import invert, transform, unit_quaternion
 from sqs.data.mcap_records import Limits, Skipped, read_records
 from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, read_splits
 from sqs.data.sample import BadInput, BadInputError, Boxes, Camera, Sample
@@ -163,7 +163,7 @@ class PoseTrack:
 
 def slerp(q0: np.ndarray, q1: np.ndarray, a: float) -> np.ndarray:
     """Spherical interpolation of unit quaternions (w, x, y, z) at fraction `a` (outside [0, 1] extrapolates)."""
-    q0, q1 = np.asarray(q0, float) / np.linalg.norm(q0), np.asarray(q1, float) / np.linalg.norm(q1)
+    q0, q1 = unit_quaternion(q0), unit_quaternion(q1)
     dot = float(q0 @ q1)
     if dot < 0:  # q and -q are one rotation: take the short way round
         q1, dot = -q1, -dot
@@ -355,20 +355,22 @@ def _index_message(rec: Recording, ordinal: int, kind: str, channel: str, log_ns
         rec.annotations[log_ns] = list(msg.entities)
 
 
-def _quat(q) -> np.ndarray:
-    """A Foxglove quaternion as w, x, y, z; the all-zero default of an unset field is the identity."""
+def _quat(q, field: str) -> np.ndarray:
+    """A Foxglove quaternion as unit w, x, y, z; the all-zero default of an unset field is the identity. ValueError
+    naming `field` when it is not finite."""
     wxyz = np.array([q.w, q.x, q.y, q.z], dtype=np.float64)
-    return wxyz if np.any(wxyz) else np.array([1.0, 0.0, 0.0, 0.0])
+    return unit_quaternion(wxyz, field) if np.any(wxyz) else np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def _add_transform(rec: Recording, tf) -> None:
     parent, child = tf.parent_frame_id.lower(), tf.child_frame_id.lower()
     translation = np.array([tf.translation.x, tf.translation.y, tf.translation.z], dtype=np.float64)
     t_ns = tf.timestamp.ToNanoseconds()
+    field = f"FrameTransform {parent} -> {child} rotation"
     if parent == fg.MAP_FRAME and child == fg.EGO_FRAME:
-        rec.ego.add(t_ns, translation, _quat(tf.rotation))
+        rec.ego.add(t_ns, translation, _quat(tf.rotation, field))
     elif parent == fg.EGO_FRAME:
-        rec.sensors.setdefault(child, PoseTrack()).add(t_ns, translation, _quat(tf.rotation))
+        rec.sensors.setdefault(child, PoseTrack()).add(t_ns, translation, _quat(tf.rotation, field))
 
 
 _NUMPY_TYPES = {v: k for k, v in fg.NUMERIC_TYPES.items()}
@@ -399,7 +401,8 @@ def sweep_points(msg) -> np.ndarray:
             points[:, i] = records[name]
     if msg.HasField("pose"):  # the cloud's origin in its frame; identity for the converter
         p = msg.pose
-        T = transform(_quat(p.orientation), [p.position.x, p.position.y, p.position.z])
+        T = transform(_quat(p.orientation, f"point cloud {msg.frame_id!r} pose.orientation"),
+                      [p.position.x, p.position.y, p.position.z])
         if not np.allclose(T, np.eye(4)):
             points[:, :3] = points[:, :3] @ T[:3, :3].T.astype(np.float32) + T[:3, 3].astype(np.float32)
     return points
@@ -568,7 +571,8 @@ def _box_pose(entity) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         raise ValueError(f"entity {entity.id!r} is in frame {entity.frame_id!r}, expected {fg.MAP_FRAME!r}")
     cube = entity.cubes[0]
     p = cube.pose.position
-    return transform(_quat(cube.pose.orientation), [p.x, p.y, p.z]), np.array([cube.size.y, cube.size.x, cube.size.z])
+    rotation = _quat(cube.pose.orientation, f"entity {entity.id!r} cube pose.orientation")
+    return transform(rotation, [p.x, p.y, p.z]), np.array([cube.size.y, cube.size.x, cube.size.z])
 
 
 def _velocities(rec: Recording, keyframes: list[SensorMessage]) -> dict[tuple[str, int], np.ndarray]:

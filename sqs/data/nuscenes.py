@@ -381,7 +381,7 @@ def _add_sweeps(db: NuScenesTables, sample: Sample, keyframe_sd: dict, channel: 
 def _finite_pose(db: NuScenesTables, row: dict, sample: str, table: str) -> np.ndarray:
     rotation = numbers(db, table, row, "rotation", sample, (4,))
     translation = numbers(db, table, row, "translation", sample, (3,))
-    if np.linalg.norm(rotation) < 1e-6:
+    if np.abs(rotation).max() < 1e-6:  # not np.linalg.norm: its squared sum overflows for components of 1e200
         raise _bad(db, sample, table, row, "rotation", f"expected a unit quaternion, got {row['rotation']!r}")
     return transform(rotation, translation)
 
