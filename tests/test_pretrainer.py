@@ -201,6 +201,10 @@ def test_loss_objectives_and_metrics():
     torch.testing.assert_close(terms["depth"].total, 0.05 * both.depth)
     torch.testing.assert_close(both.total, both.rgb + 0.05 * both.depth)
     assert both.target_rgb.shape == (1, 2, 16, 44, 3) and both.target_depth.shape == (1, 2, 16, 44)
+    with torch.no_grad():
+        sparse = reconstruction_loss(g, images, depth, intrinsics, cam2lidar,
+                                     LossConfig(render_size=(16, 44), opacity_weight=0.1))  # fmt: skip
+    torch.testing.assert_close(sparse.total, both.total + 0.1 * g.opacities.mean())
     with pytest.raises(ValueError, match="objective"):
         LossConfig(objective="normals")
     x = torch.rand(2, 8, 8, 3)

@@ -2,7 +2,8 @@
 
     L = ω₁ · L1(rendered RGB, image) + ω₂ · L1(rendered depth, LiDAR depth at pixels with a return)
 
-ω₁ = 1.0 and ω₂ = 0.05 (paper; the SQS fork's PhotometricLoss and DepthLoss). `objective` picks the terms
+ω₁ = 1.0 and ω₂ = 0.05 (paper; the SQS fork's PhotometricLoss and DepthLoss). An optional ω₃ · mean opacity
+(LossConfig.opacity_weight, 0 in the paper's recipe) makes the Gaussians no camera needs transparent. `objective` picks the terms
 ("rgb", "depth" or "both", the paper's Table 3); both terms are always computed for logging.
 
 The last layer's Gaussians are rendered into every camera at `render_size` with the renderer
@@ -103,6 +104,8 @@ def reconstruction_loss(gaussians: Gaussians, images: Tensor, depth: Tensor, int
         total = total + cfg.rgb_weight * rgb
     if cfg.objective in ("depth", "both"):
         total = total + cfg.depth_weight * depth_term
+    if cfg.opacity_weight > 0:
+        total = total + cfg.opacity_weight * gaussians.opacities.mean()
     return LossOutput(total=total, rgb=rgb, depth=depth_term, render=rendered, target_rgb=target_rgb,
                       target_depth=target_depth)  # fmt: skip
 

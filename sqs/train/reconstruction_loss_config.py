@@ -17,7 +17,10 @@ OBJECTIVES = ("rgb", "depth", "both")
 class LossConfig:
     """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
     depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
-    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference)."""
+    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference).
+    opacity_weight: ω₃ of a sparsity term ω₃ · mean opacity (0, the paper's loss, leaves it out): a Gaussian that
+        no camera sees gets no other gradient, keeps the opacity its head gives it and floats off every surface;
+        the term makes such Gaussians transparent, which fine-tuning's opacity threshold then filters."""
 
     objective: str = "both"
     rgb_weight: Annotated[float, NON_NEGATIVE] = 1.0
@@ -27,6 +30,7 @@ class LossConfig:
     near: Annotated[float, POSITIVE] = 0.1
     far: Annotated[float, POSITIVE] = 64.0
     backend: str = "auto"
+    opacity_weight: Annotated[float, NON_NEGATIVE] = 0.0
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
