@@ -1,32 +1,49 @@
-"""The GPU check (`pytest -m gpu tests/test_gpu.py`, a few minutes on one GPU; skipped without CUDA).
+"""The GPU check (`pytest -m gpu tests/test_gpu.py`, a few minutes on one GPU; skipped without CUDA;
+bench/gpu_check.sh runs it with everything else the GPU machine should measure).
 
 1. The torch and gsplat renderer backends agree on CUDA in RGB, depth, alpha and the gradient of every input, with
    SH degree 3 colours, a background, the training near/far planes (0.1 / 64 m) and a batch of samples
    (skipped when gsplat's CUDA extension does not load). Tolerances (sqs/model/splat/torch_backend.py vs gsplat's
-   --use_fast_math kernels; a pixel at the T <= 1e-4 stop may keep one Gaussian more or less, < 1e-4 of a colour):
-   images: mean |Δ| <= 1e-4 and max |Δ| <= 1e-2 (depth: relative to the mean depth); gradients: relative L2
-   error <= 1e-2 and cosine >= 0.9999 per input.
+   --use_fast_math kernels): images: mean |Δ| <= 1e-4, the 99.9th percentile of |Δ| <= 1e-2 and at most 0.1% of
+   pixels beyond 1e-2 (depth: relative to the mean depth). No bound on the largest pixel: a Gaussian at 60 m
+   whose alpha crosses the 1/255 skip threshold in one backend and not the other (or a pixel that keeps one
+   Gaussian more at the T < 1e-4 stop) moves that pixel's depth by about 0.24 m, legitimately. Gradients: relative
+   L2 error <= 1e-2 and cosine >= 0.9999 per input.
 2. One optimiser step of every preset of every training head (pre-training, occupancy, detection; scratch mode)
-   on CUDA at the preset's input size, batch 1, in float32 and under bfloat16 autocast: finite loss terms,
-   finite gradients, and most trainable weights moved by the step; the peak memory of each is printed.
+   on CUDA at the preset's input size, batch 1, through the training loop's MixedPrecision in float32, bfloat16
+   and float16 (the recipe's autocast scope and loss scale; fp16 with the scaler, an overflow skipping the
+   step as the loop does): finite loss terms, finite gradients, and most trainable weights moved by the step;
+   the peak memory of each is printed, and written as JSON lines to $SQS_GPU_REPORT when that is set.
 """
 
 import dataclasses
+import json
 import math
+import os
+import time
 
 import pytest
 import torch
 
 from sqs.model.splat import render
 from sqs.model.splat.gsplat_backend import gsplat_extension
-from sqs.train.optim import build_optimizer
+from sqs.train.mixed_precision import MixedPrecision
+from sqs.train.optim import build_optimizer, clip_gradients
 
 pytestmark = [pytest.mark.gpu, pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")]
 
 GRADS = ("means", "quats", "scales", "opacities", "colors")
 
 
-def parity_scene(batch=2, num=4000, cams=3, width=320, height=192, seed=0):
+def report(**fields) -> None:
+    """One JSON line to $SQS_GPU_REPORT (bench/gpu_check.sh reads them), if set."""
+    path = os.environ.get("SQS_GPU_REPORT")
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps(fields) + "\n")
+
+
+def parity_scene(batch=2, num=4000, cams=3, width=320, height=192, seed=0, device="cuda"):
     """Gaussians 0.1-70 m in front of `cams` cameras (some beyond far, some behind near), SH degree 3."""
     gen = torch.Generator().manual_seed(seed)
     dist = 0.05 + 70 * torch.rand(batch, num, generator=gen) ** 2  # dense near the cameras, a few past far
@@ -42,16 +59,38 @@ def parity_scene(batch=2, num=4000, cams=3, width=320, height=192, seed=0):
                  opacities=torch.rand(batch, num, generator=gen),
                  colors=0.4 * torch.randn(batch, num, 16, 3, generator=gen),
                  viewmats=viewmats, Ks=Ks, background=torch.rand(batch, cams, 3, generator=gen))  # fmt: skip
-    return {k: v.cuda() for k, v in scene.items()}, width, height
+    return {k: v.to(device) for k, v in scene.items()}, width, height
 
 
 def render_and_grads(scene, width, height, backend):
     leaves = {k: v.clone().requires_grad_(k in GRADS) for k, v in scene.items()}
     out = render(**leaves, width=width, height=height, near=0.1, far=64.0, backend=backend)
-    w = torch.linspace(0.5, 1.5, out.alpha.numel(), device="cuda").view(out.alpha.shape)
+    w = torch.linspace(0.5, 1.5, out.alpha.numel(), device=out.alpha.device).view(out.alpha.shape)
     loss = (out.rgb.sum(-1) * w).sum() + (0.05 * out.depth * w).sum() + (out.alpha * w.flip(-1)).sum()
     loss.backward()
     return out, {k: leaves[k].grad for k in GRADS}
+
+
+IMAGE_MEAN, IMAGE_Q999, IMAGE_OUTLIER, IMAGE_OUTLIER_SHARE = 1e-4, 1e-2, 1e-2, 1e-3
+GRAD_REL, GRAD_COS = 1e-2, 0.9999
+
+
+def parity_figures(ours, our_grads, theirs, their_grads) -> dict:
+    """{image or input name: its difference figures} between two renders (module docstring, item 1)."""
+    figures = {}
+    depth_scale = theirs.depth.abs().mean()
+    for name, a, b, scale in (("rgb", ours.rgb, theirs.rgb, 1.0), ("alpha", ours.alpha, theirs.alpha, 1.0),
+                              ("depth", ours.depth, theirs.depth, depth_scale)):  # fmt: skip
+        diff = ((a - b).abs() / scale).flatten().double()
+        figures[name] = {"mean": diff.mean().item(), "q999": torch.quantile(diff, 0.999).item(),
+                         "outlier_share": (diff > IMAGE_OUTLIER).double().mean().item(),
+                         "max": diff.max().item()}  # fmt: skip
+    for name in GRADS:
+        a, b = our_grads[name].flatten(), their_grads[name].flatten()
+        figures[name] = {"finite": bool(torch.isfinite(a).all() and torch.isfinite(b).all()),
+                         "rel": ((a - b).norm() / b.norm().clamp_min(1e-12)).item(),
+                         "cos": torch.nn.functional.cosine_similarity(a, b, dim=0).item()}  # fmt: skip
+    return figures
 
 
 def test_torch_and_gsplat_backends_agree_in_images_and_every_gradient():
@@ -63,17 +102,15 @@ def test_torch_and_gsplat_backends_agree_in_images_and_every_gradient():
     theirs, their_grads = render_and_grads(scene, width, height, "gsplat")
     assert theirs.alpha.shape == ours.alpha.shape == (2, 3, height, width)
     assert 0.3 < ours.alpha.mean() < 0.99  # a scene with both open sky and saturated pixels
-    depth_scale = theirs.depth.abs().mean()
-    for name, a, b, scale in (("rgb", ours.rgb, theirs.rgb, 1.0), ("alpha", ours.alpha, theirs.alpha, 1.0),
-                              ("depth", ours.depth, theirs.depth, depth_scale)):  # fmt: skip
-        diff = (a - b).abs() / scale
-        assert diff.mean() <= 1e-4 and diff.max() <= 1e-2, (name, diff.mean().item(), diff.max().item())
+    figures = parity_figures(ours, our_grads, theirs, their_grads)
+    report(part="renderer_parity", **figures)
+    for name in ("rgb", "alpha", "depth"):
+        f = figures[name]
+        assert f["mean"] <= IMAGE_MEAN and f["q999"] <= IMAGE_Q999 and f["outlier_share"] <= IMAGE_OUTLIER_SHARE, \
+            (name, f)
     for name in GRADS:
-        a, b = our_grads[name].flatten(), their_grads[name].flatten()
-        assert torch.isfinite(a).all() and torch.isfinite(b).all(), name
-        rel = (a - b).norm() / b.norm().clamp_min(1e-12)
-        cos = torch.nn.functional.cosine_similarity(a, b, dim=0)
-        assert rel <= 1e-2 and cos >= 0.9999, (name, rel.item(), cos.item())
+        f = figures[name]
+        assert f["finite"] and f["rel"] <= GRAD_REL and f["cos"] >= GRAD_COS, (name, f)
 
 
 def _cameras(n: int, height: int, width: int):
@@ -89,7 +126,7 @@ def _cameras(n: int, height: int, width: int):
     return intrinsics, cam2lidar
 
 
-def _batch(head_name: str, cfg, size):
+def _batch(head_name: str, cfg, size, device="cuda"):
     from sqs.model.box_coder import encode_boxes
 
     h, w = size
@@ -115,7 +152,7 @@ def _batch(head_name: str, cfg, size):
             batch["intrinsics"] = intrinsics.repeat(1, frames, 1, 1)
             batch["cam2lidar"] = cam2lidar.repeat(1, frames, 1, 1)
             batch["time_diff"] = torch.arange(frames, dtype=torch.float32)[None] * 0.5
-    return {k: (v.cuda() if isinstance(v, torch.Tensor) else [{n: t.cuda() for n, t in d.items()} for d in v])
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else [{n: t.to(device) for n, t in d.items()} for d in v])
             for k, v in batch.items()}  # fmt: skip
 
 
@@ -136,32 +173,64 @@ def _heads_and_presets():
     return rows
 
 
-@pytest.mark.parametrize("precision", [None, torch.bfloat16], ids=["fp32", "bf16"])
+def training_step(head_name, head, cfg, precision: str, device="cuda", allow_cpu=False, size=None) -> dict:
+    """One optimiser step of `cfg` as the training loop takes it (MixedPrecision with the recipe's autocast scope
+    and loss scale at `precision`), batch 1 at the preset's input size (or `size`). Returns what it saw: the
+    non-finite terms, whether the gradients were finite, the moved share of trainable weights, the loss scale,
+    the step's seconds and (on CUDA) the peak allocated / reserved memory in GiB."""
+    torch.manual_seed(0)
+    if device != "cpu":
+        torch.cuda.reset_peak_memory_stats()
+    model, _ = head.build(cfg, None)
+    model.to(device).train()
+    amp = MixedPrecision(precision, torch.device(device), loss_scale=cfg.loss_scale, scope=cfg.autocast_scope,
+                         allow_cpu=allow_cpu)  # fmt: skip
+    model = amp.prepare(model)
+    size = size or getattr(cfg, "input_size", None) or cfg.model.image_size
+    batch = _batch(head_name, cfg, size, device)
+    step = head.losses(cfg, model)
+    trainable = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
+    optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
+    t0 = time.perf_counter()
+    with amp.autocast():
+        terms, _ = step(model, batch)
+    bad = [k for k, v in terms.items() if v is not None and not torch.isfinite(v)]
+    amp.backward(terms["loss"])
+    amp.unscale(optimizer)
+    grad_norm = clip_gradients(model.parameters(), cfg.clip_grad_norm)
+    overflowed = amp.overflowed(0, terms, grad_norm)
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    finite = bool(grads) and all(bool(torch.isfinite(g).all()) for g in grads)
+    amp.step(optimizer)
+    amp.update()
+    if device != "cpu":
+        torch.cuda.synchronize()
+    seconds = time.perf_counter() - t0
+    moved = sum(not torch.equal(p.detach(), trainable[n]) for n, p in model.named_parameters() if n in trainable)
+    out = {"head": head_name, "preset": cfg.preset, "precision": precision, "scope": cfg.autocast_scope,
+           "loss_scale": amp.loss_scale, "bad_terms": bad, "overflowed": overflowed, "finite_grads": finite,
+           "moved": moved / max(len(trainable), 1), "loss": float(terms["loss"].detach()), "seconds": seconds}  # fmt: skip
+    if device != "cpu":
+        out["peak_allocated_gib"] = torch.cuda.max_memory_allocated() / 2**30
+        out["peak_reserved_gib"] = torch.cuda.max_memory_reserved() / 2**30
+    del model, optimizer, batch, terms, grads, trainable
+    if device != "cpu":
+        torch.cuda.empty_cache()
+    return out
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "fp16"])
 def test_one_training_step_of_every_preset_on_cuda(precision):
     done = []
     for head_name, head, cfg in _heads_and_presets():
-        torch.manual_seed(0)
-        model, _ = head.build(cfg, None)
-        model.cuda().train()
-        size = getattr(cfg, "input_size", None) or cfg.model.image_size
-        batch = _batch(head_name, cfg, size)
-        step = head.losses(cfg, model)
-        trainable = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
-        optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult,
-                                    name_mults=head.name_mults(cfg))
-        with torch.autocast("cuda", dtype=precision or torch.bfloat16, enabled=precision is not None):
-            terms, _ = step(model, batch)
-        bad = [k for k, v in terms.items() if v is not None and not torch.isfinite(v)]
-        assert not bad, (head_name, cfg.preset, bad)
-        terms["loss"].backward()
-        grads = [p.grad for p in model.parameters() if p.grad is not None]
-        assert grads and all(torch.isfinite(g).all() for g in grads), (head_name, cfg.preset)
-        optimizer.step()
-        moved = sum(not torch.equal(p.detach(), trainable[n]) for n, p in model.named_parameters() if n in trainable)
-        assert moved > 0.5 * len(trainable), (head_name, cfg.preset, moved, len(trainable))
-        done.append((head_name, cfg.preset, torch.cuda.max_memory_allocated() / 2**30))
-        del model, optimizer, batch, terms, grads
-        torch.cuda.empty_cache()
-        torch.cuda.reset_peak_memory_stats()
-    print("\n".join(f"{h} {p}: peak {gib:.1f} GiB" for h, p, gib in done))
-    assert {h for h, _, _ in done} == {"pretrain", "occupancy", "detection"}
+        seen = training_step(head_name, head, cfg, precision)
+        report(part="training_step", **seen)
+        done.append(seen)
+        where = (head_name, cfg.preset, precision)
+        assert not seen["bad_terms"], (where, seen["bad_terms"])
+        assert not seen["overflowed"], where  # one step from init at the scale of 512 overflows nowhere
+        assert seen["finite_grads"], where
+        assert seen["moved"] > 0.5, (where, seen["moved"])
+    print("\n".join(f"{d['head']} {d['preset']} {precision}: peak {d['peak_allocated_gib']:.1f} GiB allocated, "
+                    f"{d['peak_reserved_gib']:.1f} reserved, {d['seconds']:.2f} s" for d in done))
+    assert {d["head"] for d in done} == {"pretrain", "occupancy", "detection"}
