@@ -1,6 +1,6 @@
-"""What a crash, a full disk or a hand edit leaves in a run root, and numbers that overflow (issue 32, items 1, 4
-and 8): broken lock files are taken over once older than the timeout, damaged metadata is reported by file and
-recomputed, a huge quaternion is the rotation it says."""
+"""What a crash, a full disk, a hand edit or a hostile dataset leaves for the run root and ingest (issue 32): broken
+lock files are taken over once older than the timeout, special and oversized files are refused before they are
+read, damaged metadata is reported by file and recomputed, a huge quaternion is the rotation it says."""
 
 import errno
 import json
@@ -159,6 +159,143 @@ def test_run_pipeline_refuses_a_zero_lock_timeout_before_anything_runs(tmp_path)
     with pytest.raises(ValueError, match="lock_timeout_s: expected a finite number of seconds > 0, got 0"):
         run_pipeline(g, lock_timeout_s=0)
     assert not (tmp_path / "root" / "_runs").exists()
+
+
+# -- 2. reads with a bound ---------------------------------------------------------------------------------------
+
+TEN_GB = 10 << 30
+
+
+def _within(seconds: float, fn):
+    """`fn()` in a thread: its value, or its exception raised here; fails when it takes longer than `seconds`, so a
+    read that blocks for ever is a failure, not a hung test."""
+    out = {}
+
+    def call():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed to the test thread
+            out["error"] = e
+
+    thread = threading.Thread(target=call, daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"still reading after {seconds} s"
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def _specials(folder: Path, name: str) -> dict[str, Path]:
+    """A FIFO, a symlink to /dev/zero, a 10 GB sparse file and a folder, each named `<kind>-<name>`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    os.mkfifo(folder / f"fifo-{name}")
+    (folder / f"zero-{name}").symlink_to("/dev/zero")
+    with open(folder / f"sparse-{name}", "wb") as f:
+        f.truncate(TEN_GB)
+    (folder / f"folder-{name}").mkdir()
+    return {kind: folder / f"{kind}-{name}" for kind in ("fifo", "zero", "sparse", "folder")}
+
+
+REFUSED = {"fifo": "is a FIFO, not a regular file", "zero": "is a character device, not a regular file",
+           "folder": "is a folder, not a regular file"}
+
+
+def test_images_sweeps_tables_pickles_and_occupancy_that_are_special_files_are_refused_within_seconds(tmp_path):
+    from sqs.data import safe_pickle
+    from sqs.data.files import MAX_IMAGE_BYTES, read_image
+    from sqs.data.lidar import load_sweep
+    from sqs.data.surroundocc import load_occupancy
+
+    files = _specials(tmp_path, "x")
+    readers = {"camera image": read_image, "LiDAR sweep": load_sweep, "occupancy file": load_occupancy,
+               "pickle": safe_pickle.load, "table": lambda p: nuscenes._read_json(p)}
+    for what, read in readers.items():
+        for kind, path in files.items():
+            with pytest.raises(ValueError) as refused:
+                _within(5, lambda: read(path))
+            said = str(refused.value)
+            if kind == "sparse":
+                assert f"{TEN_GB} bytes, over the" in said or "larger than" in said, (what, said)
+            else:
+                assert f"{what} {REFUSED[kind]}" in said, (what, kind, said)
+    with pytest.raises(ValueError, match=f"^camera image is {TEN_GB} bytes, over the {MAX_IMAGE_BYTES}-byte limit$"):
+        read_image(files["sparse"])
+    with pytest.raises(FileNotFoundError):  # still itself: ingest says "file not found"
+        read_image(tmp_path / "absent.jpg")
+
+
+def test_a_fifo_or_dev_zero_table_in_a_card_root_neither_hangs_the_fingerprint_nor_reading_the_tables(tmp_path):
+    from sqs.data.card import DatasetCard
+    from sqs.data.synthetic import write_dataset
+    from sqs.pipeline.fingerprint import card_fingerprint
+
+    write_dataset(tmp_path / "d", scenes=1, samples_per_scene=1, image_size=(18, 32))
+    card = DatasetCard(name="d", format="nuscenes", root=str(tmp_path / "d"))
+    before = card_fingerprint(card)
+    os.mkfifo(tmp_path / "d" / "notes.json")
+    (tmp_path / "d" / "v1.0-mini" / "zero.json").symlink_to("/dev/zero")
+    assert _within(10, lambda: card_fingerprint(card)) != before  # seen, not read
+    table = tmp_path / "d" / "v1.0-mini" / "sample_annotation.json"
+    table.unlink()
+    os.mkfifo(table)
+    with pytest.raises(ValueError, match=f"^{table}: table is a FIFO, not a regular file$"):
+        _within(10, lambda: list(nuscenes.read_samples(tmp_path / "d", "v1.0-mini")))
+    splits = tmp_path / "d" / "v1.0-mini" / "splits.json"
+    splits.unlink()
+    splits.symlink_to("/dev/zero")  # not taken for "no splits file", nor read until memory runs out
+    with pytest.raises(ValueError, match=f"^{splits}: table is a character device"):
+        nuscenes.read_splits(splits)
+
+
+def test_a_special_mcap_recording_is_quarantined_and_the_others_read(tmp_path):
+    os.mkfifo(tmp_path / "stuck.mcap")
+    (tmp_path / "zero.mcap").symlink_to("/dev/zero")
+    read = _within(10, lambda: list(mcap_reader.read_samples(tmp_path, tmp_path / "cache")))
+    assert [(b.file, b.field) for b in read] == [(str(tmp_path / "stuck.mcap"), "mcap"),
+                                                 (str(tmp_path / "zero.mcap"), "mcap")]
+    assert read[0].reason == "MCAP recording is a FIFO, not a regular file; recording skipped"
+    assert read[1].reason == "MCAP recording is a character device, not a regular file; recording skipped"
+
+
+def test_ingest_quarantines_special_and_sparse_camera_and_lidar_files_and_lands_the_rest(ray_session, tmp_path):
+    from sqs.data.ingest import ingest
+    from sqs.data.synthetic import write_dataset
+
+    root = tmp_path / "d"
+    write_dataset(root, scenes=1, samples_per_scene=5, image_size=(36, 64))
+    samples = _keyframe_files(root)
+    swaps = {0: ("CAM_FRONT", "zero", "camera image is a character device"),
+             1: ("CAM_BACK", "fifo", "camera image is a FIFO"),
+             2: ("LIDAR_TOP", "fifo", "LiDAR sweep is a FIFO"),
+             3: ("CAM_FRONT_LEFT", "sparse", f"camera image is {TEN_GB} bytes, over the")}
+    expected = {}
+    for i, (channel, kind, reason) in swaps.items():
+        token, rows = samples[i]
+        path = root / rows[channel]["filename"]
+        path.unlink()
+        made = _specials(tmp_path / "specials", str(i))[kind]
+        path.symlink_to(made)
+        expected[token] = (str(path), reason)
+    summary = _within(300, lambda: ingest(root, "nuscenes", tmp_path / "out", image_size=(32, 48), progress=False))
+    quarantine = {q["sample"]: q for q in summary.quarantine}
+    for token, (file, reason) in expected.items():
+        assert quarantine[token]["file"] == file and reason in quarantine[token]["reason"], quarantine[token]
+    assert summary.samples == 1
+
+
+def _keyframe_files(root: Path, version="v1.0-mini") -> list[tuple[str, dict]]:
+    """(sample token, {channel: sample_data row}) of every keyframe, in time order."""
+    tables = {n: json.loads((root / version / f"{n}.json").read_text())
+              for n in ("sample", "sample_data", "calibrated_sensor", "sensor")}
+    sensor = {s["token"]: s["channel"] for s in tables["sensor"]}
+    channel = {c["token"]: sensor[c["sensor_token"]] for c in tables["calibrated_sensor"]}
+    by_sample = {}
+    for sd in tables["sample_data"]:
+        if sd["is_key_frame"]:
+            by_sample.setdefault(sd["sample_token"], {})[channel[sd["calibrated_sensor_token"]]] = sd
+    order = sorted(tables["sample"], key=lambda s: s["timestamp"])
+    return [(s["token"], by_sample[s["token"]]) for s in order]
 
 
 # -- 4. damaged metadata ------------------------------------------------------------------------------------------

@@ -28,6 +28,7 @@ import numpy as np
 import zarr
 
 from sqs.data import image_codec, jpeg_array
+from sqs.data.files import read_image
 from sqs.data.geometry import invert
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.sample import Camera, Sample
@@ -96,7 +97,7 @@ def write_frame_store(path: str | Path, scene: str, frames: dict[str, list[Frame
         for f, fr in enumerate(frames[channel]):
             files[f][n], stamps[f, n], poses[f, n], key[f, n] = fr.path, fr.timestamp, fr.cam2global, fr.is_key_frame
             try:
-                data = Path(fr.path).read_bytes()
+                data = read_image(fr.path)
                 full_h, full_w = jpeg_size(data, (fr.height, fr.width) if fr.width and fr.height else None)
                 rc = ResizeCrop.fit(full_h, full_w, out_h, out_w)
                 image, _, _ = decode_jpeg(data, rc.scale)

@@ -40,6 +40,7 @@ from sqs.data import frame_store, jpeg_array, mcap_reader, mmdet3d, nuscenes
 from sqs.data.image_codec import DEFAULT_QUALITY, JPEG, ImageCodec, encode as encode_image
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.depth import project_depths
+from sqs.data.files import read_image
 from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
 from sqs.data.surroundocc import GRID, NOISE, load_occupancy
@@ -470,7 +471,7 @@ def convert_sample(sample: Sample, params: IngestParams,
     codec = params.codec
     images, jpegs, corners, Ks, cam2lidar = [], [], [], [], []
     for cam in sample.cameras:
-        data = _read(sample, cam.path, f"{cam.channel}.filename", lambda p: Path(p).read_bytes())
+        data = _read(sample, cam.path, f"{cam.channel}.filename", read_image)  # a regular file, under a size cap
         try:
             full_h, full_w = jpeg_size(data, (cam.height, cam.width) if cam.width and cam.height else None)
             rc = ResizeCrop.fit(full_h, full_w, out_h, out_w)

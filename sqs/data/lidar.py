@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
+
+from sqs.data.files import open_regular
 
 POINT_FIELDS = 5
 POINT_BYTES = POINT_FIELDS * 4
@@ -16,15 +20,19 @@ MAX_COORDINATE_M = 1e4
 def load_sweep(path: str, max_bytes: int = MAX_SWEEP_BYTES, max_coordinate: float = MAX_COORDINATE_M) -> np.ndarray:
     """(N, 5) float32 points of a `.pcd.bin`, non-finite rows removed.
 
-    ValueError if the file is empty, larger than `max_bytes`, not a whole number of 20-byte points, has no finite
-    point, or has a finite x, y or z beyond +-`max_coordinate` metres.
+    ValueError if the file is not a regular file (a FIFO, `/dev/zero`: see sqs.data.files), is empty, larger than
+    `max_bytes`, not a whole number of 20-byte points, has no finite point, or has a finite x, y or z beyond
+    +-`max_coordinate` metres.
     """
-    with open(path, "rb") as f:
-        raw = f.read(max_bytes + 1)  # bounded even where the size on disk lies (a pipe, a growing file)
+    too_large = f"LiDAR sweep is larger than {max_bytes} bytes ({max_bytes // POINT_BYTES} points)"
+    with open_regular(path, "LiDAR sweep") as f:
+        if os.fstat(f.fileno()).st_size > max_bytes:  # a sparse file of any size is cheap to make: not read
+            raise ValueError(too_large)
+        raw = f.read(max_bytes + 1)  # bounded even if it grows while read
     if not raw:
         raise ValueError("empty LiDAR sweep")
     if len(raw) > max_bytes:
-        raise ValueError(f"LiDAR sweep is larger than {max_bytes} bytes ({max_bytes // POINT_BYTES} points)")
+        raise ValueError(too_large)
     if len(raw) % POINT_BYTES:
         raise ValueError(f"truncated LiDAR sweep: {len(raw)} bytes is not a whole number of "
                          f"{POINT_BYTES}-byte points")

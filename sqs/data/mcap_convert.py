@@ -33,7 +33,9 @@ from mcap_protobuf.writer import Writer
 
 from sqs.data import foxglove as fg
 from sqs.data.card import NUSCENES_CAMERAS
+from sqs.data.files import MAX_IMAGE_BYTES, read_capped
 from sqs.data.ingest import _only_version
+from sqs.data.lidar import MAX_SWEEP_BYTES
 from sqs.data.nuscenes import CATEGORY_TO_DETECTION, NuScenesTables
 from sqs.data.paths import resolve_inside
 from sqs.data.sample import BadInputError
@@ -148,10 +150,16 @@ def _keyframe_messages(db: NuScenesTables, sample: dict, cameras: list[str]):
 
 
 def _read_file(db: NuScenesTables, sd: dict, sample: str, channel: str) -> bytes:
+    """A camera image's or a sweep's bytes: a regular file inside the root, under the cap of its kind."""
     try:
-        return Path(resolve_inside(db.root, sd["filename"], sample, f"{channel}.filename")).read_bytes()
+        path = resolve_inside(db.root, sd["filename"], sample, f"{channel}.filename")
     except BadInputError as e:
         raise ValueError(str(e)) from None
+    cap, what = (MAX_SWEEP_BYTES, "LiDAR sweep") if channel == LIDAR else (MAX_IMAGE_BYTES, "camera image")
+    try:
+        return read_capped(path, cap, what)
+    except ValueError as e:
+        raise ValueError(f"{sd['filename']}: {e}") from None
 
 
 def _annotation_entities(db: NuScenesTables, sample: str, t_ns: int) -> list:

@@ -59,6 +59,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from sqs.data import foxglove as fg
 from sqs.data.card import NUSCENES_CAMERAS
+from sqs.data.files import check_regular, open_regular
 from sqs.data.geometry import invert, transform, unit_quaternion
 from sqs.data.mcap_records import Limits, Skipped, read_records
 from sqs.data.nuscenes import CATEGORY_TO_DETECTION, MAX_VELOCITY_GAP_S, read_splits
@@ -86,6 +87,11 @@ def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Pa
     splits = read_splits(base / "splits.json")
     occupancy = _occupancy_index(occupancy_root) if occupancy_root else None
     for path in files:
+        try:  # a FIFO named *.mcap would block the read for ever, /dev/zero never end: that file is quarantined
+            check_regular(path, "MCAP recording")
+        except ValueError as e:
+            yield BadInput("", str(path), "mcap", f"{e}; recording skipped")
+            continue
         folder = Path(cache) / path.relative_to(base).with_suffix("")
         yield from read_recording(path, folder, list(cameras or NUSCENES_CAMERAS), splits, occupancy,
                                   Path(occupancy_root) if occupancy_root else None, limits)
@@ -223,7 +229,7 @@ def _stream(path: Path, kinds: dict, rec: Recording | None = None, wanted: set[i
     ordinal = 0
     lost = None  # the chunk just skipped: the message indexes after it say what it held
     note = rec.damaged.setdefault if rec is not None else (lambda t, reason: None)
-    with open(path, "rb") as f:
+    with open_regular(path, "MCAP recording") as f:
         try:
             for record in read_records(f, limits):
                 if isinstance(record, MessageIndex):

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from sqs.data.card import NUSCENES_CAMERAS
+from sqs.data.files import MAX_TABLE_BYTES, read_capped
 from sqs.data.geometry import invert, transform
 from sqs.data.paths import resolve_inside
 from sqs.data.sample import BadInput, BadInputError, Boxes, Camera, Sample
@@ -103,7 +104,7 @@ class NuScenesTables:
         return f"{self.version}/{table}.json"
 
     def _load(self, path: Path, table: str) -> dict[str, dict]:
-        if not path.is_file():
+        if not path.exists():  # not is_file(): a FIFO or a device in its place is refused by name, not "missing"
             raise FileNotFoundError(f"{path}: missing nuScenes table")
         rows = _read_json(path)
         if not isinstance(rows, list):
@@ -165,7 +166,7 @@ def read_splits(path: Path) -> dict[str, str]:
     """scene name -> split name, from a `splits.json` ({split: [scene names]}) when present, else the devkit's mini
     lists; ValueError naming the file when it is not that."""
     named = MINI_SPLITS
-    if path.is_file():
+    if path.exists():  # a FIFO in its place is refused (by _read_json), not read as "no splits file"
         named = _read_json(path)
         ok = isinstance(named, dict) and all(
             isinstance(v, list) and all(isinstance(s, str) for s in v) for v in named.values())
@@ -175,9 +176,13 @@ def read_splits(path: Path) -> dict[str, str]:
 
 
 def _read_json(path: Path):
+    """The JSON value in the regular file `path`, read with a bound (sqs.data.files); ValueError naming it."""
     try:
-        with open(path, "rb") as f:
-            return json.load(f)
+        data = read_capped(path, MAX_TABLE_BYTES, "table")
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    try:
+        return json.loads(data)
     except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
         raise ValueError(f"{path}: not valid JSON: {e}") from None
 

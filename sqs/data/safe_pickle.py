@@ -29,7 +29,6 @@ from __future__ import annotations
 import codecs
 import gc
 import math
-import os
 import pickletools
 import re
 import struct
@@ -37,6 +36,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from sqs.data.files import read_capped
 
 
 class UnsafePickleError(ValueError):
@@ -172,11 +173,10 @@ _NAMES = {ord(op.code): op.name for op in pickletools.opcodes}  # opcode byte ->
 def load(path: str | Path, limits: PickleLimits = DEFAULT_LIMITS):
     """The value pickled in the file at `path`, built as described in the module; raises `UnsafePickleError`."""
     path = Path(path)
-    size = os.stat(path).st_size
-    if size > limits.max_file_bytes:
-        raise UnsafePickleError(f"{path}: {size} bytes is over the {limits.max_file_bytes}-byte limit for a pickle")
-    with open(path, "rb") as f:
-        data = f.read(limits.max_file_bytes + 1)
+    try:  # a regular file only (a FIFO would block, /dev/zero never end), refused by size before it is read
+        data = read_capped(path, limits.max_file_bytes, "pickle")
+    except ValueError as e:
+        raise UnsafePickleError(f"{path}: {e}") from None
     return loads(data, str(path), limits)
 
 

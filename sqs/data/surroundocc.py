@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import io
+
 import numpy as np
+
+from sqs.data.files import MAX_OCCUPANCY_BYTES, read_capped
 
 GRID = (200, 200, 16)  # voxels of 0.5 m over [-50, -50, -5, 50, 50, 3] m, LiDAR frame
 POINT_CLOUD_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
@@ -17,7 +21,7 @@ CLASSES = [
 
 def load_occupancy(path: str) -> np.ndarray:
     """Dense uint8 (200, 200, 16) labels of a SurroundOcc file; ValueError naming what is wrong."""
-    sparse = np.load(path, allow_pickle=False)
+    sparse = np.load(io.BytesIO(read_capped(path, MAX_OCCUPANCY_BYTES, "occupancy file")), allow_pickle=False)
     if sparse.ndim != 2 or sparse.shape[1] != 4 or not np.issubdtype(sparse.dtype, np.integer):
         raise ValueError(f"expected an (N, 4) integer array, got {sparse.shape} {sparse.dtype}")
     idx, label = sparse[:, :3], sparse[:, 3]

@@ -33,6 +33,7 @@ import sys
 from pathlib import Path
 
 import sqs
+from sqs.data.files import special
 from sqs.pipeline.cache import file_sha256
 
 PACKAGE_DIR = Path(sqs.__file__).resolve().parent
@@ -281,6 +282,16 @@ def card_fingerprint(card) -> str:
     return h.hexdigest()[:16]
 
 
+def _table_digest(path: Path) -> str:
+    """A table's SHA-256; for a FIFO or a device (a FIFO would block `sqs status` for ever, /dev/zero never end)
+    what it is, unread: ingest refuses it by name."""
+    try:
+        kind = special(os.stat(path).st_mode)
+    except OSError as e:  # a dangling symlink
+        return f"unreadable ({e.strerror})"
+    return kind or file_sha256(path)
+
+
 def _hash_tree(root: Path, h) -> None:
     if not root.exists():
         h.update(b"missing\n")
@@ -296,7 +307,7 @@ def _hash_tree(root: Path, h) -> None:
         tables = sorted(f for f in files if depth <= 1 and f.endswith(TABLE_SUFFIXES))
         data = sorted(f for f in files if f not in tables)
         for name in tables:
-            h.update(f"table {rel / name} {file_sha256(Path(folder) / name)}\n".encode())
+            h.update(f"table {rel / name} {_table_digest(Path(folder) / name)}\n".encode())
         h.update(f"dir {rel} {len(data)} {hashlib.sha256('/'.join(data).encode()).hexdigest()}\n".encode())
         sample = data if len(data) <= SAMPLE_PER_DIR else sorted(
             data, key=lambda n: hashlib.sha256(n.encode()).digest())[:SAMPLE_PER_DIR]
