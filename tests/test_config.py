@@ -8,7 +8,7 @@ import pytest
 
 from sqs.cli import main
 from sqs.pipeline import graph
-from sqs.pipeline.config import FRACTION, INCREASING, POSITIVE, PipelineError, from_table
+from sqs.config import FRACTION, INCREASING, POSITIVE, PipelineError, from_table
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE = REPO / "pipelines" / "smoke.toml"

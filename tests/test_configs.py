@@ -30,7 +30,7 @@ def test_a_loader_that_builds_nested_tables_itself_starts_from_the_named_preset(
     import dataclasses
 
     from sqs.train.finetune_occupancy_config import PRESETS, OccupancyFinetuneConfig
-    from sqs.pipeline.config import preset_base
+    from sqs.config import preset_base
     from sqs.train.recipe import Recipe
 
     table = {"preset": "paper", "steps": 2, "model": {"num_gaussians": 100}, "backbone_weights": "random"}

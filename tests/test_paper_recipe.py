@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from sqs.pipeline.config import PipelineError
+from sqs.config import PipelineError
 from sqs.pipeline.graph import load
 from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 from sqs.train.labels import label_subset

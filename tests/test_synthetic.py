@@ -540,7 +540,7 @@ def test_world_is_a_synth_parameter(tmp_path):
     """`sqs synth --world` and the synth stage's `world` reach the generator, and the params file records a
     world other than classic (a classic dataset's files stay those written before worlds existed)."""
     from sqs.cli import main
-    from sqs.pipeline.config import OneOf
+    from sqs.config import OneOf
     from sqs.pipeline.stages import SynthParams
 
     assert SynthParams().world == "classic"

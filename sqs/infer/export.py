@@ -67,6 +67,7 @@ import torch
 import zarr
 from zarr.codecs import ZstdCodec
 
+from sqs.config import as_tuples
 from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.data.shard import TMP_MARK, remove_stale_temporaries
@@ -74,7 +75,6 @@ from sqs.infer.export_config import ExportConfig
 from sqs.infer.exported_queries import BACKBONE, CONFIG, FORMAT_VERSION, QUERIES_DIR, VIEWS
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import ModelConfig
-from sqs.train.recipe import as_tuples
 
 log = logging.getLogger("sqs.infer.export")
 

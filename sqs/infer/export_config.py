@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import NON_NEGATIVE, POSITIVE, PROBABILITY
+from sqs.config import NON_NEGATIVE, POSITIVE, PROBABILITY
 
 
 @dataclass

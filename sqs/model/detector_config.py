@@ -7,8 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated
 
+from sqs.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 from sqs.model.interaction_config import InteractionConfig
-from sqs.pipeline.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY
+from sqs.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY
 
 DEFAULT_PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)  # SurroundOcc / GaussianFormer, metres
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import BOX, INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+from sqs.config import BOX, INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ Read in this order:
     signature.py    a stage's parameter class and inputs, checked against a pipeline file
     graph.py        a pipeline file -> the Graph of Nodes (variants expanded, parameters resolved, keys computed)
     fingerprint.py  the code and data fingerprints in every key
-    config.py       TOML tables -> dataclasses, errors naming the field;  resources.py: task and Ray Train resources
+    resources.py    task and Ray Train resources (tables become dataclasses, checked, in sqs/config.py)
     cache.py        keys, the Store (a local or URI run root), manifests, publishing outputs
     verify.py       outputs against their manifests;  lock.py: one writer per key
     runner.py       run one stage here and now

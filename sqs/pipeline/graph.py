@@ -39,8 +39,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sqs.config import PipelineError, from_table
 from sqs.pipeline.cache import stage_key
-from sqs.pipeline.config import PipelineError, from_table
 from sqs.pipeline.fingerprint import CodeIndex, card_fingerprint, code_fingerprint
 from sqs.pipeline.resources import TaskResources, TrainResources
 from sqs.pipeline.signature import bind, params_type

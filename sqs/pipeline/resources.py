@@ -18,7 +18,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
+from sqs.config import NON_NEGATIVE, POSITIVE
 
 
 @dataclass

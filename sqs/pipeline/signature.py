@@ -19,7 +19,7 @@ import types
 import typing
 from dataclasses import dataclass
 
-from sqs.pipeline.config import PipelineError
+from sqs.config import PipelineError
 from sqs.pipeline.outputs import Output
 
 

@@ -17,8 +17,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
+from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
 from sqs.infer.export_config import ExportConfig
-from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
 from sqs.pipeline.context import StageContext
 from sqs.pipeline.outputs import (Dataset, DetectionModel, Evaluation, Export, OccupancyModel, Pretrained,
                                   SynthOutput)

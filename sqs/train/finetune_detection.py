@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sqs.config import as_tuples
 from sqs.data.dataset import ShardDataset
 from sqs.infer.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.backbone_weights import load_initial_weights
@@ -42,7 +43,6 @@ from sqs.train.photometric import distort_cameras
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
-from sqs.train.recipe import as_tuples
 from sqs.train.samples import TrainingSamples
 
 DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch without denoising queries

@@ -8,14 +8,13 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Annotated
 
+from sqs.config import NON_NEGATIVE, POSITIVE, as_tuples, resolve_preset
 from sqs.model import detector_config as detectors
 from sqs.model.detector_config import DetectorConfig
 from sqs.model.interaction_config import InteractionConfig
-from sqs.pipeline.config import NON_NEGATIVE, POSITIVE
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
-from sqs.train.recipe import (PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR, Recipe, as_tuples, lr_for_batch,
-                              resolve_preset)
+from sqs.train.recipe import PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR, Recipe, lr_for_batch
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from sqs.config import as_tuples
 from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.eval.occupancy_metric import OccupancyMetric
@@ -37,7 +38,6 @@ from sqs.train.modes import check_mode, loads_backbone, uses_queries
 from sqs.train.occupancy_loss import occupancy_loss
 from sqs.train.photometric import distort_cameras
 from sqs.train.photometric_config import PhotometricConfig
-from sqs.train.recipe import as_tuples
 from sqs.train.samples import TrainingSamples
 
 

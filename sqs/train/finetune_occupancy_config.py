@@ -7,14 +7,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
+from sqs.config import POSITIVE, resolve_preset
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
-from sqs.pipeline.config import POSITIVE
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.recipe import (FCOS3D_WEIGHTS, PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR,
-                              TORCHVISION_WEIGHTS, Recipe, lr_for_batch, resolve_preset)
+                              TORCHVISION_WEIGHTS, Recipe, lr_for_batch)
 
 # The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
 LAYOUT = {"has_color": False, "num_semantics": 16, "sh_degree": None}  # 16: NUM_SEMANTIC_CLASSES

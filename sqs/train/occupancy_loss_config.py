@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import NON_NEGATIVE
+from sqs.config import NON_NEGATIVE
 
 
 @dataclass(frozen=True)

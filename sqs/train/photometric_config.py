@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY
+from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY
 
 
 @dataclass(frozen=True)

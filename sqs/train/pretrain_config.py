@@ -7,9 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
+from sqs.config import FRACTION, NON_NEGATIVE, POSITIVE, resolve_preset
 from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
-from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE
-from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe, resolve_preset
+from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe
 from sqs.train.reconstruction_loss_config import LossConfig
 
 

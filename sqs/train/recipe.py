@@ -11,7 +11,7 @@ Presets. Each configuration class has named presets (its `presets`, the PRESETS 
 complete value (every field set, nested tables included) written out in one place. A configuration names one
 (`preset = "demo"`) and sets what differs; a field it leaves out (None) is the preset's, so a preset is the one
 place to read a run's values from (`sqs config PIPELINE.toml STAGE` prints them with where each came from). A
-pipeline loader (sqs/pipeline/config.py) starts from the named preset, so that
+pipeline loader (sqs/config.py) starts from the named preset, so that
 `model = { num_gaussians = 600 }` changes that field of the preset's model and keeps the rest. After construction every
 field is concrete, and the resolved value is a fixed point: building it again from `dataclasses.asdict` of
 itself gives it back (the stage's cache key hashes it).
@@ -21,13 +21,12 @@ This module imports no torch: the stages' parameter classes are read whenever a 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import ClassVar
 from typing import Annotated
 
-from sqs.pipeline.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+from sqs.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
 
 WEIGHT_FORMATS = ("mmdet", "torchvision", "sqs")  # sqs.model.backbone_weights.FORMATS
 RANDOM = "random"  # backbone_weights that says "random init" explicitly
@@ -174,51 +173,3 @@ class Recipe:
         if self.skip_nonfinite < 0:
             raise ValueError(f"{where}.skip_nonfinite: expected 0 or more, got {self.skip_nonfinite}")
         self.check_weights(where)
-
-
-def as_tuples(value):
-    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
-    if isinstance(value, dict):
-        return {k: as_tuples(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return tuple(as_tuples(v) for v in value)
-    return value
-
-
-def replace_fields(base, changes, where: str):
-    """`dataclasses.replace(base, **changes)` for a dict of changes (an instance of base's class is taken
-    whole), refusing a field `base` does not have with an error naming `where` (the config table) and the field."""
-    if isinstance(changes, type(base)):
-        return changes
-    if not isinstance(changes, dict):
-        raise ValueError(f"{where}: expected a table of {type(base).__name__} fields, got {changes!r}")
-    names = {f.name for f in dataclasses.fields(base)}
-    unknown = sorted(set(changes) - names)
-    if unknown:
-        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
-                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
-    return dataclasses.replace(base, **as_tuples(changes))
-
-
-def resolve_preset(cfg, where: str, nested: tuple[str, ...] = ()) -> None:
-    """Fill the frozen dataclass `cfg` from its preset (`type(cfg).presets[cfg.preset]`): each field left None
-    takes the preset's value, each field in `nested` (a dataclass-typed table) given as a dict of changes is the
-    preset's value with them on top. A preset (built with every field set) resolves to itself. Errors name
-    `where` and the field."""
-    presets = type(cfg).presets
-    if cfg.preset not in presets:
-        if all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg)):
-            return  # building a preset itself: complete already
-        raise ValueError(f"{where}.preset: expected one of {sorted(presets)}, got {cfg.preset!r}")
-    base = presets[cfg.preset]
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if f.name in nested:
-            value = getattr(base, f.name) if value is None else replace_fields(getattr(base, f.name), value,
-                                                                               f"{where}.{f.name}")
-        elif value is None:
-            value = getattr(base, f.name)
-        elif isinstance(value, list):
-            value = as_tuples(value)
-        object.__setattr__(cfg, f.name, value)
-

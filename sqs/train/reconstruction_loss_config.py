@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.pipeline.config import INCREASING, NON_NEGATIVE, POSITIVE
+from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE
 
 OBJECTIVES = ("rgb", "depth", "both")
 

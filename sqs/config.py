@@ -1,10 +1,12 @@
-"""TOML tables into plain dataclasses, checked field by field before anything runs.
+"""The configuration types every floor uses: TOML tables into plain dataclasses, checked field by field before
+anything runs, and presets as complete values. The ground floor of the package: it imports nothing of `sqs`,
+no torch and no Ray, so loading a pipeline file (sqs/pipeline/graph.py) stays cheap (docs/architecture.md).
 
 TOML has no null and no tuple: a field typed `X | None` is left out to mean None, and a field typed
 `tuple[...]` accepts a TOML array. A field typed as a dataclass takes a table, checked field by field in turn
 and applied on top of the field's current value (so `model = { num_gaussians = 1000 }` changes one field of the
 preset's model and keeps the rest); a class with named complete values in its `presets` starts from the one
-its `preset` key names (sqs/train/recipe.py). Numbers, booleans, strings, arrays and tables are checked against the
+its `preset` key names (`resolve_preset`; the training recipes in sqs/train/recipe.py). Numbers, booleans, strings, arrays and tables are checked against the
 annotation; a field may also carry a range with `typing.Annotated`:
 
     shard_size: Annotated[int, POSITIVE] = 32
@@ -15,6 +17,12 @@ annotation; a field may also carry a range with `typing.Annotated`:
 
 Every error names the place (`pipelines/demo.toml: stages.pretrain.model.embed_dims`), the value and what was
 expected, so a bad `--set` fails at load time with exit 2 instead of inside a Ray worker an hour later.
+
+Presets. A configuration class with presets (its `presets`, a class attribute of complete values: every field
+set, nested tables included) leaves a field None to mean "the preset's"; its `__post_init__` calls
+`resolve_preset`, which fills those fields from the preset its `preset` field names and applies a nested table of
+changes on top of the preset's value (`replace_fields`). `as_tuples` turns the lists that TOML and JSON give into
+the tuples of the frozen fields.
 """
 
 import dataclasses
@@ -195,3 +203,51 @@ def _array(value, annotation, origin, args, where: str):
         item_types = (args[0] if args else typing.Any,) * len(value)
     items = [coerce(v, t, f"{where}[{i}]") for i, (v, t) in enumerate(zip(value, item_types))]
     return tuple(items) if tuple in (annotation, origin) else items
+
+
+def as_tuples(value):
+    """Lists (as TOML and JSON give them) -> tuples, recursively, for the frozen configs' tuple fields."""
+    if isinstance(value, dict):
+        return {k: as_tuples(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return tuple(as_tuples(v) for v in value)
+    return value
+
+
+def replace_fields(base, changes, where: str):
+    """`dataclasses.replace(base, **changes)` for a dict of changes (an instance of base's class is taken
+    whole), refusing a field `base` does not have with an error naming `where` (the config table) and the field."""
+    if isinstance(changes, type(base)):
+        return changes
+    if not isinstance(changes, dict):
+        raise ValueError(f"{where}: expected a table of {type(base).__name__} fields, got {changes!r}")
+    names = {f.name for f in dataclasses.fields(base)}
+    unknown = sorted(set(changes) - names)
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown {type(base).__name__} field "
+                         f"(known: {', '.join(sorted(names))})")  # fmt: skip
+    return dataclasses.replace(base, **as_tuples(changes))
+
+
+def resolve_preset(cfg, where: str, nested: tuple[str, ...] = ()) -> None:
+    """Fill the frozen dataclass `cfg` from its preset (`type(cfg).presets[cfg.preset]`): each field left None
+    takes the preset's value, each field in `nested` (a dataclass-typed table) given as a dict of changes is the
+    preset's value with them on top. A preset (built with every field set) resolves to itself. Errors name
+    `where` and the field."""
+    presets = type(cfg).presets
+    if cfg.preset not in presets:
+        if all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg)):
+            return  # building a preset itself: complete already
+        raise ValueError(f"{where}.preset: expected one of {sorted(presets)}, got {cfg.preset!r}")
+    base = presets[cfg.preset]
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name in nested:
+            value = getattr(base, f.name) if value is None else replace_fields(getattr(base, f.name), value,
+                                                                               f"{where}.{f.name}")
+        elif value is None:
+            value = getattr(base, f.name)
+        elif isinstance(value, list):
+            value = as_tuples(value)
+        object.__setattr__(cfg, f.name, value)
+
