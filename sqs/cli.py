@@ -102,6 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shard-size", type=positive_int, default=32, help="samples per shard (32)")
     p.add_argument("--workers", type=positive_int, default=None, help="shard tasks at once (default: the CPUs)")
     p.add_argument("--strict", action="store_true", help="exit 1 if any input was quarantined")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into a non-empty --out that is not an ingest output (its other files are left alone)")
     p.add_argument("--occupancy-root", default=None, help="SurroundOcc samples folder")
     p.add_argument("--version", default=None, help="nuScenes table folder, e.g. v1.0-trainval")
     p.add_argument("--sweeps", action="store_true",
@@ -266,8 +268,9 @@ def cmd_ingest(args, stages=None) -> int:
     from pathlib import Path
 
     from sqs.data.image_codec import DEFAULT_QUALITY
-    from sqs.data.ingest import ingest
+    from sqs.data.ingest import ForeignOutput, claim_output, ingest
     from sqs.pipeline.cache import scratch_root
+    from sqs.pipeline.graph import PipelineError
     from sqs.pipeline.lock import FileLock, describe
 
     store = None
@@ -285,11 +288,17 @@ def cmd_ingest(args, stages=None) -> int:
     try:
         # ingest prints its progress and its summary (with the quarantined inputs) to stderr, and raises under
         # --strict once everything is written if anything was quarantined.
+        target = local / "out" if store else local
+        try:  # a --out of the user's files is bad usage, said before Ray starts (ingest checks it again)
+            claim_output(target, args.overwrite)
+        except ForeignOutput as e:
+            raise PipelineError(str(e)) from None
         _init_ray()
-        ingest(args.source, args.format, local / "out" if store else local, image_size=args.image_size,
+        ingest(args.source, args.format, target, image_size=args.image_size,
                shard_size=args.shard_size, workers=args.workers, strict=args.strict,
                occupancy_root=args.occupancy_root, version=args.version, sweeps=args.sweeps,
-               image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY)
+               image_codec=args.image_codec, jpeg_quality=args.jpeg_quality or DEFAULT_QUALITY,
+               overwrite=args.overwrite)
         if store is not None:
             store.upload_folder(local / "out", store.base)
             print(f"sqs ingest: uploaded to {args.out} (manifest.json last)", file=sys.stderr)
@@ -343,7 +352,7 @@ def cmd_export_mcap(args, stages=None) -> int:
 
 
 def cmd_export_weights(args, stages=None) -> int:
-    from sqs.model.backbone_weights import export_pretrained
+    from sqs.infer.export_weights import export_pretrained
 
     meta = export_pretrained(args.pretrain_dir, args.out, args.key_prefix)
     b, n = meta["backbone"], meta["neck"]

@@ -298,6 +298,85 @@ def _keyframe_files(root: Path, version="v1.0-mini") -> list[tuple[str, dict]]:
     return [(s["token"], by_sample[s["token"]]) for s in order]
 
 
+# -- 3. ingest deletes only what it wrote ------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def four_samples(tmp_path_factory):
+    from sqs.data.synthetic import write_dataset
+
+    root = tmp_path_factory.mktemp("four") / "d"
+    write_dataset(root, scenes=1, samples_per_scene=4, image_size=(36, 64))
+    return root
+
+
+def _foreign(out: Path) -> dict[Path, bytes]:
+    """A user's files among an ingest output's: a frames/ folder, a shard-like store, a temporary-like name."""
+    files = {out / "frames" / "notes.txt": b"mine", out / "shards" / "shard_notes.zarr" / "zarr.json": b"{}",
+             out / "shards" / "shard_notes.zarr.tmp-keep" / "x": b"x", out / "README.txt": b"readme"}
+    for path, data in files.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    return files
+
+
+def test_ingest_removes_only_the_shards_its_manifest_or_work_list_names(ray_session, four_samples, tmp_path):
+    from sqs.data.ingest import WORK_LIST, ingest
+
+    out = tmp_path / "out"
+    ingest(four_samples, "nuscenes", out, image_size=(32, 48), shard_size=2, progress=False)
+    first = json.loads((out / "manifest.json").read_text())["shards"]
+    mine = _foreign(out)
+    # what a killed ingest left: a shard and its writer's temporary, both named in its work list
+    (out / "shards" / "shard_00009_dead.zarr").mkdir()
+    (out / "shards" / "shard_00009_dead.zarr.tmp-0123abcd").mkdir()
+    (out / WORK_LIST).write_text(json.dumps({"shards": ["shard_00009_dead.zarr"], "frame_stores": []}))
+
+    summary = ingest(four_samples, "nuscenes", out, image_size=(32, 48), shard_size=4, progress=False)
+    assert summary.shards == 1 and summary.samples == 4
+    now = json.loads((out / "manifest.json").read_text())["shards"]
+    assert all(path.read_bytes() == data for path, data in mine.items())  # every file of the user's is there
+    shards = sorted(p.name for p in (out / "shards").iterdir())
+    assert shards == sorted([*now, "shard_notes.zarr", "shard_notes.zarr.tmp-keep"])
+    assert not set(first) & set(shards)  # the earlier ingest's own shards are gone, not orphaned
+    assert not (out / WORK_LIST).exists()
+
+
+def test_ingest_refuses_a_non_empty_out_of_the_users_unless_overwrite(ray_session, four_samples, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "a.txt").write_text("a")
+    (out / "photos").mkdir()
+    argv = ["ingest", "--source", str(four_samples), "--format", "nuscenes", "--out", str(out), "--image-size",
+            "32x48"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"sqs ingest: {out}: holds a.txt, photos and is not an ingest output (no manifest.json or "
+                   ".ingest-writing.json of one); ingest writes into an empty folder or its own output: name "
+                   "another --out, or pass --overwrite to write beside these files (ingest replaces only files "
+                   "of its own names)")
+    assert sorted(p.name for p in out.iterdir()) == ["a.txt", "photos"]  # nothing written, nothing removed
+
+    assert main([*argv, "--overwrite"]) == 0
+    assert (out / "a.txt").read_text() == "a" and (out / "photos").is_dir()
+    assert json.loads((out / "manifest.json").read_text())["summary"]["samples"] == 4
+    assert main(argv) == 0  # now an ingest output: a rerun needs no --overwrite
+
+
+def test_a_manifest_or_work_list_naming_paths_outside_its_folders_is_refused(tmp_path):
+    from sqs.data.ingest import ForeignOutput, claim_output
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text(json.dumps({"stage": "ingest", "shards": ["../../home"], "frame_stores": []}))
+    with pytest.raises(ForeignOutput, match=r"manifest.json: 'shards' is not a list of folder names"):
+        claim_output(out)
+    (out / "manifest.json").write_text(json.dumps({"stage": "pretrain"}))
+    with pytest.raises(ForeignOutput, match=r"manifest.json: not the manifest of an ingest"):
+        claim_output(out)
+    assert claim_output(out, overwrite=True).shards == set()
+
+
 # -- 4. damaged metadata ------------------------------------------------------------------------------------------
 
 

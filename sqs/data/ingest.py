@@ -16,11 +16,19 @@ are written.
 A shard's key hashes its sample tokens and the parameters (a frame store's: its frames and the parameters), so a
 rerun skips the shards and stores that are complete and rewrites only what changed. Bad input never stops the
 run: it is quarantined with its reason and the rest lands.
+
+`out` may hold other files: ingest removes only what it wrote, the shards and frame stores its previous
+manifest.json lists or the work list (`out/.ingest-writing.json`) of an ingest that did not finish records; the
+work list names every shard, frame store and cache before it is written, and goes once the manifest is
+written. A non-empty `out` that is neither (a folder of the user's) is refused unless `overwrite`; then
+manifest.json, samples.parquet, quarantine.parquet and the shards of the same names are replaced, and every
+other file is left alone.
 """
 
 from __future__ import annotations
 
 import collections
+import glob
 import hashlib
 import json
 import os
@@ -45,11 +53,33 @@ from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
 from sqs.data.surroundocc import GRID, NOISE, load_occupancy
 from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
-from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, remove_stale_temporaries, write_shard
+from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, write_shard
 
 SKIPPED = "sample skipped"
 SWEEP_SKIPPED = "sweep skipped, the loader pads from the frames that exist"
 MCAP_CACHE = "mcap_cache"  # under the ingest output: MCAP images and sweeps extracted for the shard tasks
+WORK_LIST = ".ingest-writing.json"  # under the ingest output while one runs: what it writes (see the module)
+LOCK = ".lock"  # `sqs ingest --out DIR` holds DIR/.lock (and its temporaries) while it writes
+
+
+class ForeignOutput(ValueError):
+    """An ingest `out` that holds files and is not an ingest output: writing into it could replace a user's files."""
+
+
+@dataclass
+class Owned:
+    """What ingest wrote under an output folder, and so may replace or remove: shard and frame store names, and
+    caches (folders directly under the output)."""
+
+    shards: set[str] = field(default_factory=set)
+    frame_stores: set[str] = field(default_factory=set)
+    caches: set[str] = field(default_factory=set)
+
+    def __or__(self, other: "Owned") -> "Owned":
+        return Owned(self.shards | other.shards, self.frame_stores | other.frame_stores, self.caches | other.caches)
+
+    def to_dict(self) -> dict:
+        return {"shards": sorted(self.shards), "frame_stores": sorted(self.frame_stores), "caches": sorted(self.caches)}
 KEPT_WITHOUT_OCCUPANCY = "sample kept, occupancy set to ignore"
 
 
@@ -153,12 +183,13 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
            occupancy_root: str | Path | None = None, version: str | None = None,
            cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True,
            image_codec: str = JPEG, jpeg_quality: int = DEFAULT_QUALITY,
-           sweeps: bool = False) -> IngestSummary:
+           sweeps: bool = False, overwrite: bool = False) -> IngestSummary:
     """Turn `source` (nuScenes tables, mmdet3d infos or MCAP recordings) into shards under `out` (see the module).
 
     Runs one Ray task per shard (and with `sweeps`, first one per scene's frame store), at most `workers` at once
     (default: the cluster's CPUs). Raises `ValueError` after writing everything if `strict` and anything was
-    quarantined.
+    quarantined; `ForeignOutput` before writing anything if `out` holds files and is no ingest output, unless
+    `overwrite` (see the module).
     """
     import ray
 
@@ -167,11 +198,12 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     params = IngestParams(tuple(image_size), tuple(depth_range), tuple(cameras or NUSCENES_CAMERAS), fmt,
                           image_codec, int(jpeg_quality), bool(sweeps))
     out = Path(out)
+    owned = claim_output(out, overwrite)
+    caches = {MCAP_CACHE} if fmt == "mcap" else set()
+    write_work_list(out, owned | Owned(caches=caches))  # before read_source extracts into the cache
+    remove_temporaries(out, {"manifest.json", "samples.parquet", "quarantine.parquet", WORK_LIST})  # a killed run's
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
-    leftovers = remove_stale_temporaries(shard_dir)
-    if leftovers:
-        say(f"ingest: removed {len(leftovers)} partial shard(s) left by a killed writer")
 
     samples, bad = read_source(source, fmt, version, occupancy_root, list(params.cameras), out / MCAP_CACHE,
                                params.sweeps)
@@ -181,6 +213,11 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     stores = _plan_frame_stores(samples, params) if params.sweeps else {}
     store_of = {t: name for name, (_, _, tokens) in stores.items() for t in tokens}
     names = [f"shard_{i:05d}_{_shard_key(g, params, store_of)}.zarr" for i, g in enumerate(groups)]
+    writes = owned | Owned(set(names), set(stores), caches)
+    write_work_list(out, writes)  # before any shard or store is written
+    leftovers = remove_temporaries(shard_dir, writes.shards)
+    if leftovers:
+        say(f"ingest: removed {len(leftovers)} partial shard(s) left by a killed writer")
     say(f"ingest: {len(samples)} samples ({len(bad)} unreadable) from {source} -> {len(groups)} shards"
         + (f", {len(stores)} frame stores" if params.sweeps else ""))
 
@@ -189,14 +226,16 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
     index_of = {}
     if not params.sweeps:
-        shutil.rmtree(out / frame_store.FRAMES_DIR, ignore_errors=True)  # an earlier run's, now orphans
+        if owned.frame_stores:  # an earlier run's, now orphans
+            remove_named(out / frame_store.FRAMES_DIR, owned.frame_stores)
+            _remove_if_empty(out / frame_store.FRAMES_DIR)
     else:
-        quarantine += _run_frame_stores(stores, out / frame_store.FRAMES_DIR, params, workers)
+        quarantine += _run_frame_stores(stores, out / frame_store.FRAMES_DIR, params, workers, owned.frame_stores)
         index_of = {s.token: frame_store.keyframe_index(stores[store_of[s.token]][1], s) for s in samples}
     results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of)
     # A shard task killed with its node mid-write (and retried elsewhere) leaves its temporary behind.
-    remove_stale_temporaries(shard_dir)
-    _remove_other_shards(shard_dir, set(names))
+    remove_temporaries(shard_dir, set(names))
+    remove_named(shard_dir, owned.shards - set(names))  # an earlier ingest's, with other samples or parameters
 
     rows = []
     for name, group, result in zip(names, groups, results):
@@ -211,7 +250,8 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
         task_nodes=dict(collections.Counter(r["node"] for r in results if r.get("node"))),
     )
     _write_manifest(out / "manifest.json", source, params, shard_size, names, summary, sorted(stores))
-    shutil.rmtree(out / MCAP_CACHE, ignore_errors=True)  # every shard that needed it is written
+    remove_named(out, writes.caches)  # every shard that needed them is written
+    (out / WORK_LIST).unlink()  # the manifest now says what is ingest's
     say(str(summary))
     if strict and quarantine:
         raise ValueError(f"ingest --strict: {len(quarantine)} inputs quarantined, first: "
@@ -252,14 +292,15 @@ def _plan_frame_stores(samples: list[Sample], params: IngestParams) -> dict[str,
     return stores
 
 
-def _run_frame_stores(stores: dict[str, tuple], folder: Path, params: IngestParams, workers: int) -> list[dict]:
-    """Write every missing frame store (one Ray task per scene, at most `workers` in flight), remove the others;
-    the quarantine records of every store's unreadable frames."""
+def _run_frame_stores(stores: dict[str, tuple], folder: Path, params: IngestParams, workers: int,
+                      earlier: set[str]) -> list[dict]:
+    """Write every missing frame store (one Ray task per scene, at most `workers` in flight), remove the `earlier`
+    ones (an earlier ingest's) not among them; the quarantine records of every store's unreadable frames."""
     import ray
     import zarr
 
     folder.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(folder)
+    remove_temporaries(folder, set(stores) | earlier)
     task = ray.remote(num_cpus=1, max_retries=3)(_write_one_frame_store)
     records, pending, todo = [], {}, []
     for name, (scene, frames, _) in stores.items():
@@ -278,9 +319,7 @@ def _run_frame_stores(stores: dict[str, tuple], folder: Path, params: IngestPara
                 records += ray.get(ref)
             except Exception as e:
                 raise RuntimeError(f"ingest: writing frame store {name} failed: {e}") from e
-    for p in folder.glob("*.zarr"):
-        if p.name not in stores and TMP_MARK not in p.name:
-            shutil.rmtree(p, ignore_errors=True)
+    remove_named(folder, earlier - set(stores))
     return records
 
 
@@ -348,11 +387,88 @@ def _existing(path: Path) -> dict | None:
         return None  # unreadable: rewrite it
 
 
-def _remove_other_shards(shard_dir: Path, keep: set[str]) -> None:
-    """Shards of an earlier ingest with other samples or parameters would be orphans beside samples.parquet."""
-    for p in shard_dir.glob("shard_*.zarr"):
-        if p.name not in keep and TMP_MARK not in p.name:
-            shutil.rmtree(p, ignore_errors=True)
+# -- what is ingest's under its output (see the module) --------------------------------------------------------
+
+def claim_output(out: Path, overwrite: bool = False) -> Owned:
+    """What earlier ingests wrote under `out`, from its manifest.json and its work list; ForeignOutput when `out`
+    holds anything (but the lock) and neither says it is an ingest output, unless `overwrite`."""
+    owned, found, unreadable = Owned(), False, []
+    for path in (out / "manifest.json", out / WORK_LIST):
+        if not path.exists():
+            continue
+        try:
+            owned |= _read_owned(path)
+            found = True
+        except (OSError, ValueError) as e:
+            unreadable.append(str(e))
+    if found or overwrite or not out.is_dir():
+        return owned
+    others = sorted(p.name for p in out.iterdir() if not p.name.startswith(LOCK))
+    if others:
+        shown = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
+        why = f" ({'; '.join(unreadable)})" if unreadable else f" (no manifest.json or {WORK_LIST} of one)"
+        raise ForeignOutput(f"{out}: holds {shown} and is not an ingest output{why}; ingest writes into an empty "
+                            "folder or its own output: name another --out, or pass --overwrite to write beside "
+                            "these files (ingest replaces only files of its own names)")
+    return owned
+
+
+def _read_owned(path: Path) -> Owned:
+    """The names an ingest manifest or work list records; ValueError naming `path` when it is neither."""
+    from sqs.data.files import read_capped
+
+    try:
+        record = json.loads(read_capped(path, 64 << 20, "ingest record"))
+    except ValueError as e:
+        raise ValueError(f"{path}: unreadable ({e})") from None
+    if not isinstance(record, dict) or (path.name == "manifest.json" and record.get("stage") != "ingest"):
+        raise ValueError(f"{path}: not the manifest of an ingest")
+    return Owned(_names(record, "shards", path), _names(record, "frame_stores", path),
+                 set(_names(record, "caches", path)) & {MCAP_CACHE})
+
+
+def _names(record: dict, key: str, path: Path) -> set[str]:
+    """`record[key]`, a list of folder names; a name with a path in it (`../x`) would aim a removal elsewhere."""
+    names = record.get(key, [])
+    ok = isinstance(names, list) and all(isinstance(n, str) and n not in ("", ".", "..") and "/" not in n
+                                         and "\\" not in n for n in names)
+    if not ok:
+        raise ValueError(f"{path}: {key!r} is not a list of folder names")
+    return set(names)
+
+
+def write_work_list(out: Path, writes: Owned) -> None:
+    """Record what this ingest may write under `out`, before writing it (replaced in one rename)."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / f"{WORK_LIST}{TMP_MARK}{os.getpid()}"
+    tmp.write_text(json.dumps(writes.to_dict()))
+    os.replace(tmp, out / WORK_LIST)
+
+
+def remove_temporaries(folder: Path, names: set[str]) -> list[str]:
+    """Delete the `<name>.tmp-*` leftovers of killed writers of `names` in `folder`; returns what was removed."""
+    removed = []
+    for name in sorted(names):
+        for p in folder.glob(f"{glob.escape(name)}{TMP_MARK}*"):
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed.append(p.name)
+    return removed
+
+
+def _remove_if_empty(folder: Path) -> None:
+    try:
+        folder.rmdir()  # only ever succeeds on an empty folder
+    except OSError:
+        pass
+
+
+def remove_named(folder: Path, names: set[str]) -> None:
+    """Delete `folder/<name>` for each of `names` (folders ingest wrote)."""
+    for name in names:
+        shutil.rmtree(folder / name, ignore_errors=True)
 
 
 class _Progress:
