@@ -326,7 +326,7 @@ def _fake_export(root, shards: dict[str, list[str]]):
 def test_a_training_ingest_apart_from_the_exports_finds_its_queries_by_token(tmp_path):
     """The cover ingest names its shards by its own content, the export by the test-time ingest's: a sample is
     read by (shard, row) where they agree, by token where they do not, and refused where no store holds it."""
-    from sqs.infer.exported_queries import ExportedQueries
+    from sqs.model.exported_queries import ExportedQueries
 
     _fake_export(tmp_path, {"shard_00000_aaa.zarr": ["t0", "t1"], "shard_00001_aaa.zarr": ["t2", "t3"]})
     queries = ExportedQueries(tmp_path)

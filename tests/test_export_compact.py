@@ -39,7 +39,7 @@ def exports(one_keyframe_dataset, tmp_path_factory):
 
 
 def test_geometry_is_float16_except_the_means_and_round_trips(exports):
-    from sqs.infer.exported_queries import ExportedQueries
+    from sqs.model.exported_queries import ExportedQueries
 
     data, model, out = exports
     folder, _ = out[True]
@@ -61,7 +61,7 @@ def test_geometry_is_float16_except_the_means_and_round_trips(exports):
 
 
 def test_without_the_flipped_view_the_export_halves_and_mirrors_view_zero(exports):
-    from sqs.infer.exported_queries import ExportedQueries, mirror_y
+    from sqs.model.exported_queries import ExportedQueries, mirror_y
 
     data, _, out = exports
     (both, with_flip), (plain, without) = out[True], out[False]

@@ -441,7 +441,7 @@ def exported(ray_session, tmp_path_factory):
 
 def test_the_export_store_is_aligned_with_the_shards_and_round_trips(exported):
     from sqs.data.dataset import flip_sample
-    from sqs.infer.exported_queries import ExportedQueries, read_config
+    from sqs.model.exported_queries import ExportedQueries, read_config
 
     data, pre, out, summary = exported
     assert summary["samples"] == 4 and summary["shards"] == 2 and summary["views"] == 2

@@ -16,7 +16,7 @@ import torch
 from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.eval.occupancy_metric import OccupancyMetric
-from sqs.infer.exported_queries import ExportedQueries
+from sqs.model.exported_queries import ExportedQueries
 from sqs.train.finetune_occupancy import OCCUPANCY, OccupancySamples, read_finetuned
 
 

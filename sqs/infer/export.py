@@ -9,7 +9,7 @@ Output folder:
     queries/<shard name>.zarr   one zarr v3 group per ingest shard, same name, same rows (row r = the shard's row r)
     backbone.pt                 the backbone + FPN weights (`backbone.*`, `fpn.*` keys, plain tensors)
     config.json                 the pre-trained ModelConfig, input size, α_thresh, views, widths (see
-                                sqs/infer/exported_queries.py `read_config`, which reads them back)
+                                sqs/model/exported_queries.py `read_config`, which reads them back)
 
 Arrays of one store (S samples, V views, K = the pre-trained model's Gaussian count, D its query width):
     count      int32   (S, V)           Gaussians kept (opacity >= α_thresh)
@@ -30,7 +30,7 @@ Precision (FLOAT16_FIELDS, measured by sqs/infer/export_precision.py at the pape
 1.4e-4, outputs of RMS 1); float16 scales, quaternions or opacities by less (at most 3e-4 each), so they are
 float16 too. float16 means are not: at 50 m float16 steps by 3 cm, which changes the k-neighbour set of 4.4 % of
 the task queries and the output by up to 1.4, so means stay float32. Readers get float32 either way
-(sqs/infer/exported_queries.py). Size at paper scale (K = 25,600, D = 128, SH degree 3), before compression and
+(sqs/model/exported_queries.py). Size at paper scale (K = 25,600, D = 128, SH degree 3), before compression and
 filtering: 384 bytes per Gaussian and view, about 9.8 MB per view and sample, so the opacity filter and
 `flip_views` are the levers on disk use; `bytes_per_sample` in the summary (the stage's manifest metrics) is
 what the stores take on disk.
@@ -72,7 +72,7 @@ from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.data.shard import TMP_MARK, remove_stale_temporaries
 from sqs.infer.export_config import ExportConfig
-from sqs.infer.exported_queries import BACKBONE, CONFIG, FORMAT_VERSION, QUERIES_DIR, VIEWS
+from sqs.model.exported_queries import BACKBONE, CONFIG, FORMAT_VERSION, QUERIES_DIR, VIEWS
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import ModelConfig
 

@@ -14,8 +14,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
-from sqs.infer.exported_queries import ExportedQueries
 from sqs.model.detector import SparseBEVDetector
+from sqs.model.exported_queries import ExportedQueries
 from sqs.train.finetune_detection import DETECTION, DetectionSamples
 
 

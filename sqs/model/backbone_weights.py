@@ -2,7 +2,7 @@
 
     report = load_backbone(resnet, "checkpoints/r101_dcn_fcos3d_pretrain.pth", "mmdet", style="caffe",
                            dcn_stages=(False, False, True, True), ignore=("neck.*", "bbox_head.*"))
-    save_mmdet(encoder.backbone, encoder.fpn, "sqs_r101_dcn.pth", meta={...})   # `sqs export-weights`
+    save_mmdet(encoder.backbone, encoder.fpn, "sqs_r101_dcn.pth", meta={...})   # sqs/infer/export_weights.py
 
 Formats (the file is read with `torch.load(weights_only=True)`; an mmengine checkpoint's `state_dict` is unwrapped):
     mmdet        mmdetection / mmdetection3d detectors: the ResNet under `backbone.` with torchvision's names
@@ -259,24 +259,3 @@ def load_initial_weights(backbone: ResNet, cfg, where: str) -> LoadReport | None
     if path is None:
         return None
     return load_backbone(backbone, path, **cfg.weight_declaration(), where=f"{where}.backbone_weights")
-
-
-def export_pretrained(folder, out, key_prefix: str = "") -> dict:
-    """A pretrain stage's output folder (model.pt + config.json) -> an mmdet checkpoint at `out` with the
-    pre-trained backbone and FPN (`sqs export-weights`). With key_prefix "" the keys are a detector's
-    (`backbone.*`, `neck.*`: mmdet's `init_cfg=dict(type="Pretrained", prefix="backbone.")`, SparseBEV's
-    `load_from` with `revise_keys=[("backbone", "img_backbone")]`); with "img_" they are GaussianFormer's
-    BEVSegmentor's and SparseBEV's own (`img_backbone.*`, `img_neck.*`), for a plain `load_from`. Returns the
-    meta written."""
-    from pathlib import Path
-
-    from sqs.infer.export import read_pretrained
-    from sqs.model.image_encoder import ImageEncoder
-
-    state, cfg, _ = read_pretrained(folder)
-    encoder = ImageEncoder(cfg.depth, cfg.embed_dims, cfg.fpn_strides, cfg.backbone_norm, cfg.frozen_stages,
-                           cfg.backbone_style, False, cfg.dcn_stages, cfg.deform_groups)  # fmt: skip
-    encoder.load_encoder(state, str(Path(folder) / "model.pt"))
-    meta = {"source": str(folder), "written_by": "sqs export-weights",
-            "note": "SQS pre-trained image backbone + FPN; load with mmdet's ResNet / FPN of `backbone` / `neck`"}
-    return save_mmdet(encoder.backbone, encoder.fpn, out, meta, cfg.backbone_norm, key_prefix)

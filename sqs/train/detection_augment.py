@@ -182,7 +182,7 @@ def transform_bev(boxes: Tensor, cam2lidar: Tensor, angle: float, scale: float) 
 
 
 def transform_gaussians(pretrained: dict, angle: float, scale: float) -> dict:
-    """The exported Gaussian queries (sqs/infer/exported_queries.py `sample`: numpy "means" (n, 3) m, "scales"
+    """The exported Gaussian queries (sqs/model/exported_queries.py `sample`: numpy "means" (n, 3) m, "scales"
     (n, 3) m, "quats" (n, 4) w x y z) moved with the world: means -> s R means, scales x s, quats -> q_R q with
     q_R the rotation about z. Their features, what the frozen model saw, stay as they are."""
     out = dict(pretrained)

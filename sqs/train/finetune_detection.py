@@ -32,17 +32,17 @@ import torch
 
 from sqs.config import as_tuples
 from sqs.data.dataset import ShardDataset
-from sqs.infer.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import DetectorConfig
+from sqs.model.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.interaction_config import InteractionConfig
-from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.detection_augment import augment, require_cover
-from sqs.train.photometric import distort_cameras
-from sqs.train.photometric_config import PhotometricConfig
+from sqs.train.detection_loss import DetectionLoss, make_targets
 from sqs.train.finetune_detection_config import DetectionAugmentConfig, DetectionFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
+from sqs.train.photometric import distort_cameras
+from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.samples import TrainingSamples
 
 DENOISING_TERMS = ("loss_cls_dn", "loss_bbox_dn")  # undefined for a batch without denoising queries

@@ -27,8 +27,8 @@ from sqs.config import as_tuples
 from sqs.data.dataset import ShardDataset
 from sqs.data.resize import network_inputs
 from sqs.eval.occupancy_metric import OccupancyMetric
-from sqs.infer.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.backbone_weights import load_initial_weights
+from sqs.model.exported_queries import BACKBONE, ExportedQueries
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.occupancy_model import OccupancyConfig, OccupancyModel
 from sqs.model.pretrainer_config import ModelConfig

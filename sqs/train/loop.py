@@ -40,7 +40,7 @@ from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
-from sqs.infer.exported_queries import read_config
+from sqs.model.exported_queries import read_config
 from sqs.train.checkpoint import step_seed
 from sqs.train.labels import write_label_subset
 from sqs.train.mixed_precision import MixedPrecision
@@ -122,7 +122,7 @@ class InjectedFailure(RuntimeError):
 
 
 def read_export_config(export_dir: str | Path | None) -> dict | None:
-    """The export's config.json (sqs/infer/exported_queries.py `read_config`), or None without an export folder."""
+    """The export's config.json (sqs/model/exported_queries.py `read_config`), or None without an export folder."""
     return read_config(export_dir) if export_dir else None
 
 

@@ -1,7 +1,7 @@
 """The samples a training head (or its evaluation) reads: a subset of a ShardDataset, with each sample's
 exported Gaussian queries when the model reads them, and the collate that stacks a batch.
 
-    samples = TrainingSamples(dataset, positions, exported)    # exported: sqs.infer.exported_queries or None
+    samples = TrainingSamples(dataset, positions, exported)    # exported: sqs.model.exported_queries or None
     samples.set_epoch(e); item = samples[i]; batch = samples.collate([item, ...])
     positions = data_subset(len(dataset), fraction, seed, interval)    # which samples a run reads
 

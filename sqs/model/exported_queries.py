@@ -5,7 +5,9 @@
     batch = queries.batch([sample, ...])                      # sqs.model.interaction.PretrainedQueries, padded
 
 The layout is written by sqs/infer/export.py (its docstring lists the arrays); every fine-tuning head with the
-query interaction and its evaluation read it through this module.
+query interaction (sqs/train/) and its evaluation (sqs/infer/) read it through this module. It stands on the
+model's floor, beside the interaction (sqs/model/interaction.py) whose input it builds, so that both read it from
+below.
 """
 
 from __future__ import annotations
