@@ -6,8 +6,8 @@ TOML has no null and no tuple: a field typed `X | None` is left out to mean None
 `tuple[...]` accepts a TOML array. A field typed as a dataclass takes a table, checked field by field in turn
 and applied on top of the field's current value (so `model = { num_gaussians = 1000 }` changes one field of the
 preset's model and keeps the rest); a class with named complete values in its `presets` starts from the one
-its `preset` key names (`resolve_preset`; the training recipes in sqs/train/recipe.py). Numbers, booleans, strings, arrays and tables are checked against the
-annotation; a field may also carry a range with `typing.Annotated`:
+its `preset` key names (`preset_base`; the training recipes, sqs/train/recipe.py). Numbers, booleans, strings,
+arrays and tables are checked against the annotation; a field may also carry a range with `typing.Annotated`:
 
     shard_size: Annotated[int, POSITIVE] = 32
     depth_range: Annotated[tuple[float, float], INCREASING] = (1.0, 50.0)
