@@ -495,6 +495,36 @@ def test_an_mcap_transform_with_a_huge_rotation_is_read_as_that_rotation_and_a_n
         mcap_reader._add_transform(rec, nan)
 
 
+def _npy_bomb(path: Path, rows: int = 10**11) -> None:
+    """A .npy file whose header declares `rows` x 4 int64 (3.2 TB for 10^11), with 4 rows of data."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<i8", "fortran_order": False, "shape": (rows, 4)})
+        f.write(np.zeros((4, 4), np.int64).tobytes())
+
+
+def test_an_occupancy_header_declaring_1e11_rows_costs_the_labels_not_the_sample(tmp_path):
+    from sqs.data.ingest import KEPT_WITHOUT_OCCUPANCY, IngestParams, convert_sample
+    from sqs.data.surroundocc import NOISE, load_occupancy
+    from sqs.data.synthetic import write_dataset
+
+    _npy_bomb(tmp_path / "bomb.npy")
+    with pytest.raises(ValueError, match="^the header declares 100000000000 rows, more than the grid's 640000"):
+        _within(5, lambda: load_occupancy(tmp_path / "bomb.npy"))
+    _npy_bomb(tmp_path / "short.npy", rows=5)
+    with pytest.raises(ValueError, match=r"declares 5 rows of int64 \(160 bytes\), the file holds 128"):
+        load_occupancy(tmp_path / "short.npy")
+
+    root = tmp_path / "d"
+    write_dataset(root, scenes=1, samples_per_scene=1, image_size=(18, 32))
+    sample = next(iter(nuscenes.read_samples(root, "v1.0-mini", root / "surroundocc" / "samples")))
+    _npy_bomb(Path(sample.occupancy_path))
+    arrays, notes = _within(30, lambda: convert_sample(sample, IngestParams(image_size=(16, 32))))
+    assert (arrays["occupancy"] == NOISE).all() and arrays["depth"].shape == (6, 16, 32)
+    assert [(n["sample"], n["file"], n["field"], n["action"]) for n in notes] == [
+        (sample.token, sample.occupancy_path, "occupancy", KEPT_WITHOUT_OCCUPANCY)]
+    assert "the header declares 100000000000 rows" in notes[0]["reason"]
+
+
 def test_nuscenes_rotations_scaled_by_1e200_give_the_same_poses_and_boxes(tmp_path):
     from sqs.data.synthetic import write_dataset
 

@@ -21,9 +21,7 @@ CLASSES = [
 
 def load_occupancy(path: str) -> np.ndarray:
     """Dense uint8 (200, 200, 16) labels of a SurroundOcc file; ValueError naming what is wrong."""
-    sparse = np.load(io.BytesIO(read_capped(path, MAX_OCCUPANCY_BYTES, "occupancy file")), allow_pickle=False)
-    if sparse.ndim != 2 or sparse.shape[1] != 4 or not np.issubdtype(sparse.dtype, np.integer):
-        raise ValueError(f"expected an (N, 4) integer array, got {sparse.shape} {sparse.dtype}")
+    sparse = _sparse_voxels(read_capped(path, MAX_OCCUPANCY_BYTES, "occupancy file"))
     idx, label = sparse[:, :3], sparse[:, 3]
     if (idx < 0).any() or (idx >= np.array(GRID)).any():
         raise ValueError(f"voxel indices outside the {GRID} grid")
@@ -32,6 +30,30 @@ def load_occupancy(path: str) -> np.ndarray:
     dense = np.zeros(GRID, dtype=np.uint8)
     dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, NOISE, label).astype(np.uint8)
     return dense
+
+
+def _sparse_voxels(data: bytes) -> np.ndarray:
+    """The (N, 4) integer array in the bytes of a `.npy` file, its header checked before anything is allocated:
+    `np.load` allocates what the header declares, and a header of a few bytes can declare 10^11 rows."""
+    fp = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(fp)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f".npy format version {version} (expected 1.0 or 2.0)")
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(fp)
+    except (ValueError, SyntaxError) as e:  # the header is a Python literal; a malformed one is a SyntaxError
+        raise ValueError(f"not a .npy array ({e})") from None
+    if len(shape) != 2 or shape[1] != 4 or dtype.kind not in "iu":
+        raise ValueError(f"expected an (N, 4) integer array, got {shape} {dtype}")
+    voxels = int(np.prod(GRID))
+    if shape[0] > voxels:  # one row per voxel at most
+        raise ValueError(f"the header declares {shape[0]} rows, more than the grid's {voxels} voxels")
+    body = memoryview(data)[fp.tell():]
+    if len(body) != shape[0] * 4 * dtype.itemsize:
+        raise ValueError(f"the header declares {shape[0]} rows of {dtype} ({shape[0] * 4 * dtype.itemsize} bytes), "
+                         f"the file holds {len(body)}")
+    return np.frombuffer(body, dtype=dtype).reshape(shape, order="F" if fortran else "C")
 
 
 def voxel_centres() -> np.ndarray:
