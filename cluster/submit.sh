@@ -22,6 +22,10 @@
 # cluster/raycluster.yaml) against the most an autoscaling cluster can start; it names every ask that does not
 # fit and exits 4 without submitting. --no-check skips it.
 #
+# A head that has just started (or is busy) answers "No available agent to submit job, please try again later"
+# until its job agent is up: that answer, and only it, is retried with back-off (1, 2, 4 ... 30 s) for at most
+# $SQS_SUBMIT_RETRY_S seconds (120). A retry reuses the submission id, so the job is never submitted twice.
+#
 # Needs `ray[default]` on this machine (the job client) and the project's dependencies (pip install -e .) for
 # the check. Exit status: ray job submit's; 2 on bad usage, 3 token refused, 4 resources missing.
 set -euo pipefail
@@ -113,4 +117,26 @@ if [[ $check -eq 1 ]]; then
   esac
 fi
 echo "submit.sh: job $submission_id to $address; follow: ray job logs -f --address $address $submission_id" >&2
-exec "${cmd[@]}"
+retry_s="${SQS_SUBMIT_RETRY_S:-120}"
+[[ "$retry_s" =~ ^[0-9]+$ ]] || die "SQS_SUBMIT_RETRY_S must be a whole number of seconds, not '$retry_s'"
+errors="$(mktemp)"
+trap 'rm -f "$errors"' EXIT
+deadline=$((SECONDS + retry_s)) delay=1
+while :; do
+  set +e
+  # stderr through tee (to the terminal and to $errors), stdout straight on; the pipeline waits for the tee
+  { "${cmd[@]}" 2>&1 1>&3 3>&- | tee "$errors" >&2; } 3>&1
+  rc=${PIPESTATUS[0]}
+  set -e
+  if [[ $rc -eq 0 ]] || ! grep -q "No available agent to submit job" "$errors"; then
+    exit $rc
+  fi
+  if (( SECONDS + delay > deadline )); then
+    echo "submit.sh: the cluster at $address still had no job agent after ${retry_s} s (SQS_SUBMIT_RETRY_S);" \
+         "is its dashboard agent running? ('ray status' on the head)" >&2
+    exit $rc
+  fi
+  echo "submit.sh: the cluster at $address has no job agent up yet; retrying in ${delay} s" >&2
+  sleep "$delay"
+  delay=$((delay * 2 > 30 ? 30 : delay * 2))
+done

@@ -543,3 +543,61 @@ def test_nuscenes_rotations_scaled_by_1e200_give_the_same_poses_and_boxes(tmp_pa
     np.testing.assert_allclose(scaled.lidar2ego, plain.lidar2ego, atol=1e-12)
     for a, b in zip(plain.cameras, scaled.cameras):
         np.testing.assert_allclose(b.cam2lidar, a.cam2lidar, atol=1e-9)
+
+
+# -- 9. the cluster path under its own start-up -------------------------------------------------------------------
+
+NO_AGENT = "No available agent to submit job, please try again later."
+
+
+def _submit_with_fake_ray(tmp_path, answers: list[str], retry_s: int):
+    """Run cluster/submit.sh with a fake `ray` on PATH that answers `answers[i]` to its i-th call ("ok" submits,
+    anything else is printed to stderr with exit 1), as Ray's job client does when the job server refuses;
+    (completed process, the argument lists `ray` was called with)."""
+    import subprocess
+    import sys
+
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(parents=True)
+    (tmp_path / "answers.json").write_text(json.dumps(answers))
+    fake = bin_dir / "ray"
+    fake.write_text(f"""#!{sys.executable}
+import json, sys
+calls = "{tmp_path / 'calls.jsonl'}"
+with open(calls, "a") as f:
+    f.write(json.dumps(sys.argv[1:]) + "\\n")
+answers = json.load(open("{tmp_path / 'answers.json'}"))
+answer = answers[min(sum(1 for _ in open(calls)) - 1, len(answers) - 1)]
+if answer == "ok":
+    print("Job submitted successfully")
+    sys.exit(0)
+print(f"RuntimeError: Request failed with status code 503: {{answer}}", file=sys.stderr)
+sys.exit(1)
+""")
+    fake.chmod(0o755)
+    repo = Path(__file__).resolve().parent.parent
+    env = dict(os.environ, PATH=f"{bin_dir}{os.pathsep}{os.environ['PATH']}", RAY_AUTH_MODE="disabled",
+               SQS_SUBMIT_RETRY_S=str(retry_s))
+    done = subprocess.run(["bash", str(repo / "cluster" / "submit.sh"), "--no-check", "--address", "127.0.0.1:1",
+                           "pipelines/smoke.toml", "--root", str(tmp_path / "runs")],
+                          cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    calls = [json.loads(line) for line in (tmp_path / "calls.jsonl").read_text().splitlines()]
+    return done, calls
+
+
+def test_submit_retries_a_head_with_no_job_agent_yet_with_one_submission_id(tmp_path):
+    done, calls = _submit_with_fake_ray(tmp_path, [NO_AGENT, NO_AGENT, "ok"], retry_s=60)
+    assert done.returncode == 0, done.stderr
+    assert len(calls) == 3 and done.stdout.strip() == "Job submitted successfully"
+    ids = {c[c.index("--submission-id") + 1] for c in calls}
+    assert len(ids) == 1  # the same job each time: a retry can never submit it twice
+    assert done.stderr.count("has no job agent up yet; retrying in") == 2
+    assert "retrying in 1 s" in done.stderr and "retrying in 2 s" in done.stderr
+
+
+def test_submit_gives_up_on_a_missing_job_agent_after_its_bound_and_never_retries_another_error(tmp_path):
+    done, calls = _submit_with_fake_ray(tmp_path / "a", [NO_AGENT], retry_s=2)
+    assert done.returncode == 1 and len(calls) == 2  # at 0 s and 1 s; the next try would pass the 2 s bound
+    assert "still had no job agent after 2 s (SQS_SUBMIT_RETRY_S)" in done.stderr
+    done, calls = _submit_with_fake_ray(tmp_path / "b", ["Job with submission_id x already exists."], retry_s=60)
+    assert done.returncode == 1 and len(calls) == 1 and "retrying" not in done.stderr
