@@ -21,7 +21,7 @@ from sqs.pipeline.cache import Store
 from sqs.pipeline.executor import plan, run_local, run_pipeline
 from sqs.pipeline.graph import load
 from sqs.pipeline.lock import FileLock, describe
-from sqs.pipeline.outputs import Output
+from sqs.pipeline.outputs import Output, Pretrained
 
 # -- toy stages ---------------------------------------------------------------------------------------------------
 
@@ -464,6 +464,45 @@ def test_an_altered_file_with_its_checksum_line_rewritten_fails_deep_verify_agai
     said = capsys.readouterr().out
     assert f"src: {out}/value.txt: checksum in files.sha256 differs from the manifest's" in said
     assert f"src: {out}/store: its files' lines in files.sha256 differ from the manifest's checksum" in said
+
+
+# -- 5. damaged inputs do not flow on ------------------------------------------------------------------------------
+
+
+def fake_pretrain(ctx, p: dict) -> dict:
+    (ctx.out / "model.pt").write_bytes(bytes(range(256)) * 4)
+    (ctx.out / "previews").mkdir()
+    (ctx.out / "previews" / "0.png").write_bytes(b"png")
+    return {}
+
+
+def fake_export(ctx, p: dict, pretrain: Pretrained) -> dict:
+    (ctx.out / "backbone.pt").write_bytes((pretrain.dir() / "model.pt").read_bytes()[:100])
+    return {}
+
+
+def test_a_stage_refuses_weights_with_a_flipped_byte_and_publishes_nothing(tmp_path, capsys):
+    path = tmp_path / "weights.toml"
+    path.write_text(f'name = "weights"\nroot = "{tmp_path / "root"}"\n[stages.pretrain]\nkind = "pretrain"\n'
+                    '[stages.export]\nkind = "export"\ninputs = ["pretrain"]\n')
+    stages = {"pretrain": fake_pretrain, "export": fake_export}
+    g = load(path, stages=stages)
+    store = Store.from_uri(g.root)
+    run_local(g, "export", store, stream=open(os.devnull, "w"))
+    weights = tmp_path / "root" / "pretrain" / g.nodes["pretrain"].key / "model.pt"
+    data = bytearray(weights.read_bytes())
+    data[500] ^= 0x01  # same size: the cache hit's check passes it
+    weights.write_bytes(bytes(data))
+    (tmp_path / "root" / "export" / g.nodes["export"].key / "manifest.json").unlink()  # export must run again
+
+    capsys.readouterr()
+    assert main(["stage", "export", "-p", str(path)], stages=stages) == 1
+    err = capsys.readouterr().err
+    said = f"input pretrain ({weights.parent}): model.pt: checksum differs from files.sha256; recompute it (sqs run"
+    assert f"stage export failed: CorruptOutput: {said} ... --force pretrain)" in err, err
+    assert store.manifest("export", g.nodes["export"].key) is None  # nothing published from damaged weights
+    weights.write_bytes(bytes(data[:500]) + bytes([data[500] ^ 0x01]) + bytes(data[501:]))
+    run_local(g, "export", store, stream=open(os.devnull, "w"))  # the same weights again: it runs
 
 
 # -- 8. numbers that overflow -------------------------------------------------------------------------------------

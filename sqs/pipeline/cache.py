@@ -172,6 +172,22 @@ class Store:
                 found.append(name)
         return sorted(found)
 
+    def verified_dir(self, manifest: dict) -> Path:
+        """`local_dir`, with every file's SHA-256 checked against the manifest before its first use in this
+        process; CorruptOutput naming the output and its files otherwise. A cache hit checks sizes only, and a
+        flipped byte keeps the size: a stage reading weights from such a copy would publish from damaged ones."""
+        folder = self.local_dir(manifest)
+        mark = (str(folder), manifest["build"], _stat_signature(folder))
+        if mark in _VERIFIED:
+            return folder
+        problems = local_problems(folder, manifest)
+        if problems:
+            raise CorruptOutput(f"input {manifest.get('node', manifest['stage'])} "
+                                f"({self.location(manifest['stage'], manifest['key'])})",
+                                problems + [f"recompute it (sqs run ... --force {manifest['stage']})"])
+        _VERIFIED.add(mark)
+        return folder
+
     def local_dir(self, manifest: dict) -> Path:
         """A local folder holding the outputs that `manifest` describes, downloading them if the root is remote."""
         stage, key = manifest["stage"], manifest["key"]
@@ -194,6 +210,8 @@ class Store:
             shutil.rmtree(tmp, ignore_errors=True)
         else:
             _replace_dir(tmp, cached)
+            # just checked, whole: verified_dir need not hash it again until a file changes
+            _VERIFIED.add((str(cached), manifest["build"], _stat_signature(cached)))
         return cached
 
     # -- writing ------------------------------------------------------------------------------------------------
@@ -264,6 +282,21 @@ class Store:
             return
         self.fs.create_dir(path.rsplit("/", 1)[0], recursive=True)
         pafs.copy_files(str(local), path, source_filesystem=pafs.LocalFileSystem(), destination_filesystem=self.fs)
+
+
+# (folder, build, its files' sizes and mtimes) of the outputs verified_dir checked in this process (a Ray worker
+# runs many stage tasks): a file rewritten since changes its mtime, and is checked again
+_VERIFIED: set[tuple] = set()
+
+
+def _stat_signature(folder: Path) -> tuple:
+    """(relative path, size, mtime ns) of every file under `folder`, sorted: a listing, no reads."""
+    found = []
+    for parent, _, files in os.walk(folder):
+        for name in files:
+            st = os.stat(os.path.join(parent, name))
+            found.append((os.path.relpath(os.path.join(parent, name), folder), st.st_size, st.st_mtime_ns))
+    return tuple(sorted(found))
 
 
 class CorruptOutput(RuntimeError):

@@ -24,6 +24,9 @@ class Output:
     """One finished upstream output: its manifest, and its files as a local folder."""
 
     kinds: tuple = ()  # the stage kinds whose outputs this class reads; () = any
+    # Check every file's SHA-256 against the manifest before first use (Store.verified_dir): for the small
+    # outputs whose damage would flow on silently (weights, exported queries); shards keep the size check.
+    verify_before_use = False
 
     def __init__(self, manifest: dict, store: Store):
         self.manifest, self.store = manifest, store
@@ -44,7 +47,10 @@ class Output:
         return self.manifest.get("metrics", {})
 
     def dir(self) -> Path:
-        """The output folder on this machine (downloaded into the scratch folder, once, if the root is remote)."""
+        """The output folder on this machine (downloaded into the scratch folder, once, if the root is remote);
+        with `verify_before_use`, CorruptOutput when a file differs from the manifest."""
+        if self.verify_before_use:
+            return self.store.verified_dir(self.manifest)
         return self.store.local_dir(self.manifest)
 
     def uri(self) -> str:
@@ -86,24 +92,28 @@ class Pretrained(Output):
     """A pretrain stage's model.pt, config.json, metrics.jsonl and previews/."""
 
     kinds = ("pretrain",)
+    verify_before_use = True
 
 
 class Export(Output):
     """An export stage's Gaussian queries per shard (queries/), backbone.pt and config.json."""
 
     kinds = ("export",)
+    verify_before_use = True
 
 
 class OccupancyModel(Output):
     """A finetune_occupancy stage's model.pt, config.json, metrics.jsonl."""
 
     kinds = ("finetune_occupancy",)
+    verify_before_use = True
 
 
 class DetectionModel(Output):
     """A finetune_detection stage's model.pt, config.json, metrics.jsonl."""
 
     kinds = ("finetune_detection",)
+    verify_before_use = True
 
 
 class Evaluation(Output):
