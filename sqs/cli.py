@@ -268,11 +268,15 @@ def cmd_ingest(args, stages=None) -> int:
     from pathlib import Path
 
     from sqs.data.image_codec import DEFAULT_QUALITY
-    from sqs.data.ingest import ForeignOutput, claim_output, ingest
+    from sqs.data.ingest import ForeignOutput, check_image_size, claim_output, ingest
     from sqs.pipeline.cache import scratch_root
     from sqs.pipeline.graph import PipelineError
     from sqs.pipeline.lock import FileLock, describe
 
+    try:  # before the lock and Ray: a size no image can fill would quarantine every sample
+        check_image_size(args.image_size)
+    except ValueError as e:
+        raise PipelineError(f"--image-size {args.image_size[0]}x{args.image_size[1]}: {e}") from None
     store = None
     if "://" in args.out:
         store = _store_for_out(args.out)

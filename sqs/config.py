@@ -27,13 +27,25 @@ the tuples of the frozen fields.
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass
 
 
 class PipelineError(ValueError):
-    """A pipeline file, an override or a reference in it is wrong; the message names the file and the field."""
+    """A pipeline file, an override or a reference in it is wrong; the message names the file and the field.
+
+    A message is one line, cut to MESSAGE_CHARS: the value it quotes may be a 10 MB string."""
+
+    def __init__(self, message: str):
+        if len(message) > MESSAGE_CHARS:
+            cut = len(message) - MESSAGE_CHARS
+            message = f"{message[:MESSAGE_CHARS - 200]} ...({cut} characters cut)... {message[-200:]}"
+        super().__init__(message)
+
+
+MESSAGE_CHARS = 1000
 
 
 @dataclass(frozen=True)
@@ -91,12 +103,26 @@ class OneOf:
             raise PipelineError(f"{where}: expected one of {', '.join(map(repr, self.values))}, got {value!r}")
 
 
-CHECKS = (Range, Increasing, Box, OneOf)
+@dataclass(frozen=True)
+class Matches:
+    """A string that matches `pattern` whole; `what` says in words what that is."""
+
+    pattern: str
+    what: str
+
+    def check(self, value, where: str) -> None:
+        if not re.fullmatch(self.pattern, value):
+            raise PipelineError(f"{where}: expected {self.what}, got {value!r}")
+
+
+CHECKS = (Range, Increasing, Box, OneOf, Matches)
 POSITIVE = Range(gt=0)
 NON_NEGATIVE = Range(ge=0)
 FRACTION = Range(gt=0, le=1)  # a share of something: (0, 1]
 PROBABILITY = Range(ge=0, le=1)
 INCREASING = Increasing()
+# a torch device a stage may be told to use; "" lets the stage choose (CUDA when available, else CPU)
+DEVICE = Matches(r"|cpu|cuda(:[0-9]+)?", "'' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'")
 BOX = Box()
 
 

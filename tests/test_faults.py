@@ -505,6 +505,98 @@ def test_a_stage_refuses_weights_with_a_flipped_byte_and_publishes_nothing(tmp_p
     run_local(g, "export", store, stream=open(os.devnull, "w"))  # the same weights again: it runs
 
 
+# -- 6. values that pass the checks but cannot run --------------------------------------------------------------
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _refused(argv, capsys, stages=None) -> str:
+    """The one line `sqs` prints when it refuses `argv` as bad usage (exit 2)."""
+    capsys.readouterr()
+    assert main(argv, stages=stages) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err[:2000]
+    return err
+
+
+@pytest.mark.parametrize("setting, said", [
+    ("ingest.image_codec=bogus", "stages.ingest.image_codec: expected one of 'jpeg', 'lossless', got 'bogus'"),
+    ("ingest.jpeg_quality=1000", "stages.ingest.jpeg_quality: 1000 is out of range (expected a finite number >= 1 "
+                                 "and <= 100)"),
+    ("ingest.image_size=[100000,100000]", "stages.ingest.image_size: (100000, 100000) is out of range"),
+    ("evaluate_occupancy.device=bogus", "evaluate_occupancy.device: expected '' (CUDA when available, else CPU), "
+                                        "'cpu', 'cuda' or 'cuda:N', got 'bogus'"),
+])
+def test_a_value_the_code_cannot_run_is_refused_at_load_in_one_line(tmp_path, capsys, setting, said):
+    err = _refused(["status", str(REPO / "pipelines" / "demo.toml"), "--root", str(tmp_path), "--set", setting],
+                   capsys)
+    assert said in err
+
+
+def test_a_stage_on_cuda_1_still_loads(tmp_path, capsys):
+    assert main(["status", str(REPO / "pipelines" / "demo.toml"), "--root", str(tmp_path), "--set",
+                 "evaluate_occupancy.device=cuda:1"]) == 0
+
+
+def test_an_ingest_image_size_no_image_can_fill_is_refused_before_anything_runs(tmp_path, capsys):
+    err = _refused(["ingest", "--source", str(tmp_path), "--format", "nuscenes", "--out", str(tmp_path / "out"),
+                    "--image-size", "100000x100000"], capsys)
+    assert err.startswith("sqs ingest: --image-size 100000x100000: each side of the image size (100000, 100000) "
+                          "must be 1..16384 pixels")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_pipeline_file_that_cannot_be_read_is_named_in_one_line(tmp_path, capsys):
+    cases = {"latin1.toml": "name = \"caf\xe9\"\n".encode("latin-1"),
+             "nested.toml": b"a = " + b"[" * 5000 + b"]" * 5000 + b"\n"}
+    for name, data in cases.items():
+        (tmp_path / name).write_bytes(data)
+    assert _refused(["status", str(tmp_path / "latin1.toml")], capsys) == (
+        f"sqs status: {tmp_path / 'latin1.toml'}: not UTF-8 text (byte 11: b'\\xe9')")
+    assert _refused(["status", str(tmp_path / "nested.toml")], capsys) == (
+        f"sqs status: {tmp_path / 'nested.toml'}: arrays or tables nested too deeply")
+    (tmp_path / "folder.toml").mkdir()
+    assert _refused(["status", str(tmp_path / "folder.toml")], capsys) == (
+        f"sqs status: {tmp_path / 'folder.toml'}: pipeline file is a folder, not a regular file")
+    os.mkfifo(tmp_path / "fifo.toml")
+    assert _within(10, lambda: _refused(["status", str(tmp_path / "fifo.toml")], capsys)) == (
+        f"sqs status: {tmp_path / 'fifo.toml'}: pipeline file is a FIFO, not a regular file")
+
+
+def test_a_ten_megabyte_value_gives_a_short_line(tmp_path, capsys):
+    err = _refused(["status", str(REPO / "pipelines" / "smoke.toml"), "--root", str(tmp_path), "--set",
+                    "ingest.image_codec=" + "x" * 10_000_000], capsys)
+    assert len(err) < 1100 and "characters cut" in err and err.startswith("sqs status: ")
+
+
+def test_a_duplicate_variant_label_is_refused(tmp_path, capsys):
+    path = tmp_path / "twice.toml"
+    path.write_text(f'root = "{tmp_path / "root"}"\n[stages.src]\nkind = "src"\ncounter = "{tmp_path / "c"}"\n'
+                    'variants = ["a", "b", "a"]\n')
+    assert _refused(["status", str(path)], capsys, TOY) == (
+        f"sqs status: {path}: stages.src.variants: 'a' given twice")
+
+
+CARD_FAULTS = {
+    "syntax": ('name = "x"\nformat = "nuscenes\n', "not a TOML dataset card (Illegal character"),
+    "a string for a list": ('name = "x"\nformat = "nuscenes"\ncameras = "CAM_FRONT"\n',
+                            "cameras must be a non-empty list of channel names, got 'CAM_FRONT'"),
+    "a camera twice": ('name = "x"\nformat = "nuscenes"\ncameras = ["CAM_FRONT", "CAM_FRONT"]\n',
+                       "cameras names a channel twice"),
+    "a number for a root": ('name = "x"\nformat = "nuscenes"\nroot = 3\n', "root must be a string, got 3"),
+}
+
+
+@pytest.mark.parametrize("text, said", CARD_FAULTS.values(), ids=CARD_FAULTS.keys())
+def test_a_dataset_card_that_is_wrong_is_named_in_one_line(tmp_path, capsys, text, said):
+    (tmp_path / "card.toml").write_text(text)
+    path = tmp_path / "p.toml"
+    path.write_text(f'dataset = "card.toml"\nroot = "{tmp_path / "root"}"\n[stages.src]\nkind = "src"\n'
+                    f'counter = "{tmp_path / "c"}"\n')
+    err = _refused(["status", str(path)], capsys, TOY)
+    assert err.startswith(f"sqs status: {path}: dataset card: {tmp_path / 'card.toml'}: ") and said in err, err
+
+
 # -- 8. numbers that overflow -------------------------------------------------------------------------------------
 
 HALF_TURN_X = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])  # 90 degrees about x: [1, 1, 0, 0] normalised

@@ -49,7 +49,7 @@ from sqs.data.image_codec import DEFAULT_QUALITY, JPEG, ImageCodec, encode as en
 from sqs.data.card import NUSCENES_CAMERAS
 from sqs.data.depth import project_depths
 from sqs.data.files import read_image
-from sqs.data.images import ResizeCrop, decode_jpeg, jpeg_size, resize_crop
+from sqs.data.images import MAX_SIDE, ResizeCrop, decode_jpeg, jpeg_size, resize_crop
 from sqs.data.lidar import load_sweep
 from sqs.data.surroundocc import GRID, NOISE, load_occupancy
 from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
@@ -97,10 +97,20 @@ class IngestParams:
 
     def __post_init__(self):
         self.codec  # noqa: B018 - refuses a codec or quality it cannot use, before any work
+        check_image_size(self.image_size)
 
     @property
     def codec(self) -> ImageCodec:
         return ImageCodec(self.image_codec, self.jpeg_quality)
+
+
+def check_image_size(size) -> None:
+    """ValueError unless `size` is (H, W) with each side in 1..MAX_SIDE: a larger shard image could only come from
+    images larger than any decoded, so every sample would be quarantined."""
+    ok = len(size) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= MAX_SIDE for v in size)
+    if not ok:
+        raise ValueError(f"each side of the image size {size!r} must be 1..{MAX_SIDE} pixels (the largest image "
+                         "decoded, sqs/data/images.py)")
 
 
 @dataclass

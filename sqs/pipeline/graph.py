@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqs.config import PipelineError, from_table
+from sqs.data.files import read_capped
 from sqs.pipeline.cache import stage_key
 from sqs.pipeline.fingerprint import CodeIndex, card_fingerprint, code_fingerprint
 from sqs.pipeline.resources import TaskResources, TrainResources
@@ -48,6 +49,7 @@ from sqs.pipeline.signature import bind, params_type
 RESERVED = ("kind", "inputs", "variants", "variant", "resources", "train")
 TOP_LEVEL = ("name", "root", "dataset", "stages")
 NAME = re.compile(r"^[a-z][a-z0-9_-]*$")  # stage names and variant labels become folder names
+MAX_PIPELINE_BYTES = 16 << 20  # a pipeline file is a page of TOML
 REF = re.compile(r"^([a-z][a-z0-9_-]*)(?:\[([a-z0-9_*-][a-z0-9_-]*)\])?$")
 
 
@@ -109,10 +111,16 @@ def load(path, overrides=(), stages=None, root: str | None = None, code: CodeInd
     """Read a pipeline file, apply `--set` overrides (`stage.key=value`), and resolve it into a Graph."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(read_capped(path, MAX_PIPELINE_BYTES, "pipeline file").decode())
     except FileNotFoundError:
         raise PipelineError(f"{path}: no such pipeline file") from None
     except tomllib.TOMLDecodeError as e:
+        raise PipelineError(f"{path}: {e}") from None
+    except UnicodeDecodeError as e:
+        raise PipelineError(f"{path}: not UTF-8 text (byte {e.start}: {e.object[e.start:e.start + 1]!r})") from None
+    except RecursionError:  # tomllib recurses per level of nesting
+        raise PipelineError(f"{path}: arrays or tables nested too deeply") from None
+    except ValueError as e:  # a folder, a FIFO, a device, too large
         raise PipelineError(f"{path}: {e}") from None
     for text in overrides:
         apply_override(raw, text, str(path))
@@ -205,7 +213,10 @@ def _load_card(dataset: str, where: str):
         raise PipelineError(f"{where}: dataset card {dataset!r} not found (looked for {path})")
     from sqs.data.card import load_card
 
-    return load_card(path), str(path)
+    try:
+        return load_card(path), str(path)
+    except (ValueError, OSError) as e:  # each names the card's file
+        raise PipelineError(f"{where}: dataset card: {e}") from None
 
 
 def _dependency_order(tables: dict, where: str) -> list:
@@ -255,6 +266,9 @@ def _expand(stage: str, table: dict, by_stage: dict, stages, where: str) -> list
     overrides = table.get("variant", {})
     if not isinstance(labels, list) or not all(isinstance(v, str) and NAME.match(v) for v in labels):
         raise PipelineError(f"{where}.variants: expected a list of names matching {NAME.pattern}, got {labels!r}")
+    twice = sorted({v for v in labels if labels.count(v) > 1})
+    if twice:  # two branches of one label would be one node id, the second replacing the first
+        raise PipelineError(f"{where}.variants: {', '.join(map(repr, twice))} given twice")
     for label in overrides:
         if label not in labels:
             raise PipelineError(f"{where}.variant.{label}: {label!r} is not in variants {labels}")

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
+from sqs.config import DEVICE, INCREASING, NON_NEGATIVE, POSITIVE, OneOf, Range
 from sqs.infer.export_config import ExportConfig
 from sqs.pipeline.context import StageContext
 from sqs.pipeline.outputs import (Dataset, DetectionModel, Evaluation, Export, OccupancyModel, Pretrained,
@@ -52,15 +52,16 @@ def synth(ctx: StageContext, p: SynthParams) -> dict:
 
 @dataclass
 class IngestParams:
-    image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)  # (H, W) of the shard images after resize/crop
+    # (H, W) of the shard images after resize/crop; at most sqs/data/images.py's MAX_SIDE a side, the largest decoded
+    image_size: Annotated[tuple[int, int], Range(gt=0, le=16384)] = (256, 704)
     shard_size: Annotated[int, POSITIVE] = 32  # samples per zarr shard
     depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)  # metres kept from the LiDAR
     strict: bool = False  # fail the stage if any input was quarantined
     workers: Annotated[int, NON_NEGATIVE] = 0  # shard tasks in flight; 0: one per CPU of the cluster
     # Shard images: "jpeg" (compact, docs/storage.md) or "lossless". The stage keeps lossless by default so that
     # the demo's recorded results (docs/results.md) stand; the nuScenes pipelines should set "jpeg".
-    image_codec: str = "lossless"
-    jpeg_quality: Annotated[int, POSITIVE] = 90  # re-encoded JPEGs (sqs/data/image_codec.py DEFAULT_QUALITY)
+    image_codec: Annotated[str, OneOf(("jpeg", "lossless"))] = "lossless"
+    jpeg_quality: Annotated[int, Range(ge=1, le=100)] = 90  # re-encoded JPEGs (sqs/data/image_codec.py DEFAULT_QUALITY)
     sweeps: bool = False  # every camera frame once, in per-scene frame stores (sqs/data/frame_store.py)
 
 
@@ -188,7 +189,8 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig, ingest: Dataset, ex
 class EvaluateOccupancyParams:
     split: str = "val"  # the samples.parquet split evaluated ("" = every sample)
     max_samples: Annotated[int, NON_NEGATIVE] = 0  # 0 = all of the split; n = its first n (a quick look)
-    device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
+    # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
+    device: Annotated[str, DEVICE] = ""
 
 
 def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Dataset,
@@ -262,7 +264,8 @@ class EvaluateDetectionParams:
     split: str = "val"  # a dataset card role ("val") or a samples.parquet split name; "" = every sample
     max_samples: Annotated[int, NON_NEGATIVE] = 0  # 0 = all of the split; n = its first n (a quick look)
     batch_size: Annotated[int, POSITIVE] = 1
-    device: str = ""  # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
+    # "" = CUDA when available, else CPU; give the task a GPU with resources = { num_gpus = 1 }
+    device: Annotated[str, DEVICE] = ""
 
 
 def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Dataset,
