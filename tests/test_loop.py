@@ -12,11 +12,14 @@ from torch import nn
 
 from sqs.data.dataset import ShardDataset
 from sqs.train import loop
+from sqs.train.checkpoint import save_and_report
+from sqs.train.nonfinite import NonFiniteError
 from sqs.train.pretrain import ReconstructionSamples, train
 from sqs.train.pretrain_config import PRESETS as PRETRAIN_PRESETS
 from sqs.train.pretrain_config import PretrainConfig
 from sqs.train.recipe import Recipe
-from sqs.train.run import METRICS, NonFiniteError, WorkerEnv, checkpoint
+from sqs.train.run_log import METRICS
+from sqs.train.worker_env import WorkerEnv
 
 # The recipe fields of the demo pre-training, shortened: 20 steps of one sample, no flips, log every step.
 RECIPE = Recipe(**{f.name: getattr(PRETRAIN_PRESETS["demo"], f.name) for f in dataclasses.fields(Recipe)})
@@ -123,8 +126,8 @@ def test_weights_that_are_not_finite_are_never_checkpointed(tmp_path):
         model.weight[0, 0] = float("nan")
     reported = []
     with pytest.raises(NonFiniteError, match="weight weight holds non-finite values"):
-        checkpoint(WorkerEnv(report=lambda m, f: reported.append(f)), None, model,
-                   torch.optim.AdamW(model.parameters()), None, 1, 0, {})  # fmt: skip
+        save_and_report(WorkerEnv(report=lambda m, f: reported.append(f)), None, model,
+                        torch.optim.AdamW(model.parameters()), None, 1, 0, {})  # fmt: skip
     assert reported == []
 
 
@@ -146,7 +149,7 @@ def test_without_tensorboard_one_line_says_so_and_training_goes_on(sample, tmp_p
     import builtins
     import logging
 
-    from sqs.train import run
+    from sqs.train import run_log
 
     real_import = builtins.__import__
 
@@ -156,8 +159,8 @@ def test_without_tensorboard_one_line_says_so_and_training_goes_on(sample, tmp_p
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", without_tensorboard)
-    monkeypatch.setattr(run, "_SAID_NO_TENSORBOARD", False)
-    with caplog.at_level(logging.INFO, logger="sqs.train.run"):
+    monkeypatch.setattr(run_log, "_SAID_NO_TENSORBOARD", False)
+    with caplog.at_level(logging.INFO, logger="sqs.train.run_log"):
         loop.train(MeanDepth(), dataclasses.replace(RECIPE, steps=2), sample, None, tmp_path / "a")
         loop.train(MeanDepth(), dataclasses.replace(RECIPE, steps=2), sample, None, tmp_path / "b")
     said = [r.getMessage() for r in caplog.records if "tensorboard" in r.getMessage()]

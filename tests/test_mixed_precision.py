@@ -19,7 +19,7 @@ from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import PRESETS as DETECTOR_PRESETS
 from sqs.train.detection_loss import DetectionLoss
 from sqs.train.mixed_precision import LOSS_SCALE, LossScaleError, MixedPrecision
-from sqs.train.run import NonFiniteError, NonFiniteGuard
+from sqs.train.nonfinite import NonFiniteError, NonFiniteGuard
 
 HALF = (torch.float16, torch.bfloat16)
 

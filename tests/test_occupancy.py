@@ -524,7 +524,7 @@ def test_a_short_finetune_lowers_the_loss_and_its_result_evaluates(exported, tmp
     from sqs.train.finetune_occupancy import OCCUPANCY, read_finetuned
     from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
     from sqs.train.loop import train, write_output
-    from sqs.train.run import WorkerEnv
+    from sqs.train.worker_env import WorkerEnv
 
     data, _, out, _ = exported
     # Frozen backbone (the FPN, decoder and head train) and no dropout: the loss of the one labelled sample must

@@ -11,14 +11,16 @@ import numpy as np
 import pytest
 import torch
 
+from sqs.model.backbone_weights import BackboneWeightsError, load_initial_weights
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import PRESETS as MODEL_PRESETS
 from sqs.train.checkpoint import STATE, read_checkpoint
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.pretrain import fit, train
 from sqs.train.pretrain_config import PretrainConfig
-from sqs.model.backbone_weights import BackboneWeightsError, load_initial_weights
-from sqs.train.run import METRICS, PREVIEWS, StepBatches, WorkerEnv
+from sqs.train.run_log import METRICS, PREVIEWS
+from sqs.train.step_batches import StepBatches
+from sqs.train.worker_env import WorkerEnv
 
 # A network small enough for CPU tests: a few hundred Gaussians in a 50 m box, D = 32, 32 x 88 renders.
 TINY = dict(

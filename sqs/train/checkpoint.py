@@ -1,7 +1,10 @@
 """Training checkpoints: one folder, handed to Ray Train as a `Checkpoint` (or kept anywhere else).
 
+    save_and_report(env, run_log, model, optimizer, schedule, step, seed, metrics)   # a loop's checkpoint step
+    step, metrics = resume(env, model, optimizer, run_log)                           # (0, {}) on a fresh start
+
     <folder>/state.pt       model, optimiser, schedule, step, seed, last metrics
-    <folder>/metrics.jsonl  the run's metric lines up to this step (sqs.train.pretrain copies them in)
+    <folder>/metrics.jsonl  the run's metric lines up to this step (sqs/train/run_log.py copies them in)
     <folder>/previews/      the render previews so far (likewise)
 
 `state.pt` holds plain data only, tensors, numbers, strings, lists and dicts, so it loads with
@@ -16,13 +19,17 @@ generator into rank 0's file.
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from sqs.train.nonfinite import check_finite_weights
 from sqs.train.optim import Schedule
+from sqs.train.run_log import RunLog
+from sqs.train.worker_env import WorkerEnv
 
 STATE = "state.pt"
 FORMAT = 1  # bump when the layout of state.pt changes
@@ -78,3 +85,27 @@ def load_checkpoint(folder: str | os.PathLike, model: nn.Module,
     if optimizer is not None:
         optimizer.load_state_dict(state["optimizer"])
     return state
+
+
+def resume(env: WorkerEnv, model: nn.Module, optimizer, run_log: RunLog | None) -> tuple[int, dict]:
+    """(step, last metrics) of the checkpoint Ray Train handed this attempt, restored into the model, the
+    optimiser and rank 0's run log; (0, {}) on a fresh start."""
+    if not env.checkpoint:
+        return 0, {}
+    state = load_checkpoint(env.checkpoint, model, optimizer)
+    if run_log:
+        run_log.restore(env.checkpoint)
+    return state["step"], state["metrics"]
+
+
+def save_and_report(env: WorkerEnv, run_log: RunLog | None, model: nn.Module, optimizer, schedule, step: int,
+                    seed: int, metrics: dict) -> None:  # fmt: skip
+    """Rank 0 saves a checkpoint (with the run log's copies) into a temporary folder; every rank reports
+    `metrics` to Ray Train, rank 0 with the folder."""
+    with tempfile.TemporaryDirectory(prefix="sqs-ckpt-") as folder:
+        if env.rank == 0:
+            check_finite_weights(unwrap(model).state_dict(), f"checkpoint at step {step}")
+            save_checkpoint(folder, model, optimizer, schedule, step, seed, metrics)
+            if run_log:
+                run_log.store(folder)
+        env.report(metrics, folder if env.rank == 0 else None)

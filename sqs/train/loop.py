@@ -12,12 +12,14 @@ is this loop's, the same for every head:
 - the training split's labelled share (sqs.train.labels), written to labelled_samples.json;
 - the same initial weights on every rank (torch seeded with cfg.seed before the head builds the model);
 - AdamW with the backbone's multiplier and the head's name multipliers, warm-up + cosine (sqs.train.optim);
-- the step batches of a (seed, epoch) permutation (sqs.train.run.StepBatches), torch reseeded every step from
+- the step batches of a (seed, epoch) permutation (sqs/train/step_batches.py), torch reseeded every step from
   (seed, rank, step) (dropout, denoising noise), so a resumed run repeats the uninterrupted one;
-- each step: forward and loss terms, backward, clip, the non-finite check of every term and the gradient norm
-  (sqs.train.run.NonFiniteGuard), the optimiser step;
-- rank 0's metrics.jsonl (and TensorBoard events), previews/, and Ray Train checkpoints with resume
-  (sqs.train.run); the `fail_at_step` test hook.
+- each step: forward and loss terms (sqs/train/mixed_precision.py: autocast, loss scaling), backward, clip, the
+  non-finite check of every term and the gradient norm (sqs/train/nonfinite.py), the optimiser step;
+- rank 0's metrics.jsonl (and TensorBoard events) and previews/ (sqs/train/run_log.py), checkpoints with resume
+  (sqs/train/checkpoint.py); the `fail_at_step` test hook;
+- where it runs: one process, or a Ray Train worker (sqs/train/worker_env.py) under the launcher
+  (sqs/train/launch.py).
 
 `fit` (for the fine-tuning heads; pre-training's own fit writes its config.json) writes model.pt (the state dict,
 checked finite), config.json ({"finetune": the resolved configuration, "model": the model's configuration,
@@ -41,13 +43,16 @@ from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
 from sqs.model.exported_queries import read_config
-from sqs.train.checkpoint import step_seed
+from sqs.train.checkpoint import resume, save_and_report, step_seed
 from sqs.train.labels import write_label_subset
+from sqs.train.launch import launch
 from sqs.train.mixed_precision import MixedPrecision
+from sqs.train.nonfinite import NonFiniteGuard
 from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.recipe import Recipe
-from sqs.train.run import (EpochIndexed, NonFiniteGuard, RunLog, StepBatches, StepLog, WorkerEnv, checkpoint,
-                           launch, local, mean_over_ranks, ray_worker_env, resume)  # fmt: skip
+from sqs.train.run_log import RunLog, StepLog, mean_over_ranks
+from sqs.train.step_batches import EpochIndexed, StepBatches
+from sqs.train.worker_env import WorkerEnv, ray_worker_env
 
 log = logging.getLogger("sqs.train.loop")
 
@@ -204,7 +209,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
         if picture is not None:
             run_log.preview(step, picture)
         if checkpointing:
-            checkpoint(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
+            save_and_report(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
     if rank != 0:
         return None
     return dict(last, steps=total, resumed_from=resumed_from, world_size=world, labelled=len(positions),
@@ -212,6 +217,11 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
 
 
 # -- Ray Train -------------------------------------------------------------------------------------------------
+
+
+def local(value):
+    """A folder given as a path, or as a zero-argument callable that fetches it onto this machine."""
+    return value() if callable(value) else value
 
 
 def train_worker(config: dict) -> dict | None:

@@ -35,10 +35,11 @@ from sqs.data.resize import network_inputs
 from sqs.model.backbone_weights import load_initial_weights
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.train import loop
+from sqs.train.launch import launch
 from sqs.train.pretrain_config import PretrainConfig
 from sqs.train.reconstruction_loss import LossOutput, depth_abs_rel, psnr, reconstruction_loss
-from sqs.train.run import WorkerEnv, launch
 from sqs.train.samples import TrainingSamples
+from sqs.train.worker_env import WorkerEnv
 
 PREVIEW_MIN_WIDTH = 176  # pixels per preview tile, at least
 
