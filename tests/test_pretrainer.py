@@ -205,6 +205,11 @@ def test_loss_objectives_and_metrics():
         sparse = reconstruction_loss(g, images, depth, intrinsics, cam2lidar,
                                      LossConfig(render_size=(16, 44), opacity_weight=0.1))  # fmt: skip
     torch.testing.assert_close(sparse.total, both.total + 0.1 * g.opacities.mean())
+    with torch.no_grad():
+        expected = reconstruction_loss(g, images, depth, intrinsics, cam2lidar,
+                                       LossConfig(render_size=(16, 44), depth_mode="expected"))  # fmt: skip
+    torch.testing.assert_close(expected.render.depth, both.render.depth / both.render.alpha.clamp_min(1e-2))
+    torch.testing.assert_close(expected.rgb, both.rgb)
     with pytest.raises(ValueError, match="objective"):
         LossConfig(objective="normals")
     x = torch.rand(2, 8, 8, 3)

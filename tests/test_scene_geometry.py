@@ -90,3 +90,10 @@ def test_a_probe_finds_the_plane_from_positions_but_not_from_noise():
                         y_val) > 0.99  # fmt: skip
     noise = sg.probe_auc(torch.randn(2000, 4, generator=g), y_train, torch.randn(1000, 4, generator=g), y_val)
     assert abs(noise - 0.5) < 0.07
+
+
+def test_surface_grids_lie_on_surroundoccs_grid_whatever_the_models_range():
+    labels = torch.zeros(200, 200, 16, dtype=torch.uint8)
+    labels[100, 100, 6] = 17  # x, y in [0, 0.5), z in [-2.0, -1.5) m
+    grid = sg.surface_grid(labels, None, None, None)
+    assert sg.near_surface(torch.tensor([[0.2, 0.3, -1.8], [0.2, 0.3, -0.2]]), grid).tolist() == [True, False]

@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from sqs.data.surroundocc import POINT_CLOUD_RANGE as GRID_RANGE  # where surface grids lie, whatever the model's range
+
 VOXEL = 0.5  # metres: the occupancy grid's voxel (SurroundOcc's, sqs/data/surroundocc.py)
 
 
@@ -103,18 +105,18 @@ def voxel_index(points: Tensor, pc_range: Sequence[float], voxel: float = VOXEL)
 
 
 def surface_grid(occupancy: Tensor | None, depth: Tensor, intrinsics: Tensor, cam2lidar: Tensor,
-                 pc_range: Sequence[float], voxel: float = VOXEL) -> Tensor:  # fmt: skip
-    """A sample's surfaces as a (X, Y, Z) bool grid over pc_range: its occupancy labels where it has them
-    (SurroundOcc labels: 0 empty, 255 noise, both not a surface), else its LiDAR returns voxelised.
+                 grid_range: Sequence[float] = GRID_RANGE, voxel: float = VOXEL) -> Tensor:  # fmt: skip
+    """A sample's surfaces as a (X, Y, Z) bool grid over grid_range (SurroundOcc's grid): its occupancy labels
+    where it has them (0 empty, 255 noise, both not a surface), else its LiDAR returns voxelised.
 
     occupancy: (X, Y, Z) uint8 or None; depth (N, H, W) camera z in metres (0 = no return); intrinsics (N, 3, 3)
     pixels of H x W; cam2lidar (N, 4, 4).
     """
     if occupancy is not None:
         return (occupancy != 0) & (occupancy != 255)
-    grid = torch.zeros(grid_shape(pc_range, voxel), dtype=torch.bool)
+    grid = torch.zeros(grid_shape(grid_range, voxel), dtype=torch.bool)
     points = unproject_depth(depth, intrinsics, cam2lidar)
-    index, inside = voxel_index(points, pc_range, voxel)
+    index, inside = voxel_index(points, grid_range, voxel)
     index = index[inside]
     grid[index[:, 0], index[:, 1], index[:, 2]] = True
     return grid
@@ -132,20 +134,20 @@ def unproject_depth(depth: Tensor, intrinsics: Tensor, cam2lidar: Tensor) -> Ten
     return torch.einsum("pij,pj->pi", cam2lidar[cams].double(), camera)[:, :3].float()
 
 
-def near_surface(means: Tensor, grid: Tensor, pc_range: Sequence[float], reach: int = 1,
+def near_surface(means: Tensor, grid: Tensor, grid_range: Sequence[float] = GRID_RANGE, reach: int = 1,
                  voxel: float = VOXEL) -> Tensor:  # fmt: skip
     """(K, 3) metres -> (K,) bool: the voxel holding the mean is within `reach` voxels (Chebyshev) of a surface
-    voxel of `grid` (X, Y, Z) bool; means outside the grid are not."""
+    voxel of `grid` (X, Y, Z) bool over grid_range; means outside the grid are not."""
     dilated = F.max_pool3d(grid[None, None].float(), 2 * reach + 1, stride=1, padding=reach)[0, 0] > 0
-    index, inside = voxel_index(means, pc_range, voxel)
+    index, inside = voxel_index(means, grid_range, voxel)
     index = index.clamp_min(0).minimum(index.new_tensor(grid.shape) - 1)
     return dilated[index[:, 0], index[:, 1], index[:, 2]] & inside
 
 
-def surface_share(means: Tensor, opacities: Tensor, grid: Tensor, pc_range: Sequence[float], reach: int = 1,
-                  voxel: float = VOXEL) -> float:  # fmt: skip
+def surface_share(means: Tensor, opacities: Tensor, grid: Tensor, grid_range: Sequence[float] = GRID_RANGE,
+                  reach: int = 1, voxel: float = VOXEL) -> float:  # fmt: skip
     """The opacity-weighted share of (K, 3) means with (K,) opacities that lie near the surfaces of `grid`."""
-    near = near_surface(means, grid, pc_range, reach, voxel).to(opacities.dtype)
+    near = near_surface(means, grid, grid_range, reach, voxel).to(opacities.dtype)
     return float((near * opacities).sum() / opacities.sum().clamp_min(1e-12))
 
 

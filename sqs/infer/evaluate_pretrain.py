@@ -71,8 +71,8 @@ def evenly(count: int, cap: int) -> list[int]:
 
 
 @torch.no_grad()
-def run_network(model: SQSPretrainer, dataset: ShardDataset, positions: list[int], input_size, loss: LossConfig,
-                pc_range) -> Views:  # fmt: skip
+def run_network(model: SQSPretrainer, dataset: ShardDataset, positions: list[int], input_size,
+                loss: LossConfig) -> Views:
     """Run `model` (eval mode) on the samples at `positions` of `dataset`, one at a time."""
     parts: dict[str, list] = {k: [] for k in Views.__dataclass_fields__}
     for i in positions:
@@ -89,8 +89,7 @@ def run_network(model: SQSPretrainer, dataset: ShardDataset, positions: list[int
         parts["means"].append(g.means[0])
         parts["opacities"].append(g.opacities[0])
         parts["queries"].append(out.queries[0])
-        parts["grids"].append(sg.surface_grid(s.get("occupancy"), s["depth"], s["intrinsics"], s["cam2lidar"],
-                                              pc_range))  # fmt: skip
+        parts["grids"].append(sg.surface_grid(s.get("occupancy"), s["depth"], s["intrinsics"], s["cam2lidar"]))
         parts["scenes"].append(dataset.rows[i]["scene"])
     stacked = {k: torch.stack(v) for k, v in parts.items() if k not in ("grids", "scenes")}
     return Views(**stacked, grids=parts["grids"], scenes=parts["scenes"])
@@ -123,9 +122,9 @@ def other_scene_grid(index: int, views: Views, pool: Views) -> Tensor | None:
     return None
 
 
-def mean_share(means: Tensor, opacities: Tensor, grids: list[Tensor | None], pc_range) -> float:
+def mean_share(means: Tensor, opacities: Tensor, grids: list[Tensor | None]) -> float:
     """The mean over samples of the opacity-weighted surface share; NaN when no sample has a grid."""
-    shares = [sg.surface_share(m, o, g, pc_range) for m, o, g in zip(means, opacities, grids) if g is not None]
+    shares = [sg.surface_share(m, o, g) for m, o, g in zip(means, opacities, grids) if g is not None]
     return sum(shares) / len(shares) if shares else float("nan")
 
 
@@ -135,7 +134,7 @@ def probe_rows(views: Views, pc_range, with_queries: bool) -> tuple[Tensor, Tens
     for means, queries, grid in zip(views.means, views.queries, views.grids):
         f = sg.position_features(means, pc_range)
         feats.append(torch.cat([f, queries], -1) if with_queries else f)
-        labels.append(sg.near_surface(means, grid, pc_range))
+        labels.append(sg.near_surface(means, grid))
     return torch.cat(feats), torch.cat(labels)
 
 
@@ -158,10 +157,10 @@ def geometry_figures(val: Views, train: Views, untrained_val: Views, untrained_t
     return {
         "position_spread_m": sg.position_spread(val.means) if len(val.scenes) > 1 else float("nan"),
         "surface_share": {
-            "own": mean_share(val.means, val.opacities, val.grids, pc_range),
-            "other_scene": mean_share(val.means, val.opacities, others, pc_range),
-            "untrained": mean_share(untrained_val.means, untrained_val.opacities, untrained_val.grids, pc_range),
-            "random": mean_share(random_means, torch.ones(random_means.shape[:2]), val.grids, pc_range),
+            "own": mean_share(val.means, val.opacities, val.grids),
+            "other_scene": mean_share(val.means, val.opacities, others),
+            "untrained": mean_share(untrained_val.means, untrained_val.opacities, untrained_val.grids),
+            "random": mean_share(random_means, torch.ones(random_means.shape[:2]), val.grids),
         },
         "probe_auc": {
             "position": probe(train, val, pc_range, False, seed),
@@ -198,8 +197,8 @@ def evaluate_pretrain(pretrain_dir: str | Path, dataset_dir: str | Path, loss: L
 
     def views_of(model):
         model.eval()
-        return (run_network(model, val_set, val_pos, input_size, loss, pc_range),
-                run_network(model, train_set, train_pos, input_size, loss, pc_range))
+        return (run_network(model, val_set, val_pos, input_size, loss),
+                run_network(model, train_set, train_pos, input_size, loss))
 
     trained = SQSPretrainer(model_cfg)
     trained.load_state_dict(state)

@@ -17,11 +17,13 @@ GaussianReconHead). Targets at render size:
   depth map;
 - intrinsics: scaled by the size ratio (K[0] *= w / W, K[1] *= h / H), exact under the pixel-centre convention
   (pixel (i, j) covers [j, j+1) x [i, i+1)).
-The rendered depth is Σ z α T (not divided by alpha), compared as is, as in the fork.
+The rendered depth is Σ z α T (not divided by alpha), compared as is, as in the fork; `depth_mode = "expected"`
+divides it by the pixel's alpha, so that a depth error moves the Gaussians rather than their opacities.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -32,6 +34,8 @@ from sqs.data.resize import resize_images, scale_intrinsics
 from sqs.model.gaussians import Gaussians
 from sqs.model.splat import RenderOutput, render
 from sqs.train.reconstruction_loss_config import LossConfig
+
+ALPHA_FLOOR = 1e-2  # the expected depth of a pixel nothing covers stays finite (and near 0)
 
 
 
@@ -75,15 +79,19 @@ def render_views(gaussians: Gaussians, intrinsics: Tensor, cam2lidar: Tensor, im
     """Render (B, K) Gaussians into the (B, N) cameras at cfg.render_size.
 
     intrinsics (B, N, 3, 3) in pixels of the image_hw input images; cam2lidar (B, N, 4, 4).
-    Returns rgb (B, N, h, w, 3), depth (B, N, h, w) = Σ z α T, alpha (B, N, h, w).
+    Returns rgb (B, N, h, w, 3), depth (B, N, h, w) = Σ z α T (cfg.depth_mode "accumulated") or
+    Σ z α T / max(α, ALPHA_FLOOR) ("expected"), alpha (B, N, h, w).
     """
     dtype = torch.promote_types(gaussians.means.dtype, torch.float32)  # poses stay float32 under autocast
     h, w = cfg.render_size
     ks = scale_intrinsics(intrinsics.to(dtype), image_hw, (h, w))
     viewmats = torch.linalg.inv(cam2lidar.to(dtype))
     g = gaussians
-    return render(g.means, g.quats, g.scales, g.opacities, g.colors, viewmats, ks, w, h, near=cfg.near, far=cfg.far,
-                  backend=cfg.backend)  # fmt: skip
+    out = render(g.means, g.quats, g.scales, g.opacities, g.colors, viewmats, ks, w, h, near=cfg.near, far=cfg.far,
+                 backend=cfg.backend)  # fmt: skip
+    if cfg.depth_mode == "expected":
+        out = dataclasses.replace(out, depth=out.depth / out.alpha.clamp_min(ALPHA_FLOOR))
+    return out
 
 
 def reconstruction_loss(gaussians: Gaussians, images: Tensor, depth: Tensor, intrinsics: Tensor, cam2lidar: Tensor,

@@ -8,9 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE
+from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
 
 OBJECTIVES = ("rgb", "depth", "both")
+DEPTH_MODES = ("accumulated", "expected")
 
 
 @dataclass(frozen=True)
@@ -18,6 +19,9 @@ class LossConfig:
     """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
     depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
     backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference).
+    depth_mode: "accumulated", Σ z α T as the paper's fork renders it (too short wherever α < 1, so the loss can fix
+        a depth error by opacity instead of moving the Gaussians), or "expected", Σ z α T / Σ α T, the depth of
+        what the pixel shows whatever its opacity.
     opacity_weight: ω₃ of a sparsity term ω₃ · mean opacity (0, the paper's loss, leaves it out): a Gaussian that
         no camera sees gets no other gradient, keeps the opacity its head gives it and floats off every surface;
         the term makes such Gaussians transparent, which fine-tuning's opacity threshold then filters."""
@@ -31,6 +35,7 @@ class LossConfig:
     far: Annotated[float, POSITIVE] = 64.0
     backend: str = "auto"
     opacity_weight: Annotated[float, NON_NEGATIVE] = 0.0
+    depth_mode: Annotated[str, OneOf(DEPTH_MODES)] = "accumulated"
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
