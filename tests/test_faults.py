@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from sqs.cli import main
@@ -595,6 +596,75 @@ def test_a_dataset_card_that_is_wrong_is_named_in_one_line(tmp_path, capsys, tex
                     f'counter = "{tmp_path / "c"}"\n')
     err = _refused(["status", str(path)], capsys, TOY)
     assert err.startswith(f"sqs status: {path}: dataset card: {tmp_path / 'card.toml'}: ") and said in err, err
+
+
+# -- 7. errors a person can read -------------------------------------------------------------------------------
+
+
+def test_an_ingest_with_no_usable_sample_fails_and_publishes_nothing(ray_session, tmp_path):
+    from sqs.data.ingest import ingest
+    from sqs.data.synthetic import write_dataset
+
+    root = tmp_path / "d"
+    write_dataset(root, scenes=1, samples_per_scene=2, image_size=(36, 64))
+    for token, rows in _keyframe_files(root):
+        (root / rows["CAM_FRONT"]["filename"]).unlink()
+    with pytest.raises(ValueError, match=r"^ingest: no usable sample in .*: all 2 inputs quarantined \(see .*"
+                                         r"quarantine.parquet\), first: .*CAM_FRONT.*file not found$"):
+        ingest(root, "nuscenes", tmp_path / "out", image_size=(32, 48), progress=False)
+    assert not (tmp_path / "out" / "manifest.json").exists()
+    assert len(pq.read_table(tmp_path / "out" / "quarantine.parquet")) == 2  # what was wrong, to look at
+
+
+def test_a_table_of_100k_nested_arrays_is_named(tmp_path):
+    from sqs.data.synthetic import write_dataset
+
+    write_dataset(tmp_path / "d", scenes=1, samples_per_scene=1, image_size=(18, 32))
+    table = tmp_path / "d" / "v1.0-mini" / "sample.json"
+    table.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=f"^{table}: not valid JSON: arrays or objects nested too deeply$"):
+        list(nuscenes.read_samples(tmp_path / "d", "v1.0-mini"))
+
+
+def test_a_failed_ray_task_is_described_in_one_line(ray_session):
+    import ray
+
+    from sqs.pipeline.executor import describe
+
+    @ray.remote(num_cpus=0)
+    def full_disk():
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(ray.exceptions.RayTaskError) as failed:
+        ray.get(full_disk.remote())
+    assert len(str(failed.value).splitlines()) > 3  # Ray's own message: the remote traceback
+    assert describe(failed.value) == "OSError: [Errno 28] No space left on device"
+    assert describe(ValueError("first\n  second\n")) == "ValueError: first (+1 lines in the log)"
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 256 KiB tmpfs (where this test may mount one: root in a container that allows it)."""
+    import subprocess
+
+    mount = tmp_path / "small"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(mount)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_during_ingest_ends_in_one_line(ray_session, four_samples, small_disk, capsys):
+    capsys.readouterr()
+    argv = ["ingest", "--source", str(four_samples), "--format", "nuscenes", "--out", str(small_disk / "out"),
+            "--image-size", "128x224", "--image-codec", "lossless", "--shard-size", "1"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "Traceback" not in "\n".join(err) and err[-1].startswith("sqs ingest: RuntimeError: ingest: writing shard ")
+    assert err[-1].endswith("No space left on device"), err[-1]
+    assert not (small_disk / "out" / ".lock").exists()  # released: the rerun after space is freed does not wait
 
 
 # -- 8. numbers that overflow -------------------------------------------------------------------------------------

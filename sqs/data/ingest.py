@@ -245,13 +245,16 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of)
     # A shard task killed with its node mid-write (and retried elsewhere) leaves its temporary behind.
     remove_temporaries(shard_dir, set(names))
-    remove_named(shard_dir, owned.shards - set(names))  # an earlier ingest's, with other samples or parameters
 
     rows = []
     for name, group, result in zip(names, groups, results):
         quarantine += result["quarantine"]
         by_token = {s.token: s for s in group}
         rows += [(by_token[t], name, r, store_of.get(t, "")) for r, t in enumerate(result["tokens"])]
+    if not rows:  # not an output: a manifest would let pre-training fail much later, far from the cause
+        _write_quarantine_table(out / "quarantine.parquet", quarantine)  # what was wrong, to look at
+        raise ValueError(_nothing_usable(source, quarantine, out))  # an earlier output keeps its shards, manifest
+    remove_named(shard_dir, owned.shards - set(names))  # an earlier ingest's, with other samples or parameters
     _write_samples_table(out / "samples.parquet", rows)
     _write_quarantine_table(out / "quarantine.parquet", quarantine)
     summary = IngestSummary(
@@ -268,6 +271,15 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
                          f"{quarantine[0]['sample']}: {quarantine[0]['file']} [{quarantine[0]['field']}]: "
                          f"{quarantine[0]['reason']}")
     return summary
+
+
+def _nothing_usable(source, quarantine: list[dict], out: Path) -> str:
+    if not quarantine:
+        return f"ingest: {source} holds no sample (its tables list none)"
+    first = quarantine[0]
+    return (f"ingest: no usable sample in {source}: all {len(quarantine)} inputs quarantined (see "
+            f"{out / 'quarantine.parquet'}), first: {first['sample'] or '?'}: {first['file'] or '-'} "
+            f"[{first['field']}]: {first['reason']}")
 
 
 def _printer(progress) -> Callable[[str], None]:
@@ -328,7 +340,7 @@ def _run_frame_stores(stores: dict[str, tuple], folder: Path, params: IngestPara
             try:
                 records += ray.get(ref)
             except Exception as e:
-                raise RuntimeError(f"ingest: writing frame store {name} failed: {e}") from e
+                raise RuntimeError(f"ingest: writing frame store {name} failed: {_one_line(e)}") from e
     remove_named(folder, earlier - set(stores))
     return records
 
@@ -371,13 +383,22 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
             try:
                 results[i] = ray.get(ref)
             except Exception as e:
-                raise RuntimeError(f"ingest: writing shard {names[i]} failed: {e}") from e
+                raise RuntimeError(f"ingest: writing shard {names[i]} failed: {_one_line(e)}") from e
         if counter is not None:
             try:
                 tracker.update(done + ray.get(counter.value.remote()))
             except ray.exceptions.RayError:  # lost with its node: progress lines stop, the shards go on
                 counter = None
     return results, sum(1 for r in results if r["skipped"])
+
+
+def _one_line(e: Exception) -> str:
+    """A failed Ray task's error as one line, its cause's type and message: Ray's own message holds the remote
+    traceback (kept in the chained exception, which the stage's log shows whole)."""
+    cause = getattr(e, "cause", None)
+    e = cause if isinstance(cause, BaseException) else e
+    lines = [line for line in str(e).splitlines() if line.strip()]
+    return f"{type(e).__name__}: {lines[0] if lines else ''}"
 
 
 def _skipped_in(result: dict) -> int:

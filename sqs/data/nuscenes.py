@@ -185,6 +185,8 @@ def _read_json(path: Path):
         return json.loads(data)
     except (ValueError, UnicodeDecodeError) as e:  # JSONDecodeError is a ValueError
         raise ValueError(f"{path}: not valid JSON: {e}") from None
+    except RecursionError:  # the parser recurses per level: 100k nested arrays exhaust Python's stack
+        raise ValueError(f"{path}: not valid JSON: arrays or objects nested too deeply") from None
 
 
 # --- validated fields: a wrong type, shape or a non-finite number is a BadInputError naming `table[token].key` ---

@@ -48,7 +48,15 @@ class StageFailed(RuntimeError):
 
 
 def describe(error: BaseException) -> str:
-    return f"{type(error).__name__}: {error}"
+    """One line: the error's type and message. A Ray task's error says its cause (the remote traceback, which Ray
+    puts in the message, is in the stage's log); a message of several lines keeps its first and says so."""
+    cause = getattr(error, "cause", None)  # ray.exceptions.RayTaskError
+    if isinstance(cause, BaseException) and cause is not error:
+        return describe(cause)
+    lines = [line for line in str(error).splitlines() if line.strip()]
+    more = f" (+{len(lines) - 1} lines in the log)" if len(lines) > 1 else ""
+    text = f"{type(error).__name__}: {lines[0] if lines else ''}"
+    return (text if len(text) <= 1000 else f"{text[:1000]}...") + more
 
 
 def new_run_id(name: str) -> str:
