@@ -16,7 +16,8 @@ def test_config_shows_each_parameter_and_its_source(capsys):
     assert main(["config", DEMO, "finetune_occupancy", "--set", "finetune_occupancy.model.num_layers=3"]) == 0
     out = capsys.readouterr().out
     sqs = section(out, "finetune_occupancy[sqs]")
-    assert "  lr = 0.005    (preset demo)" in sqs  # the learning rate: the demo preset's, in one hop
+    assert "  lr = 0.005    (pipeline file)" in sqs  # the demo's peak for its 100 steps
+    assert "  backbone_lr_mult = 0.1    (preset demo)" in sqs  # the paper's ratio: the demo preset's, in one hop
     assert "  steps = 100    (pipeline file)" in sqs and "  preset = \"demo\"    (pipeline file)" in sqs
     assert "  model.num_layers = 3    (--set)" in sqs and "  model.num_gaussians = 600    (pipeline file)" in sqs
     assert "  model.depth = 18    (preset demo)" in sqs and "  mode = \"\"    (default)" in sqs

@@ -46,13 +46,18 @@ def test_every_preset_trains_the_backbone_at_the_papers_ratio_of_the_papers_lr(p
 
 @pytest.mark.parametrize("path", sorted(PIPELINES.glob("*.toml")), ids=lambda p: p.name)
 def test_every_pipelines_fine_tuning_keeps_the_ratio(path):
-    """Every fine-tuning node of every pipeline, each branch as resolved (scratch included)."""
+    """Every fine-tuning node of every pipeline, each branch as resolved (scratch included): the backbone at the
+    paper's ratio, and the paper's peak LR unless the pipeline file sets its own (the demo's 100 steps do)."""
+    import tomllib
+
+    stages = tomllib.loads(path.read_text())["stages"]
     graph = load(path)
     nodes = [n for n in graph.nodes.values() if n.kind in FINETUNE_KINDS]
     for node in nodes:
         p = node.params
         assert p["backbone_lr_mult"] == expected(p["preset"]), (path.name, node.id)
-        assert p["lr"] == pytest.approx(paper_lr(p["batch_size"]), rel=1e-12), (path.name, node.id)
+        if "lr" not in stages[node.stage]:
+            assert p["lr"] == pytest.approx(paper_lr(p["batch_size"]), rel=1e-12), (path.name, node.id)
 
 
 def _backbone_lrs(model, cfg, step: int) -> tuple[set[float], set[float], int]:
