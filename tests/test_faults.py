@@ -132,7 +132,7 @@ def test_a_zero_byte_ingest_lock_from_a_full_disk_does_not_hang_the_rerun(tmp_pa
     os.utime(out / ".lock", (old, old))
     calls = []
     monkeypatch.setattr("sqs.data.ingest.ingest", lambda *a, **kw: calls.append(a))
-    monkeypatch.setattr("sqs.cli._init_ray", lambda: None)
+    monkeypatch.setattr("sqs.cli.dataset.init_ray", lambda: None)
     result = []
     rerun = threading.Thread(target=lambda: result.append(main(
         ["ingest", "--source", str(tmp_path / "src"), "--format", "nuscenes", "--out", str(out)])), daemon=True)

@@ -9,7 +9,7 @@ stage and what depends on it.
 
 Two runs on one root may overlap: each stage takes its key's lock before computing (lock.py), so the second run
 waits (a `waiting` event names the holder) and then serves the first run's output as `cached`. SIGTERM is
-turned into the same interruption as Ctrl-C by the command line (cli.py): queued and running stages are
+turned into the same interruption as Ctrl-C by the command line (sqs/cli/run.py): queued and running stages are
 cancelled, `run_interrupted` is logged and the event log is uploaded.
 """
 
