@@ -67,9 +67,14 @@ class Range:
                 and (self.lt is None or x < self.lt) and (self.le is None or x <= self.le))
 
     def __str__(self) -> str:
-        parts = [f"{op} {bound:g}" for op, bound in ((">", self.gt), (">=", self.ge), ("<", self.lt), ("<=", self.le))
-                 if bound is not None]
+        parts = [f"{op} {_bound(bound)}" for op, bound in ((">", self.gt), (">=", self.ge), ("<", self.lt),
+                                                           ("<=", self.le)) if bound is not None]
         return "a finite number " + " and ".join(parts) if parts else "a finite number"
+
+
+def _bound(bound: float) -> str:
+    """A bound as a person reads it: 1000000, not 1e+06."""
+    return str(int(bound)) if float(bound).is_integer() else f"{bound:g}"
 
 
 @dataclass(frozen=True)
@@ -94,9 +99,9 @@ class Box:
 
 @dataclass(frozen=True)
 class OneOf:
-    """A string from a fixed set."""
+    """A value from a fixed set: strings (a renderer backend) or integers (a ResNet depth)."""
 
-    values: tuple[str, ...]
+    values: tuple
 
     def check(self, value, where: str) -> None:
         if value not in self.values:
@@ -124,6 +129,9 @@ INCREASING = Increasing()
 # a torch device a stage may be told to use; "" lets the stage choose (CUDA when available, else CPU)
 DEVICE = Matches(r"|cpu|cuda(:[0-9]+)?", "'' (CUDA when available, else CPU), 'cpu', 'cuda' or 'cuda:N'")
 BOX = Box()
+# a side of an image in pixels: at most sqs/data/images.py's MAX_SIDE, the largest image decoded (16384^2 RGB is
+# 768 MiB); an input, render or ingest size above it is no image any stage could make
+IMAGE_SIDE = Range(gt=0, le=16384)
 
 
 def preset_base(cls, table: dict):

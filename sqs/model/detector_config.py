@@ -7,8 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from sqs.config import BOX, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+from sqs.config import BOX, IMAGE_SIDE, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf, Range
 from sqs.model.interaction_config import InteractionConfig
+from sqs.model.pretrainer_config import DEPTHS
 
 
 @dataclass(frozen=True)
@@ -39,9 +40,9 @@ class DetectorConfig:
     Input: image_size (H, W), the ingest size the preset expects; any size works.
     """
 
-    depth: Annotated[int, POSITIVE] = 50
+    depth: Annotated[int, OneOf(DEPTHS)] = 50
     backbone_norm: Annotated[str, OneOf(("batch", "frozen", "batch_eval"))] = "batch_eval"  # backbone.NORMS
-    frozen_stages: Annotated[int, NON_NEGATIVE] = 1
+    frozen_stages: Annotated[int, Range(ge=0, le=4)] = 1
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
     fpn_extra: Annotated[str, OneOf(("conv", "pool"))] = "conv"  # sqs.model.fpn.EXTRA_LEVELS
     grid_mask_prob: Annotated[float, PROBABILITY] = 0.7
@@ -66,7 +67,7 @@ class DetectorConfig:
     dn_box_noise: Annotated[float, NON_NEGATIVE] = 0.5
     dn_label_noise: Annotated[float, PROBABILITY] = 0.5
     interaction: InteractionConfig = field(default_factory=lambda: InteractionConfig(shared=True, param_dims=14))
-    image_size: Annotated[tuple[int, int], POSITIVE] = (256, 704)
+    image_size: Annotated[tuple[int, int], IMAGE_SIDE] = (256, 704)
     num_frames: Annotated[int, POSITIVE] = 1
     grad_checkpoint: bool = False
 

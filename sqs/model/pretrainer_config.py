@@ -7,7 +7,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import BOX, INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+from sqs.config import BOX, IMAGE_SIDE, INCREASING, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf, Range
+
+DEPTHS = (18, 34, 50, 101)  # sqs.model.backbone.ARCHITECTURES
+BOTTLENECK_DEPTHS = (50, 101)  # the ResNets whose 3x3 convs can be DCNs
+BACKBONE_STRIDES = (4, 8, 16, 32)  # sqs.model.fpn.BACKBONE_STRIDES: C2..C5
+# 7 x GaussianFormer-144000, the largest in either paper; a count past it is a typo, and its step would not fit a
+# GPU (sqs/train/memory_floor.py)
+MAX_GAUSSIANS = 1_000_000
+MAX_LAYERS = 64  # decoder layers (the papers use 2 to 6)
 
 
 @dataclass(frozen=True)
@@ -46,22 +54,22 @@ class ModelConfig:
         image_size: (H, W) the preset expects, i.e. the ingest size; the network accepts any size.
     """
 
-    depth: Annotated[int, POSITIVE] = 101
+    depth: Annotated[int, OneOf(DEPTHS)] = 101
     backbone_norm: Annotated[str, OneOf(("batch", "frozen"))] = "frozen"
-    frozen_stages: Annotated[int, NON_NEGATIVE] = 1
+    frozen_stages: Annotated[int, Range(ge=0, le=4)] = 1
     backbone_style: Annotated[str, OneOf(("pytorch", "caffe"))] = "pytorch"
     dcn_stages: tuple[bool, bool, bool, bool] = (False, False, False, False)
     deform_groups: Annotated[int, POSITIVE] = 1
     grad_checkpoint: bool = False
     fpn_strides: Annotated[tuple[int, ...], POSITIVE] = (4, 8, 16, 32)  # sqs.model.fpn.PAPER_STRIDES
     embed_dims: Annotated[int, POSITIVE] = 128
-    num_gaussians: Annotated[int, POSITIVE] = 25_600
-    sh_degree: Annotated[int, NON_NEGATIVE] | None = 3
+    num_gaussians: Annotated[int, Range(gt=0, le=MAX_GAUSSIANS)] = 25_600
+    sh_degree: Annotated[int, Range(ge=0, le=3)] | None = 3
     has_color: bool = True
     num_semantics: Annotated[int, NON_NEGATIVE] = 0
     pc_range: Annotated[tuple[float, ...], BOX] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
     scale_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (0.08, 0.64)
-    num_layers: Annotated[int, POSITIVE] = 2
+    num_layers: Annotated[int, Range(gt=0, le=MAX_LAYERS)] = 2
     self_encoding_first_layer: bool = False
     voxel_size: Annotated[float, POSITIVE] = 0.5
     conv_kernel: Annotated[int, POSITIVE] = 5
@@ -76,7 +84,16 @@ class ModelConfig:
     ffn_dims: Annotated[int, POSITIVE] = 512
     ffn_drop: Annotated[float, PROBABILITY] = 0.1
     unit_xyz: Annotated[tuple[float, float, float], POSITIVE] = (4.0, 4.0, 1.0)
-    image_size: Annotated[tuple[int, int], POSITIVE] = (864, 1600)
+    image_size: Annotated[tuple[int, int], IMAGE_SIDE] = (864, 1600)
+
+    def __post_init__(self):
+        if any(self.dcn_stages) and self.depth not in BOTTLENECK_DEPTHS:
+            raise ValueError(f"dcn_stages: deformable convolutions need a bottleneck ResNet (depth "
+                             f"{' or '.join(map(str, BOTTLENECK_DEPTHS))}), not depth {self.depth}")
+        strides = tuple(self.fpn_strides)
+        if not strides or strides[0] not in BACKBONE_STRIDES or any(b != 2 * a for a, b in zip(strides, strides[1:])):
+            raise ValueError(f"fpn_strides: expected doubling strides starting at one of {BACKBONE_STRIDES}, e.g. "
+                             f"(4, 8, 16, 32) or (8, 16, 32, 64); got {strides}")
 
     @property
     def layout(self):

@@ -7,9 +7,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import POSITIVE, resolve_preset
+from sqs.config import IMAGE_SIDE, resolve_preset
 from sqs.model.interaction_config import InteractionConfig
 from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
+from sqs.train.memory_floor import check_step_floor
 from sqs.train.modes import check_mode
 from sqs.train.occupancy_loss_config import OccupancyLossConfig
 from sqs.train.photometric_config import PhotometricConfig
@@ -40,7 +41,7 @@ class OccupancyFinetuneConfig(Recipe):
     model: ModelConfig | None = None
     interaction: InteractionConfig | None = None
     loss: OccupancyLossConfig | None = None
-    input_size: Annotated[tuple[int, int], POSITIVE] | None = None
+    input_size: Annotated[tuple[int, int], IMAGE_SIDE] | None = None
     photometric: PhotometricConfig | None = None
 
     def __post_init__(self):
@@ -50,6 +51,7 @@ class OccupancyFinetuneConfig(Recipe):
         if wrong:
             raise ValueError(f"finetune_occupancy.model: {wrong} are fixed by the occupancy layout ({LAYOUT})")
         self.check_recipe("finetune_occupancy")
+        check_step_floor("finetune_occupancy", self.model, self.input_size)
 
 
 PRESETS: dict[str, OccupancyFinetuneConfig] = {}  # filled below, each a complete value

@@ -7,8 +7,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import FRACTION, NON_NEGATIVE, POSITIVE, resolve_preset
+from sqs.config import FRACTION, IMAGE_SIDE, NON_NEGATIVE, POSITIVE, resolve_preset
 from sqs.model.pretrainer_config import PAPER_BACKBONE, ModelConfig
+from sqs.train.memory_floor import check_step_floor
 from sqs.train.recipe import FCOS3D_WEIGHTS, TORCHVISION_WEIGHTS, Recipe
 from sqs.train.reconstruction_loss_config import LossConfig
 
@@ -22,7 +23,8 @@ class PretrainConfig(Recipe):
     model: the network (a ModelConfig; a table sets some fields over the preset's, e.g. {num_gaussians = 500}).
     loss: the reconstruction loss (a LossConfig: objective, weights, render_size, ...), likewise.
     input_size: (H, W) pixels the images are resized to before the network (intrinsics scaled with them);
-        the loss's targets still come from the stored images.
+        the loss's targets still come from the stored images. A model, input and render size whose step needs
+        more than a GPU holds are refused (sqs/train/memory_floor.py).
     preview_every: steps between render previews (the last step always writes one); preview_cameras: cameras
         of the first sample shown per preview.
     data_fraction, data_seed, load_interval: the share of the split pre-trained on (sqs.train.samples.data_subset):
@@ -35,7 +37,7 @@ class PretrainConfig(Recipe):
     preset: str = "demo"
     model: ModelConfig | None = None
     loss: LossConfig | None = None
-    input_size: Annotated[tuple[int, int], POSITIVE] | None = None
+    input_size: Annotated[tuple[int, int], IMAGE_SIDE] | None = None
     preview_every: Annotated[int, POSITIVE] | None = None
     preview_cameras: Annotated[int, NON_NEGATIVE] | None = None
     data_fraction: Annotated[float, FRACTION] | None = None
@@ -54,6 +56,7 @@ class PretrainConfig(Recipe):
             raise ValueError(f"pretrain.load_interval: expected 1 or more, got {self.load_interval}")
         if self.preview_every < 1:
             raise ValueError(f"pretrain.preview_every: expected at least 1, got {self.preview_every}")
+        check_step_floor("pretrain", self.model, self.input_size, self.loss.render_size)
 
     def sample_positions(self, num_samples: int) -> list[int]:
         from sqs.train.samples import data_subset

@@ -26,7 +26,12 @@ from dataclasses import dataclass
 from typing import ClassVar
 from typing import Annotated
 
-from sqs.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf
+from sqs.config import FRACTION, NON_NEGATIVE, POSITIVE, PROBABILITY, OneOf, Range
+
+# 140 x the paper's longest schedule (20 epochs of 28,130 samples at batch 8 is 70,000 steps): at 0.1 s a step,
+# faster than any preset's, 10^7 steps run 12 days; a count past it (steps = 1e12) is a typo that would run on
+MAX_STEPS = 10_000_000
+MAX_EPOCHS = 10_000  # epochs x samples / batch_size must still be at most MAX_STEPS (total_steps)
 
 WEIGHT_FORMATS = ("mmdet", "torchvision", "sqs")  # sqs.model.backbone_weights.FORMATS
 RANDOM = "random"  # backbone_weights that says "random init" explicitly
@@ -65,7 +70,8 @@ class Recipe:
     label_fraction: the share of the split's samples used, in (0, 1], chosen by label_seed and nested across
         fractions (sqs.train.labels). Pre-training reads no labels: it keeps 1 and takes its share with
         data_fraction / load_interval instead (sqs/train/pretrain_config.py); `sample_positions` says which.
-    steps: optimiser steps; 0 = epochs x samples / batch_size, rounded up. epochs: used when steps is 0.
+    steps: optimiser steps, at most MAX_STEPS; 0 = epochs x samples / batch_size, rounded up. epochs: used when
+        steps is 0 (at most MAX_EPOCHS).
     batch_size: the global batch (samples per step over all workers); must divide by the worker count.
     lr, warmup_steps, warmup_init_lr, min_lr_ratio: the schedule (sqs.train.optim.Schedule): a linear warm-up
         from warmup_init_lr (an LR, not a ratio) to lr, then a cosine to min_lr_ratio x lr.
@@ -103,8 +109,8 @@ class Recipe:
     split: str | None = None
     label_fraction: Annotated[float, FRACTION] | None = None
     label_seed: Annotated[int, NON_NEGATIVE] | None = None
-    steps: Annotated[int, NON_NEGATIVE] | None = None
-    epochs: Annotated[float, NON_NEGATIVE] | None = None
+    steps: Annotated[int, Range(ge=0, le=MAX_STEPS)] | None = None
+    epochs: Annotated[float, Range(ge=0, le=MAX_EPOCHS)] | None = None
     batch_size: Annotated[int, POSITIVE] | None = None
     lr: Annotated[float, POSITIVE] | None = None
     warmup_steps: Annotated[int, NON_NEGATIVE] | None = None
@@ -130,7 +136,15 @@ class Recipe:
     loss_scale: Annotated[str, OneOf(("dynamic", "static"))] | None = None
 
     def total_steps(self, num_samples: int) -> int:
-        return self.steps if self.steps > 0 else math.ceil(self.epochs * num_samples / self.batch_size)
+        """steps, else epochs x num_samples / batch_size rounded up; ValueError past MAX_STEPS (the samples are
+        known only once the data is)."""
+        if self.steps > 0:
+            return self.steps
+        steps = math.ceil(self.epochs * num_samples / self.batch_size)
+        if steps > MAX_STEPS:
+            raise ValueError(f"epochs: {self.epochs:g} epochs of {num_samples:,} samples at batch_size "
+                             f"{self.batch_size} are {steps:,} steps, more than {MAX_STEPS:,} (sqs/train/recipe.py)")
+        return steps
 
     def sample_positions(self, num_samples: int) -> list[int]:
         """The split's sample positions this run trains on: the label subset (sqs/train/labels.py)."""

@@ -8,17 +8,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from sqs.config import INCREASING, NON_NEGATIVE, POSITIVE, OneOf
+from sqs.config import IMAGE_SIDE, INCREASING, NON_NEGATIVE, POSITIVE, OneOf
 
 OBJECTIVES = ("rgb", "depth", "both")
 DEPTH_MODES = ("accumulated", "expected")
+# the renderer's backends (sqs.model.splat.render.BACKENDS; tests/test_faults.py holds the two the same)
+BACKENDS = ("auto", "torch", "gsplat", "dense")
 
 
 @dataclass(frozen=True)
 class LossConfig:
     """objective: "rgb", "depth" or "both"; rgb_weight ω₁, depth_weight ω₂; render_size (h, w) pixels;
     depth_range [min, max) metres of LiDAR depths used; near / far: the renderer's culling planes, metres;
-    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference).
+    backend: the renderer's backend ("auto": gsplat on CUDA when installed, else the torch reference; "torch",
+        "gsplat", or "dense", the brute-force one of the tests).
     depth_mode: "accumulated", Σ z α T as the paper's fork renders it (too short wherever α < 1, so the loss can fix
         a depth error by opacity instead of moving the Gaussians), or "expected", Σ z α T / Σ α T, the depth of
         what the pixel shows whatever its opacity.
@@ -29,11 +32,11 @@ class LossConfig:
     objective: str = "both"
     rgb_weight: Annotated[float, NON_NEGATIVE] = 1.0
     depth_weight: Annotated[float, NON_NEGATIVE] = 0.05
-    render_size: Annotated[tuple[int, int], POSITIVE] = (432, 800)
+    render_size: Annotated[tuple[int, int], IMAGE_SIDE] = (432, 800)
     depth_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (1.0, 50.0)
     near: Annotated[float, POSITIVE] = 0.1
     far: Annotated[float, POSITIVE] = 64.0
-    backend: str = "auto"
+    backend: Annotated[str, OneOf(BACKENDS)] = "auto"
     opacity_weight: Annotated[float, NON_NEGATIVE] = 0.0
     depth_mode: Annotated[str, OneOf(DEPTH_MODES)] = "accumulated"
 
