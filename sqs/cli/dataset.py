@@ -38,7 +38,8 @@ def add_parsers(verbs) -> None:
     p.add_argument("--occupancy-root", default=None, help="SurroundOcc samples folder")
     p.add_argument("--version", default=None, help="nuScenes table folder, e.g. v1.0-trainval")
     p.add_argument("--sweeps", action="store_true",
-                   help="store every camera frame (keyframes and nuScenes sweeps) once, in per-scene frame stores")
+                   help="store every camera frame (keyframes and sweeps: nuScenes' prev chains, mmdet3d's sweeps, "
+                        "an MCAP recording's frames between keyframes) once, in per-scene frame stores")
     p.add_argument("--image-codec", choices=["jpeg", "lossless"], default="jpeg",
                    help="shard and frame-store images: JPEG-coded (default) or lossless pixels")
     p.add_argument("--jpeg-quality", type=jpeg_quality, default=None,

@@ -8,6 +8,8 @@ def add_parsers(verbs) -> None:
     p.add_argument("--source", required=True, help="nuScenes-layout dataset root (real or `sqs synth`)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--version", default=None, help="table folder, e.g. v1.0-mini (default: the only one)")
+    p.add_argument("--sweeps", action="store_true",
+                   help="also write every camera frame between keyframes (the sweeps/ files), for ingest --sweeps")
     p.set_defaults(func=cmd_convert_mcap)
 
     p = verbs.add_parser("export-mcap", help="a stage's results -> one MCAP for Foxglove",
@@ -32,7 +34,7 @@ def add_parsers(verbs) -> None:
 def cmd_convert_mcap(args, stages=None) -> int:
     from sqs.data.mcap_convert import convert_dataset
 
-    summary = convert_dataset(args.source, args.out, version=args.version)
+    summary = convert_dataset(args.source, args.out, version=args.version, sweeps=args.sweeps)
     print(f"convert-mcap: {summary['keyframes']} keyframes in {summary['recordings']} recordings in "
           f"{summary['seconds']:.1f} s -> {args.out} ({', '.join(summary['messages'])})")
     return 0

@@ -9,7 +9,8 @@
     out/quarantine.parquet            every input that could not be used: sample, file, field, reason, action
     out/manifest.json                 parameters, counts, shards, timings
 
-MCAP recordings are first extracted into `out/mcap_cache/` (their keyframe JPEGs and sweeps as files, see
+MCAP recordings are first extracted into `out/mcap_cache/` (their keyframe JPEGs and LiDAR sweeps, with `sweeps`
+every camera frame between keyframes too, as files, see
 `sqs.data.mcap_reader`), so every format reaches the shard tasks as files; the cache is removed once the shards
 are written.
 
@@ -151,7 +152,8 @@ def read_source(source: str | Path, fmt: str, version: str | None = None, occupa
     """The samples of a dataset and the inputs its reader could not use.
 
     `cache` is where the `mcap` reader extracts a recording's images and sweeps (required for that format only).
-    `sweeps`: nuScenes and mmdet3d samples also carry their camera sweeps (MCAP samples carry none yet).
+    `sweeps`: every sample also carries its camera sweeps (nuScenes' `prev` chain, mmdet3d's `sweeps` entries, an
+    MCAP recording's camera frames between keyframes).
     """
     if fmt == "nuscenes":
         items = nuscenes.read_samples(source, version or _only_version(source), occupancy_root, cameras, sweeps)
@@ -160,7 +162,7 @@ def read_source(source: str | Path, fmt: str, version: str | None = None, occupa
     elif fmt == "mcap":
         if cache is None:
             raise ValueError("the mcap reader needs a cache folder to extract images and sweeps into")
-        items = mcap_reader.read_samples(source, cache, occupancy_root, cameras)
+        items = mcap_reader.read_samples(source, cache, occupancy_root, cameras, sweeps=sweeps)
     else:
         raise ValueError(f"unknown ingest format {fmt!r}; expected 'nuscenes', 'mmdet3d' or 'mcap'")
     samples, bad, scene_of = [], [], {}

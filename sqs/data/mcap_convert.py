@@ -1,10 +1,11 @@
 """nuScenes layout -> one MCAP file per scene, in the layout of foxglove's nuScenes converter (`sqs convert-mcap`).
 
-    convert_dataset(root, out, version=None, cameras=None, chunk_size=1 MiB) -> summary dict
+    convert_dataset(root, out, version=None, cameras=None, chunk_size=1 MiB, sweeps=False) -> summary dict
 
 writes `out/nuscenes-<scene>.mcap` for every scene and `out/splits.json` (scene names by split, as the tables'
-`splits.json`; `sqs ingest --format mcap` reads it beside the recordings). Each file holds the scene's keyframes
-(the `sweeps/` of a real dataset are not converted: ingest reads keyframes only), all protobuf, topics lower-case:
+`splits.json`; `sqs ingest --format mcap` reads it beside the recordings). Each file holds the scene's keyframes,
+and with `sweeps` every camera frame between them (`sweeps/<CHANNEL>/`, reached from each keyframe's camera row by
+`prev` back to the previous keyframe, as ingest's nuScenes reader follows them), all protobuf, topics lower-case:
 
     /tf                              foxglove.FrameTransform  map -> base_link (the ego pose) at every sensor's
                                                               time, base_link -> <sensor> (its calibration)
@@ -16,12 +17,15 @@ writes `out/nuscenes-<scene>.mcap` for every scene and `out/splits.json` (scene 
 and two metadata records: `scene-info` (description, name, location, vehicle, date_captured) and `sqs-keyframes`
 ({LiDAR timestamp in microseconds: sample token}), both before the first message. As the converter does, every
 message of a keyframe is logged at the keyframe's LiDAR time while its own `timestamp` field is its sensor's time.
+A camera sweep is logged at its own time, with the ego pose at that time, before the keyframe that ends its interval,
+so the file stays in time order and a sweep is never taken for a keyframe (it has no annotation update).
 The keyframe's annotations come last, so a keyframe whose annotation update is in the file has all its data before
 it. A file is written under a temporary name and renamed, so a failed conversion leaves no partial recording.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import time
@@ -45,8 +49,9 @@ LIDAR = "LIDAR_TOP"
 
 
 def convert_dataset(root: str | Path, out: str | Path, version: str | None = None, cameras: list[str] | None = None,
-                    chunk_size: int = DEFAULT_CHUNK_SIZE) -> dict:
-    """Write one MCAP per scene of `root/version` into `out`; returns counts per file and topic."""
+                    chunk_size: int = DEFAULT_CHUNK_SIZE, sweeps: bool = False) -> dict:
+    """Write one MCAP per scene of `root/version` into `out` (with `sweeps`, the camera sweeps too); returns counts
+    per file and topic."""
     started = time.perf_counter()
     if not Path(root).is_dir():
         raise FileNotFoundError(f"{root}: no such dataset folder")
@@ -57,7 +62,7 @@ def convert_dataset(root: str | Path, out: str | Path, version: str | None = Non
     files, keyframes, splits = {}, 0, {}
     for scene in sorted(db.tables["scene"].values(), key=lambda s: s["name"]):
         path = out / recording_name(scene["name"])
-        counts = write_scene(db, scene, path, cameras, chunk_size)
+        counts = write_scene(db, scene, path, cameras, chunk_size, sweeps)
         files[path.name] = counts
         keyframes += counts[fg.LIDAR_TOPIC]
         splits.setdefault(db.splits.get(scene["name"], "unknown"), []).append(scene["name"])
@@ -72,8 +77,9 @@ def recording_name(scene: str) -> str:
 
 
 def write_scene(db: NuScenesTables, scene: dict, path: Path, cameras: list[str],
-                chunk_size: int = DEFAULT_CHUNK_SIZE) -> dict[str, int]:
-    """One scene's keyframes into the MCAP `path`; returns the number of messages per topic."""
+                chunk_size: int = DEFAULT_CHUNK_SIZE, sweeps: bool = False) -> dict[str, int]:
+    """One scene's keyframes (and with `sweeps` its camera sweeps) into the MCAP `path`; returns the number of
+    messages per topic."""
     samples = _scene_samples(db, scene)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     counts: Counter = Counter()
@@ -84,7 +90,10 @@ def write_scene(db: NuScenesTables, scene: dict, path: Path, cameras: list[str],
             lidar_times = [db.tables["sample_data"][db.sample_data_of[s["token"]][LIDAR]]["timestamp"] for s in samples]
             writer.add_metadata(fg.KEYFRAMES, {str(int(t)): s["token"] for t, s in zip(lidar_times, samples)})
             for sample in samples:
-                for topic, message, log_ns in _keyframe_messages(db, sample, cameras):
+                messages = _keyframe_messages(db, sample, cameras)
+                if sweeps and sample.get("prev"):  # as ingest's nuScenes reader: none before the first keyframe
+                    messages = itertools.chain(_sweep_messages(db, sample, cameras), messages)
+                for topic, message, log_ns in messages:
                     writer.write_message(topic, message, log_time=log_ns, publish_time=log_ns)
                     counts[topic] += 1
             writer.finish()
@@ -147,6 +156,27 @@ def _keyframe_messages(db: NuScenesTables, sample: dict, cameras: list[str]):
     points = np.frombuffer(raw, dtype=fg.LIDAR_POINT)
     yield fg.LIDAR_TOPIC, fg.point_cloud(points, LIDAR.lower(), log_ns), log_ns
     yield fg.ANNOTATIONS_TOPIC, fg.scene_update(_annotation_entities(db, token, log_ns), log_ns), log_ns
+
+
+def _sweep_messages(db: NuScenesTables, sample: dict, cameras: list[str]):
+    """(topic, message, log time ns) of the camera sweeps before one keyframe, in time order: each frame's ego pose
+    and image, logged at its own time; the calibrations are the keyframes' (a camera's does not change)."""
+    token = sample["token"]
+    frames = []
+    for channel in cameras:
+        row, seen = db.get("sample_data", db.sample_data_of[token][channel], token, f"sample.data.{channel}"), set()
+        while row.get("prev") and row["prev"] not in seen:
+            seen.add(row["prev"])
+            row = db.get("sample_data", row["prev"], token, f"{channel}.prev")
+            if row.get("is_key_frame") is True:
+                break
+            frames.append((int(row["timestamp"]) * 1000, channel, row))
+    for t_ns, channel, sd in sorted(frames, key=lambda f: (f[0], f[1])):
+        pose = db.get("ego_pose", sd["ego_pose_token"], token, f"{channel}.ego_pose_token")
+        yield fg.TF_TOPIC, fg.frame_transform(fg.MAP_FRAME, fg.EGO_FRAME, t_ns, pose["translation"],
+                                              pose["rotation"]), t_ns
+        image = _read_file(db, sd, token, channel)
+        yield fg.image_topic(channel), fg.compressed_image(image, "jpeg", channel.lower(), t_ns), t_ns
 
 
 def _read_file(db: NuScenesTables, sd: dict, sample: str, channel: str) -> bytes:

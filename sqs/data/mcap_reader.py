@@ -8,8 +8,16 @@ case-insensitively (the converter lower-cased them in 2026; older files have `/C
 Keyframes. A keyframe is a `/lidar_top` message; where the recording has `/markers/annotations`, only the LiDAR
 messages logged at the same log time as an annotation update are keyframes (the converter logs a keyframe's
 messages at its LiDAR time and writes one annotation update per keyframe; sweeps between keyframes have none).
-Each camera's image is the one nearest in its own `timestamp` to the LiDAR's, within `MAX_CAMERA_GAP_NS`, with the
-intrinsics of that camera's nearest `camera_info`.
+Each camera's image is the one logged at the keyframe's LiDAR log time (the converter's), else the one nearest in its
+own `timestamp` to the LiDAR's, within `MAX_CAMERA_GAP_NS`, with the intrinsics of that camera's nearest
+`camera_info`.
+
+Camera sweeps. With `sweeps`, each keyframe also carries its cameras' frames between the previous keyframe's image
+and its own, nearest first, each with the intrinsics of its nearest `camera_info` and its cam2lidar through the ego
+pose at its own time, as nuScenes' `prev` chain gives them (sqs/data/nuscenes.py); the recording's first keyframe
+gets none, so ingest's frame store holds every camera frame from the first keyframe to the last. A frame that
+cannot be used (not a JPEG, no ego pose near it, not extracted) is noted on its keyframe and left out; the keyframe
+is kept and the loader pads from the frames that exist.
 
 Poses. `map -> base_link` transforms on `/tf` make the ego track; the pose at a time is the stored one when a
 transform has that exact timestamp, else translation linear and rotation slerp between its neighbours (or
@@ -25,7 +33,7 @@ height); velocities from the same entity id in the neighbouring keyframes, by th
 (`sqs convert-mcap` writes it), else `<scene>@<LiDAR us>`; splits from `<source>/splits.json` (the tables'
 format), else the devkit's mini lists, else "unknown".
 
-Feeding ingest. A recording's keyframe JPEGs and sweeps are extracted into `cache/<recording>/<CHANNEL>/<us>.jpg`
+Feeding ingest. A recording's keyframe JPEGs (and camera sweeps) and LiDAR sweeps are extracted into `cache/<recording>/<CHANNEL>/<us>.jpg`
 and `.../LIDAR_TOP/<us>.pcd.bin` (written whole, then renamed), and the Samples point at those files, so the rest
 of ingest reads them exactly as it reads a nuScenes tree. The reader makes two passes over a recording: the first
 decodes everything but keeps only times and small messages; the second extracts just the matched images and
@@ -72,12 +80,14 @@ UNKNOWN_LIDAR_PTS = -1
 
 
 def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Path | None = None,
-                 cameras: list[str] | None = None, limits: Limits = Limits()) -> Iterator[Sample | BadInput]:
+                 cameras: list[str] | None = None, limits: Limits = Limits(),
+                 sweeps: bool = False) -> Iterator[Sample | BadInput]:
     """Every keyframe of every recording under `source`, in file order then time order; see the module docstring.
 
     Images and sweeps are extracted under `cache`; `occupancy_root` holds SurroundOcc files named
     `<log>__LIDAR_TOP__<us>.pcd.bin.npy`, found by their LiDAR timestamp. `limits` caps decompressed chunk and
-    message sizes (`sqs.data.mcap_records.Limits`).
+    message sizes (`sqs.data.mcap_records.Limits`). `sweeps`: each keyframe also carries its cameras' frames back to
+    the previous keyframe's (the module's "Camera sweeps").
     """
     source = Path(source)
     files = [source] if source.is_file() else sorted(source.rglob("*.mcap"))
@@ -94,7 +104,7 @@ def read_samples(source: str | Path, cache: str | Path, occupancy_root: str | Pa
             continue
         folder = Path(cache) / path.relative_to(base).with_suffix("")
         yield from read_recording(path, folder, list(cameras or NUSCENES_CAMERAS), splits, occupancy,
-                                  Path(occupancy_root) if occupancy_root else None, limits)
+                                  Path(occupancy_root) if occupancy_root else None, limits, sweeps)
 
 
 def _occupancy_index(root: str | Path) -> dict[int, str]:
@@ -418,8 +428,9 @@ def sweep_points(msg) -> np.ndarray:
 
 def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str, str],
                    occupancy: dict[int, str] | None = None, occupancy_root: Path | None = None,
-                   limits: Limits = Limits()) -> list[Sample | BadInput]:
-    """One recording's keyframes as Samples (their files extracted under `cache`), and what could not be used."""
+                   limits: Limits = Limits(), sweeps: bool = False) -> list[Sample | BadInput]:
+    """One recording's keyframes as Samples (their files extracted under `cache`, with `sweeps` their camera sweeps
+    too), and what could not be used."""
     rec = index_recording(path, cameras, limits)
     scene = rec.info.get("name") or path.stem
     annotated = set(rec.annotations)
@@ -428,7 +439,7 @@ def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str
     out: list[Sample | BadInput] = []
     wanted: dict[int, Path] = {}
     needed_by: dict[int, list[tuple[int, str]]] = {}  # message ordinal -> (index in `out`, field)
-    for lidar in keyframes:
+    for k, lidar in enumerate(keyframes):
         stamp_us = lidar.stamp_ns // 1000
         token = rec.declared.get(stamp_us) or f"{scene}@{stamp_us}"
         try:
@@ -443,13 +454,18 @@ def read_recording(path: Path, cache: Path, cameras: list[str], splits: dict[str
         if occupancy is not None:  # a missing file is quarantined by ingest as "file not found", naming this pattern
             expected = occupancy_root / f"*__{LIDAR}__{stamp_us}.pcd.bin.npy"
             sample.occupancy_path = occupancy.get(stamp_us) or str(expected)
+        if sweeps and k > 0:  # as nuScenes: none before the recording's first keyframe
+            files.update(_add_sweeps(rec, sample, lidar, keyframes[k - 1], cache))
         for ordinal, (file, name) in files.items():
             wanted[ordinal] = file
             needed_by.setdefault(ordinal, []).append((len(out), name))
         out.append(sample)
     for ordinal, reason in _extract(rec, cameras, wanted, limits).items():
         for i, name in needed_by[ordinal]:
-            if isinstance(out[i], Sample):
+            if isinstance(out[i], Sample) and name.endswith(".sweep"):  # costs the sweep only
+                out[i].sweeps = [c for c in out[i].sweeps if c.path != str(wanted[ordinal])]
+                out[i].notes.append(BadInput(out[i].token, str(path), name, reason))
+            elif isinstance(out[i], Sample):
                 out[i] = BadInput(out[i].token, str(path), name, reason)
     out += [BadInput("", str(path), "mcap", note) for note in rec.ignored]
     out += _losses(rec, out, keyframes)
@@ -509,7 +525,7 @@ def _sample(rec: Recording, lidar: SensorMessage, token: str, scene: str, camera
         files = {lidar.ordinal: (cache / LIDAR / f"{stamp_us}.pcd.bin", f"{LIDAR}.points")}
         cams = []
         for channel in cameras:
-            image, camera = _camera(rec, channel, lidar.stamp_ns, global2lidar, cache)
+            image, camera = _camera(rec, channel, lidar, global2lidar, cache)
             files[image.ordinal] = (Path(camera.path), f"{channel}.image")
             cams.append(camera)
         try:
@@ -541,15 +557,21 @@ def _ego_pose(rec: Recording, t_ns: int, channel: str) -> np.ndarray:
         raise _Unusable(f"{channel}.ego_pose", str(e)) from None
 
 
-def _camera(rec: Recording, channel: str, lidar_ns: int, global2lidar: np.ndarray,
+def _camera(rec: Recording, channel: str, lidar: SensorMessage, global2lidar: np.ndarray,
             cache: Path) -> tuple[SensorMessage, Camera]:
-    """The image of `channel` nearest the LiDAR sweep, with its intrinsics and cam2lidar through the ego poses."""
-    image = _nearest(rec.images.get(channel, []), lidar_ns)
+    """The keyframe's image of `channel` (`_keyframe_image`), with its intrinsics and cam2lidar through the ego poses."""
+    image = _keyframe_image(rec.images.get(channel, []), lidar)
     if image is None:
         raise _Unusable(f"{channel}.image", f"no image within {MAX_CAMERA_GAP_NS / 1e9:.3f} s of the LiDAR sweep "
-                                            f"at t={lidar_ns / 1e9:.6f} s")
+                                            f"at t={lidar.stamp_ns / 1e9:.6f} s")
     if image.problem:
         raise _Unusable(f"{channel}.image", image.problem)
+    return image, _frame(rec, channel, image, global2lidar, cache)
+
+
+def _frame(rec: Recording, channel: str, image: SensorMessage, global2lidar: np.ndarray, cache: Path) -> Camera:
+    """The Camera of one image message: the intrinsics of its nearest camera_info, cam2lidar through the ego pose at
+    its own time; the file it is extracted to."""
     calibrations = rec.calibrations.get(channel)
     if not calibrations:
         raise _Unusable(f"{channel}.camera_info", f"no {fg.calibration_topic(channel)} message")
@@ -558,9 +580,48 @@ def _camera(rec: Recording, channel: str, lidar_ns: int, global2lidar: np.ndarra
         raise _Unusable(f"{channel}.camera_info", f"expected 9 finite K values, got {K.tolist()}")
     cam2global = _ego_pose(rec, image.stamp_ns, channel) @ _calibration(rec, image.frame, image.stamp_ns, channel)
     stamp_us = image.stamp_ns // 1000
-    return image, Camera(channel=channel, path=str(cache / channel / f"{stamp_us}.jpg"), timestamp=stamp_us,
-                         intrinsics=K.reshape(3, 3), cam2lidar=global2lidar @ cam2global, width=int(width),
-                         height=int(height))
+    return Camera(channel=channel, path=str(cache / channel / f"{stamp_us}.jpg"), timestamp=stamp_us,
+                  intrinsics=K.reshape(3, 3), cam2lidar=global2lidar @ cam2global, width=int(width),
+                  height=int(height))
+
+
+def _add_sweeps(rec: Recording, sample: Sample, lidar: SensorMessage, previous: SensorMessage,
+                cache: Path) -> dict[int, tuple[Path, str]]:
+    """Append to `sample.sweeps` each camera's frames after the previous keyframe's image (the keyframe whose LiDAR is
+    `previous`) and before this keyframe's, nearest first, as nuScenes' `prev` chain gives them; returns the
+    files to extract ({message ordinal: (cache path, field)}). A frame that cannot be used is noted on the sample and
+    left out (the loader pads from the frames that exist); the keyframe is kept."""
+    global2lidar = invert(sample.ego2global @ sample.lidar2ego)
+    files = {}
+    for cam in sample.cameras:
+        messages = rec.images.get(cam.channel, [])
+        before, own = _keyframe_image(messages, previous), _keyframe_image(messages, lidar)
+        start_ns = before.stamp_ns if before is not None else previous.stamp_ns
+        between = [m for m in messages if start_ns < m.stamp_ns < own.stamp_ns]
+        for image in sorted(between, key=lambda m: -m.stamp_ns):
+            field = f"{cam.channel}.sweep"
+            try:
+                if image.problem:
+                    raise _Unusable(field, image.problem)
+                sweep = _frame(rec, cam.channel, image, global2lidar, cache)
+            except _Unusable as e:
+                sample.notes.append(BadInput(sample.token, str(rec.path), field,
+                                             f"frame at {image.stamp_ns // 1000} us: {e.args[1]}"))
+                continue
+            sample.sweeps.append(sweep)
+            files[image.ordinal] = (Path(sweep.path), field)
+    return files
+
+
+def _keyframe_image(messages: list[SensorMessage], lidar: SensorMessage) -> SensorMessage | None:
+    """A camera's image of the keyframe at `lidar`: the one logged with it (the converter logs a keyframe's messages
+    at its LiDAR time, its sweeps at their own), else the nearest in sensor time (`_nearest`). Nearest alone is
+    wrong where sweeps are recorded: a 12 Hz camera's next frame can be nearer the LiDAR than its keyframe image
+    (48 ms before it where the next is 35 ms after)."""
+    logged = [m for m in messages if m.log_ns == lidar.log_ns]
+    if logged:
+        return min(logged, key=lambda m: abs(m.stamp_ns - lidar.stamp_ns))
+    return _nearest(messages, lidar.stamp_ns)
 
 
 def _nearest(messages: list[SensorMessage], t_ns: int) -> SensorMessage | None:
