@@ -36,3 +36,15 @@ def one_keyframe_dataset(ray_session, tmp_path_factory):
     write_dataset(root / "nuscenes", scenes=1, samples_per_scene=1, image_size=(90, 160))
     ingest(root / "nuscenes", "nuscenes", root / "dataset", image_size=(64, 176), progress=False)
     return root / "dataset"
+
+
+@pytest.fixture(scope="session")
+def one_keyframe_with_occupancy(one_keyframe_dataset):
+    """The same keyframe ingested with its SurroundOcc occupancy labels (what the surface measures read)."""
+    from sqs.data.ingest import ingest
+
+    source = one_keyframe_dataset.parent / "nuscenes"
+    out = one_keyframe_dataset.parent / "dataset-occupancy"
+    ingest(source, "nuscenes", out, image_size=(64, 176), progress=False,
+           occupancy_root=source / "surroundocc" / "samples")  # fmt: skip
+    return out

@@ -89,14 +89,17 @@ PRESETS.update({
     # (the 256 x 704 shards halved), rendered at 64 x 176; 200 steps of 2 samples, one per worker. Measured
     # (bench/pretrain.py, 1 thread per worker): about 2.5 s per step on 2 workers, so about 8 minutes; the full
     # 256 x 704 input with 3,000 Gaussians took about 5 s per sample-step. The backbone starts from random
-    # weights, so it trains at the full LR; the short run gets a short warm-up and a higher peak.
+    # weights, so it trains at the full LR; the short run gets a short warm-up and a higher peak (3e-3: one
+    # sample is fitted faster and closer to its surfaces than at 1e-3, tests/test_overfit.py), and the opacity
+    # sparsity term clears the Gaussians no camera needs (docs/results.md, "Does pre-training learn the scene").
     "demo": PretrainConfig(
         preset="demo", model=ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_dims=64,
                                          num_gaussians=2000, sh_degree=None, scale_range=(0.1, 2.0), ffn_dims=256,
                                          image_size=(128, 352)),
-        loss=LossConfig(render_size=(64, 176)), backbone_weights="", **TORCHVISION_WEIGHTS, data_fraction=1.0,
+        loss=LossConfig(render_size=(64, 176), opacity_weight=0.05), backbone_weights="", **TORCHVISION_WEIGHTS,
+        data_fraction=1.0,
         data_seed=0, load_interval=1, input_size=(128, 352), split="train",
-        label_fraction=1.0, label_seed=0, steps=200, epochs=0.0, batch_size=2, lr=1e-3, warmup_steps=30,
+        label_fraction=1.0, label_seed=0, steps=200, epochs=0.0, batch_size=2, lr=3e-3, warmup_steps=30,
         warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=1.0,
         checkpoint_every=50, preview_every=25, preview_cameras=3, log_every=1, seed=0, flip_prob=0.5,
         loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", autocast_scope="model",
