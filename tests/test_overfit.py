@@ -2,7 +2,7 @@
 synthetic sample, 150 steps, a 300-Gaussian D = 32 network rendered at 32 x 88.
 
 Measured on this code (seed 0, one thread): PSNR 21.71 dB, depth AbsRel 0.089, surface share 0.444. The recipe
-before issue 27 (lr 1e-3, no opacity term) reached 20.35 dB, 0.129 and 0.307 at the same step, under every
+before it (lr 1e-3, no opacity term) reached 20.35 dB, 0.129 and 0.307 at the same step, under every
 threshold below; the opacity term alone gave 20.34 dB, 0.121 and 0.398. The demo-size gate (PSNR >= 24 dB,
 AbsRel <= 0.15, share >= 0.5 on six cameras) is bench/overfit.py's.
 """

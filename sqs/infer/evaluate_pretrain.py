@@ -14,7 +14,8 @@ reports, per split:
   held-out split, from positions only, positions + the pre-trained query features, positions + an untrained
   network's.
 
-and three gates (issue 27's amortised gate), each a value, a threshold and whether it passes:
+and the three gates of the amortised test (docs/results.md, "Does pre-training learn the scene?"), each a value,
+a threshold and whether it passes:
 - depth: held-out L1 / the better image-blind floor's (the per-pixel median, the own mean render) <= 0.75;
 - surface: own-scene share - other-scene share >= 0.15;
 - probe: AUC with pre-trained features - AUC with positions only >= 0.03.

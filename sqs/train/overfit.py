@@ -9,8 +9,9 @@ on one sample, without Ray, and records the curve of the three gate figures:
 - surface_share: the opacity-weighted share of Gaussians within one voxel of the sample's surfaces
   (sqs/eval/scene_geometry.py: its occupancy labels, else its LiDAR returns voxelised).
 
-The gate (issue 27): PSNR >= 24 dB, AbsRel <= 0.15 and a surface share >= 0.5. `bench/overfit.py` runs it at the
-demo's size and prints the curve; tests/test_overfit.py holds it at a tiny size.
+The gate (docs/results.md, "Does pre-training learn the scene?"): PSNR >= 24 dB, AbsRel <= 0.15 and a surface
+share >= 0.5. `bench/overfit.py` runs it at the demo's size and prints the curve; tests/test_overfit.py holds a
+tiny version of it.
 """
 
 from __future__ import annotations
