@@ -26,7 +26,7 @@ FLOORS = (
     ("infer", "train", "eval"),  # beside one another: export and evaluation, training loops, metrics and report
     ("model",),  # the networks, the renderer, the heads
     ("data",),  # readers, shards, synthetic scenes, loaders
-    ("config", ""),  # the ground: range types, dataclass loading, presets (no torch, no Ray)
+    ("config", "progress", ""),  # the ground: range types, dataclass loading, presets; progress (no torch, no Ray)
 )
 HEIGHT = {part: len(FLOORS) - i for i, parts in enumerate(FLOORS) for part in parts}
 GROUND = FLOORS[-1]

@@ -5,8 +5,9 @@
     sqs ingest --source DIR --format nuscenes|mmdet3d|mcap --out DIR [--image-size HxW] [--shard-size N]
                [--sweeps] [--image-codec jpeg|lossless] [--jpeg-quality Q] ...
     sqs run    PIPELINE.toml [--root DIR|URI] [--set stage.key=value ...] [--only STAGE] [--force STAGE]
-    sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...]
-    sqs status PIPELINE.toml [--root DIR|URI] [--set ...]
+               [--quiet | --json] [--progress-every SECONDS]
+    sqs stage  NAME -p PIPELINE.toml [--root DIR|URI] [--set ...] [--progress-every SECONDS]
+    sqs status PIPELINE.toml [--root DIR|URI] [--set ...] [--json]
     sqs verify PIPELINE.toml [--root DIR|URI] [--set ...] [--deep]
     sqs graph  PIPELINE.toml [--root DIR|URI] [--set ...] [--format mermaid|dot]
     sqs config PIPELINE.toml STAGE [--set ...]

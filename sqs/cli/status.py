@@ -10,8 +10,13 @@ def add_parsers(verbs) -> None:
     p = verbs.add_parser("status", help="done / cached / stale (why) / corrupt / missing per stage",
                          description="Show, per stage, whether its output for the current code, data, parameters "
                                      "and inputs exists and passes its manifest's file list and sizes, and why a "
-                                     "stale stage is stale (code, params, input, data).")
+                                     "stale stage is stale (code, params, input, data); a stage a run is "
+                                     "computing now is running, with how far it has come (step / total, rate, "
+                                     "ETA), read from the run's event log in the root.")
     pipeline_options(p, positional=True)
+    p.add_argument("--json", action="store_true",
+                   help="one JSON object: pipeline, root, run, and per stage its row (state, reasons, key, "
+                        "seconds, location, progress: the latest progress event of a running stage)")
     p.set_defaults(func=cmd_status)
 
     p = verbs.add_parser("verify", help="check every published output against its manifest",
@@ -45,8 +50,11 @@ def cmd_status(args, stages=None) -> int:
 
     graph = load(args.pipeline, args.set, stages, root=args.root)
     store = Store.from_uri(graph.root)
-    print(f"{graph.name} in {store.uri}")
     run_id, rows = pipeline_status(graph, store)
+    if args.json:
+        print(json.dumps({"pipeline": graph.name, "root": store.uri, "run": run_id, "stages": rows}, default=str))
+        return 0
+    print(f"{graph.name} in {store.uri}")
     print(format_status(rows, run_id))
     return 0
 

@@ -55,6 +55,7 @@ from sqs.data.lidar import load_sweep
 from sqs.data.surroundocc import GRID, NOISE, load_occupancy
 from sqs.data.sample import BadInput, BadInputError, Sample, check_sample
 from sqs.data.shard import FORMAT_VERSION, OCCUPANCY_LABELS, TMP_MARK, write_shard
+from sqs.progress import Meter
 
 SKIPPED = "sample skipped"
 SWEEP_SKIPPED = "sweep skipped, the loader pads from the frames that exist"
@@ -195,13 +196,13 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
            occupancy_root: str | Path | None = None, version: str | None = None,
            cameras: list[str] | None = None, progress: bool | Callable[[str], None] = True,
            image_codec: str = JPEG, jpeg_quality: int = DEFAULT_QUALITY,
-           sweeps: bool = False, overwrite: bool = False) -> IngestSummary:
+           sweeps: bool = False, overwrite: bool = False, report=None) -> IngestSummary:
     """Turn `source` (nuScenes tables, mmdet3d infos or MCAP recordings) into shards under `out` (see the module).
 
     Runs one Ray task per shard (and with `sweeps`, first one per scene's frame store), at most `workers` at once
     (default: the cluster's CPUs). Raises `ValueError` after writing everything if `strict` and anything was
     quarantined; `ForeignOutput` before writing anything if `out` holds files and is no ingest output, unless
-    `overwrite` (see the module).
+    `overwrite` (see the module). `report` (sqs/progress.py) is told the samples written as the shards go.
     """
     import ray
 
@@ -244,7 +245,8 @@ def ingest(source: str | Path, fmt: str, out: str | Path, *, image_size=(256, 70
     else:
         quarantine += _run_frame_stores(stores, out / frame_store.FRAMES_DIR, params, workers, owned.frame_stores)
         index_of = {s.token: frame_store.keyframe_index(stores[store_of[s.token]][1], s) for s in samples}
-    results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of)
+    results, skipped = _run_shards(groups, names, shard_dir, params, workers, say, len(samples), index_of,
+                                   report)
     # A shard task killed with its node mid-write (and retried elsewhere) leaves its temporary behind.
     remove_temporaries(shard_dir, set(names))
 
@@ -355,8 +357,9 @@ def _write_one_frame_store(path: str, scene: str, frames: dict, params: IngestPa
 
 
 def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: int, say, total: int,
-                index_of: dict[str, np.ndarray]):
-    """Write every missing shard with at most `workers` Ray tasks in flight; (per-shard results, skipped count)."""
+                index_of: dict[str, np.ndarray], report=None):
+    """Write every missing shard with at most `workers` Ray tasks in flight; (per-shard results, skipped count).
+    `report` (sqs/progress.py) is told the samples done, from the shard tasks' counter."""
     import ray
 
     results: list[dict | None] = [None] * len(groups)
@@ -371,6 +374,8 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
     counter = _Counter.remote() if todo else None
     pending: dict = {}
     tracker = _Progress(total, done, say)
+    meter = Meter(total, report, unit="sample")
+    meter.update(done)
     # SPREAD: on a cluster the shard tasks (decode-bound, each with its own reads) go to every node rather than
     # packing onto the ingest task's; on one machine it changes nothing.
     task = ray.remote(num_cpus=1, max_retries=3, scheduling_strategy="SPREAD")(_write_one_shard)
@@ -388,9 +393,12 @@ def _run_shards(groups, names, shard_dir: Path, params: IngestParams, workers: i
                 raise RuntimeError(f"ingest: writing shard {names[i]} failed: {_one_line(e)}") from e
         if counter is not None:
             try:
-                tracker.update(done + ray.get(counter.value.remote()))
+                written = done + ray.get(counter.value.remote())
+                tracker.update(written)
+                meter.update(written)
             except ray.exceptions.RayError:  # lost with its node: progress lines stop, the shards go on
                 counter = None
+    meter.update(total)
     return results, sum(1 for r in results if r["skipped"])
 
 

@@ -75,6 +75,7 @@ from sqs.infer.export_config import ExportConfig
 from sqs.model.exported_queries import BACKBONE, CONFIG, FORMAT_VERSION, QUERIES_DIR, VIEWS
 from sqs.model.pretrainer import SQSPretrainer
 from sqs.model.pretrainer_config import ModelConfig
+from sqs.progress import Meter
 
 log = logging.getLogger("sqs.infer.export")
 
@@ -200,13 +201,13 @@ def export_shard(state: dict, model_cfg: ModelConfig, dataset_dir: str, shard: s
 
 
 def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, cfg: ExportConfig,
-           progress=log.info) -> dict:  # fmt: skip
+           progress=log.info, report=None) -> dict:  # fmt: skip
     """Export every shard of `dataset_dir` (an ingest output) with the model of `pretrain_dir` into `out`.
 
     One Ray task per shard (num_cpus 1, or cfg.num_gpus GPUs), at most `cfg.workers` in flight; the model's
     weights travel once through the object store. Stores already complete are kept. Returns the summary
     metrics (samples, shards, views, kept Gaussians per sample: mean / min / max, of K, the stores' bytes and
-    bytes per sample on disk, seconds).
+    bytes per sample on disk, seconds). `report` (sqs/progress.py) is told the samples done as shards finish.
     """
     import ray
 
@@ -236,6 +237,8 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
     todo = [name for name in shards if not (queries / name / "zarr.json").exists()]
     results = {name: _existing_summary(queries / name) for name in shards if name not in todo}
     pending: dict = {}
+    meter = Meter(sum(len(p) for p in shards.values()), report, unit="sample")
+    meter.update(sum(r["samples"] for r in results.values()))
     while todo or pending:
         while todo and len(pending) < workers:
             name = todo.pop(0)
@@ -250,6 +253,7 @@ def export(pretrain_dir: str | Path, dataset_dir: str | Path, out: str | Path, c
                 raise RuntimeError(f"export: shard {name} failed: {e}") from e
             progress(f"export: {name}: {results[name]['samples']} samples, "
                      f"{results[name]['kept_mean']:.0f} Gaussians kept on average")  # fmt: skip
+            meter.update(sum(r["samples"] for r in results.values()))
     samples = sum(r["samples"] for r in results.values())
     kept_mean = sum(r["kept_mean"] * r["samples"] for r in results.values()) / max(1, samples)
     stored = sum(r["bytes"] for r in results.values())

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +30,9 @@ class StageContext:
     card_path: str
     log: logging.Logger  # goes to this stage's log file (and the task's stderr)
     run_id: str
+    # How far it has come, as `progress` events in the run's log: call with done, total, unit, ... (sqs/progress.py
+    # Meter does); throttled, picklable, so a stage hands it to its Ray Train workers and tasks.
+    progress: Callable[..., None] | None = None
 
     @property
     def stage(self) -> str:

@@ -5,10 +5,18 @@ Every event is one JSON object per line in `<root>/_runs/<run_id>/events.jsonl`:
 `from_run`: also an output another run published while this one waited for its lock), `waiting` (with `holder`
 and `holder_run`: the stage's lock is held by another run), `started`, `finished` (with `started`, `finished`,
 `seconds`, `key`, `build`), `failed` (with `error`), `skipped` (an upstream failed), and `run_finished` /
-`run_failed` / `run_interrupted` (Ctrl-C or SIGTERM, with `pending`). `started`, `waiting` and `finished` name
+`run_failed` / `run_interrupted` (Ctrl-C or SIGTERM, with `pending`), and `progress` while a stage runs (done,
+total, unit, seconds_per_unit, per_s, eta_s, and the loss of a training stage: sqs/progress.py, a few a minute).
+`started`, `waiting` and `finished` name
 the Ray node the stage task ran on (`ray_node`, hex id; "" outside Ray), and `finished` of a stage that fans out
-into its own tasks adds where those ran (`task_nodes`: Ray node id -> tasks; ingest's shard tasks). Only the
-driver writes the file; stage tasks report `started` and `waiting` through the executor.
+into its own tasks adds where those ran (`task_nodes`: Ray node id -> tasks; ingest's shard tasks). The driver
+writes the file; stage tasks, their Ray Train workers and their own tasks report `started`, `waiting` and
+`progress` through the executor's queue (`sqs stage`, one process on one machine, appends `progress` straight to
+the file: `EventFile`).
+
+The driver shows the run as one line (`EventLog.show`): redrawn in place on a terminal, printed as a plain line
+at each change (and each progress event) elsewhere; `display="json"` writes the events themselves, one JSON
+object a line, and `"quiet"` nothing.
 """
 
 import json
@@ -16,48 +24,91 @@ import sys
 import time
 from pathlib import Path
 
+from sqs.progress import describe
+
 # The progress mark of each node state, and the state each node event puts a node in.
 MARKS = {"waiting": ".", "running": ">", "cached": "=", "finished": "+", "failed": "!", "skipped": "-"}
 STATE_OF = {"started": "running", "cached": "cached", "finished": "finished", "failed": "failed", "skipped": "skipped"}
 
 
 class EventLog:
-    def __init__(self, path: Path, run_id: str, nodes, stream=None, title: str = ""):
-        self.path, self.run_id, self.title = Path(path), run_id, title or run_id
+    def __init__(self, path: Path, run_id: str, nodes, stream=None, title: str = "", display: str = "line"):
+        self.path, self.run_id, self.title, self.display = Path(path), run_id, title or run_id, display
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.state = {n: "waiting" for n in nodes}
-        self.stream = sys.stderr if stream is None else stream
+        self.how_far = {}  # node -> its latest progress event, while it runs
+        self.stream = (sys.stdout if display == "json" else sys.stderr) if stream is None else stream
         self.t0 = time.time()
-        self._shown = None  # the states last printed
+        self._shown = None  # the line last printed
 
     def emit(self, event: str, node: str | None = None, **fields) -> dict:
         record = {"t": round(time.time(), 3), "run": self.run_id, "event": event}
         if node is not None:
             record["node"] = node
         record.update(fields)
+        line = json.dumps(record, default=str)
         with open(self.path, "a") as f:
-            f.write(json.dumps(record, default=str) + "\n")
-        if node in self.state and event in STATE_OF:
+            f.write(line + "\n")
+        if self.display == "json":
+            self.stream.write(line + "\n")
+            self.stream.flush()
+        if event == "progress" and self.state.get(node) == "running":
+            self.how_far[node] = record
+            self.show()
+        elif node in self.state and event in STATE_OF:
             self.state[node] = STATE_OF[event]
+            self.how_far.pop(node, None)
             if event != "cached":  # cache hits are decided together, before anything runs: shown once
                 self.show()
         return record
 
     def progress(self) -> str:
-        """`smoke 12s 1/2 done: synth= ingest>` (= cached, + finished, > running, . waiting, ! failed, - skipped)."""
+        """`smoke 12s 1/2 done: synth= ingest> | ingest 320/1000 samples 41/s ETA 17s` (= cached, + finished,
+        > running, . waiting, ! failed, - skipped), with how far each running stage has come."""
+        return f"{self.title} {time.time() - self.t0:.0f}s {self._states()}"
+
+    def _states(self) -> str:
         done = sum(s in ("cached", "finished") for s in self.state.values())
         nodes = " ".join(f"{n}{MARKS[s]}" for n, s in self.state.items())
-        return f"{self.title} {time.time() - self.t0:.0f}s {done}/{len(self.state)} done: {nodes}"
+        running = "".join(f" | {n} {describe(fields)}" for n, fields in self.how_far.items())
+        return f"{done}/{len(self.state)} done: {nodes}{running}"
 
     def show(self, final: bool = False) -> None:
-        """Redraw the progress line in place on a terminal; elsewhere print it when a node changes state."""
-        states = tuple(self.state.values())
-        if getattr(self.stream, "isatty", lambda: False)():
+        """Redraw the progress line in place on a terminal; elsewhere print it when it changes (a node's state or
+        a running stage's progress; not the clock)."""
+        if self.display != "line":
+            return
+        states = self._states()
+        if self._tty():
             self.stream.write("\r\033[K" + self.progress() + ("\n" if final else ""))
         elif states != self._shown:
             self.stream.write(self.progress() + "\n")
         self._shown = states
         self.stream.flush()
+
+    def note(self, text: str) -> None:
+        """One line for the person watching (the TensorBoard command), above the redrawn progress line."""
+        if self.display != "line":
+            return
+        self.stream.write(("\r\033[K" if self._tty() else "") + text + "\n")
+        self.show()
+
+    def _tty(self) -> bool:
+        return getattr(self.stream, "isatty", lambda: False)()
+
+
+class EventFile:
+    """A stage's `report(event, **fields)` that appends to the run's event log itself: for `sqs stage`, whose
+    stage and Ray Train workers run on the driver's machine (one line per write, so appends from several
+    processes do not interleave). Picklable, unlike the EventLog that prints."""
+
+    def __init__(self, path: Path, run_id: str, node: str):
+        self.path, self.run_id, self.node = Path(path), run_id, node
+
+    def __call__(self, event: str, **fields) -> None:
+        record = {"t": round(time.time(), 3), "run": self.run_id, "event": event, "node": self.node, **fields}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record, default=str) + "\n")
 
 
 def read_events(path) -> list:

@@ -11,9 +11,17 @@ Two runs on one root may overlap: each stage takes its key's lock before computi
 waits (a `waiting` event names the holder) and then serves the first run's output as `cached`. SIGTERM is
 turned into the same interruption as Ctrl-C by the command line (sqs/cli/run.py): queued and running stages are
 cancelled, `run_interrupted` is logged and the event log is uploaded.
+
+Progress: a stage reports how far it has come through `ctx.progress` (sqs/progress.py), which puts `progress`
+events on the same queue actor as `started`. An actor, not a file the driver tails: a stage's Ray Train rank 0
+and its own tasks run on any node, where the driver's files are not, and the queue already carries the stage
+task's reports; the throttle runs where the report is made, so a few events a minute cross the network. With a
+remote root the driver uploads events.jsonl at most once per throttle interval, so `sqs status` elsewhere sees
+the run's progress as it goes.
 """
 
 import functools
+import importlib.util
 import time
 import uuid
 from dataclasses import dataclass
@@ -24,11 +32,12 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
 from sqs.pipeline.admission import Admission
 from sqs.pipeline.cache import Store
-from sqs.pipeline.events import EventLog
+from sqs.pipeline.events import EventFile, EventLog
 from sqs.pipeline.graph import Graph
 from sqs.pipeline.lock import check_timeout
 from sqs.pipeline.resources import current_node, worker_resource_in_use
 from sqs.pipeline.runner import LOCK_TIMEOUT_S, reusable, run_stage
+from sqs.progress import EVERY_S, Throttle
 
 
 @dataclass
@@ -92,17 +101,19 @@ def plan(graph: Graph, store: Store, only=(), force=()) -> dict:
 
 
 def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=(), force=(),
-                 stream=None, lock_timeout_s: float = LOCK_TIMEOUT_S) -> RunResult:
+                 stream=None, lock_timeout_s: float = LOCK_TIMEOUT_S, progress_every_s: float = EVERY_S,
+                 display: str = "line", run_id: str | None = None) -> RunResult:
     """Run what `only`/`force` and the cache say must run; raise StageFailed naming every stage that failed.
     `stages` defaults to the graph's own (those it was resolved with); a stage lock whose heartbeat is older
-    than `lock_timeout_s` is taken over."""
+    than `lock_timeout_s` is taken over. Each stage reports its progress at most every `progress_every_s`;
+    `display` is how the run is shown on `stream` (events.EventLog: line, json, quiet)."""
     check_timeout(lock_timeout_s, "lock_timeout_s")  # here, not in every stage task, so a bad one fails once
     stages = stages or graph.stages
     store = store or Store.from_uri(graph.root)
     steps = plan(graph, store, only, force)
     forced = set(graph.select(force)) if force else set()
     forced |= graph.descendants(forced)
-    log = _open_log(graph, store, steps, stream, only=list(only), force=list(force))
+    log = _open_log(graph, store, steps, stream, display, run_id, only=list(only), force=list(force))
     run_id = log.run_id
     # Stage tasks report "started" through a queue actor (no CPU); a run of cache hits needs none. It lives on
     # the driver's node, so that losing a worker node does not take the run's progress reports along.
@@ -134,7 +145,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
             options = node.resources.task_options(node.train is not None, worker)
             task = _stage_task.options(name=f"sqs:{node_id}", **options)
             refs[node_id] = task.remote(node, stages[node.kind], store, graph.card, graph.card_path, run_id, queue,
-                                        node.id not in forced, lock_timeout_s, list(node.inputs),
+                                        node.id not in forced, lock_timeout_s, progress_every_s, list(node.inputs),
                                         *[refs[up] for up in node.inputs.values()])
             pending[refs[node_id]] = node_id
 
@@ -142,6 +153,7 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
     log.show()
     order = list(graph.nodes)
     errors = {}
+    watch = _Watch(store, log, progress_every_s)
     try:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=0.5)
@@ -177,6 +189,8 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
                 news.append((manifest["timings"]["finished"], "finished", node.id, _finished(node, manifest)))
             for _, event, node_id, fields in sorted(news, key=lambda n: n[0]):  # in the order they happened
                 log.emit(event, node_id, **fields)
+                watch.saw(event, fields)
+            watch.upload()
             submit_ready()
     except BaseException:  # Ctrl-C, or the driver itself failing: stop the stages still queued or running
         for ref in pending:
@@ -199,14 +213,14 @@ def run_pipeline(graph: Graph, store: Store | None = None, *, stages=None, only=
 
 
 def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=None, stream=None,
-              lock_timeout_s: float = LOCK_TIMEOUT_S) -> dict:
+              lock_timeout_s: float = LOCK_TIMEOUT_S, progress_every_s: float = EVERY_S) -> dict:
     """Run one stage in this process, without a Ray task for it, on its cached inputs (computing, here too,
     any input that is missing). The stage always runs; what it publishes replaces a cached output of the same
     key. Returns its manifest; raises StageFailed naming the stage that failed."""
     stages = stages or graph.stages
     store = store or Store.from_uri(graph.root)
     steps = plan(graph, store, only=[target], force=[target])
-    log = _open_log(graph, store, steps, stream, only=[target], local=True)
+    log = _open_log(graph, store, steps, stream, "line", None, only=[target], local=True)
     run_id = log.run_id
     manifests = {}
     try:
@@ -221,7 +235,8 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
                 manifests[node_id] = run_stage(
                     node, stages[node.kind], store, inputs, graph.card, graph.card_path, run_id,
                     lambda event, **fields: log.emit(event, node_id, **fields), reuse=node_id != target,
-                    lock_timeout_s=lock_timeout_s)
+                    lock_timeout_s=lock_timeout_s, progress=Throttle(
+                        functools.partial(EventFile(log.path, run_id, node_id), "progress"), progress_every_s))
             except Exception as e:
                 log_path = store.run_path(run_id, "logs", f"{node_id}.log")
                 log.emit("failed", node_id, key=node.key, error=describe(e), log=log_path)
@@ -239,25 +254,61 @@ def run_local(graph: Graph, target: str, store: Store | None = None, *, stages=N
 
 
 @ray.remote
-def _stage_task(node, fn, store, card, card_path, run_id, queue, reuse, lock_timeout_s, names, *upstream):
+def _stage_task(node, fn, store, card, card_path, run_id, queue, reuse, lock_timeout_s, progress_every_s, names,
+                *upstream):
     """One stage as a Ray task: its upstream manifests arrive resolved from their ObjectRefs."""
+    report = _Reports(queue, node.id, current_node())
+    progress = Throttle(functools.partial(report, "progress"), progress_every_s)
+    return run_stage(node, fn, store, dict(zip(names, upstream)), card, card_path, run_id, report, reuse,
+                     lock_timeout_s, progress)
 
-    ray_node = current_node()
 
-    def report(event, **fields):
+class _Reports:
+    """A stage's `report(event, **fields)` onto the run's queue actor. A plain object holding the actor's
+    handle, so it pickles into the stage's Ray Train workers and tasks and reaches the driver from any node."""
+
+    def __init__(self, queue: Queue, node_id: str, ray_node: str):
+        self.queue, self.node_id, self.ray_node = queue, node_id, ray_node
+
+    def __call__(self, event: str, **fields) -> None:
         try:
-            queue.put_nowait({"node": node.id, "event": event, "t": fields.get("started", time.time()),
-                              "ray_node": ray_node, **fields})
-        except Exception:  # progress reporting must never fail a stage
+            self.queue.put_nowait({"node": self.node_id, "event": event, "t": fields.get("started", time.time()),
+                                   "ray_node": self.ray_node, **fields})
+        except Exception:  # noqa: BLE001 - progress reporting must never fail a stage
             pass
 
-    return run_stage(node, fn, store, dict(zip(names, upstream)), card, card_path, run_id, report, reuse,
-                     lock_timeout_s)
+
+class _Watch:
+    """What the driver does for the person watching besides the progress line: the TensorBoard command once,
+    when the first training stage reports its first step (a training loop counts steps), and, with a remote root, events.jsonl uploaded at most every
+    `every_s` while progress comes in (so `sqs status` on another machine sees it)."""
+
+    def __init__(self, store: Store, log: EventLog, every_s: float):
+        self.store, self.log, self.every_s = store, log, every_s
+        self.told_board, self.unsent, self.sent = False, False, time.monotonic()
+
+    def saw(self, event: str, fields: dict) -> None:
+        self.unsent = True
+        if event == "progress" and fields.get("unit") == "step" and not self.told_board:
+            self.told_board = True
+            if importlib.util.find_spec("tensorboard") is not None:
+                self.log.note(f"training curves: tensorboard --logdir {self.store.uri}")
+
+    def upload(self) -> None:
+        if self.store.is_local or not self.unsent or time.monotonic() - self.sent < self.every_s:
+            return
+        self.unsent, self.sent = False, time.monotonic()
+        try:
+            self.store.upload(self.log.path, self.store.run_path(self.log.run_id, "events.jsonl"))
+        except OSError:  # a store that is briefly unreachable: the next upload (or the last) catches up
+            pass
 
 
-def _open_log(graph: Graph, store: Store, steps: dict, stream, **fields) -> EventLog:
-    run_id = new_run_id(graph.name)
-    log = EventLog(store.local_run_dir(run_id) / "events.jsonl", run_id, steps, stream, title=graph.name)
+def _open_log(graph: Graph, store: Store, steps: dict, stream, display: str, run_id: str | None,
+              **fields) -> EventLog:
+    run_id = run_id or new_run_id(graph.name)
+    log = EventLog(store.local_run_dir(run_id) / "events.jsonl", run_id, steps, stream, title=graph.name,
+                   display=display)
     log.emit("run_started", pipeline=graph.path, root=store.uri, **fields)
     return log
 

@@ -34,14 +34,14 @@ def reusable(store: Store, manifest: dict | None, input_builds: dict) -> bool:
 
 
 def run_stage(node, fn, store: Store, inputs: dict, card=None, card_path: str = "", run_id: str = "",
-              report=None, reuse: bool = True, lock_timeout_s: float = LOCK_TIMEOUT_S) -> dict:
+              report=None, reuse: bool = True, lock_timeout_s: float = LOCK_TIMEOUT_S, progress=None) -> dict:
     """Run `fn` for `node` (a graph.Node) on upstream manifests `inputs` and publish the result; return the new
     manifest (or, when `reuse` and another run published a fitting one while this waited for the lock, that).
 
     The stage's stdout, stderr and `sqs.*` log records go to `<root>/_runs/<run_id>/logs/<node>.log`, its
     traceback too if it fails; a failure re-raises the stage's own exception and leaves nothing published.
     `report(event, **fields)` is told `waiting` (holder: who holds the lock) and `started` (the executor's
-    progress).
+    progress); `progress(**fields)` is the stage's `ctx.progress` (throttled, picklable: sqs/progress.py).
     """
     report = report or (lambda event, **fields: None)
     builds = {name: m["build"] for name, m in inputs.items()}
@@ -51,12 +51,12 @@ def run_stage(node, fn, store: Store, inputs: dict, card=None, card_path: str = 
         done = store.published(node.stage, node.key)
         if reuse and reusable(store, done, builds):
             return done
-        return _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, lock)
+        return _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, lock, progress)
     finally:
         lock.release()
 
 
-def _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, lock) -> dict:
+def _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, lock, progress) -> dict:
     started = time.time()
     report("started", started=started)
     log_path = store.local_run_dir(run_id) / "logs" / f"{node.id}.log"
@@ -67,7 +67,8 @@ def _compute(node, fn, store, inputs, builds, card, card_path, run_id, report, l
             log.info("stage %s (kind %s, key %s) on %s; params %s", node.id, node.kind, node.key,
                      socket.gethostname(), node.params)
             ctx = StageContext(node=node, out=out, input_builds=builds, store=store, card=card,
-                               card_path=card_path, log=logging.getLogger(f"sqs.stage.{node.stage}"), run_id=run_id)
+                               card_path=card_path, log=logging.getLogger(f"sqs.stage.{node.stage}"), run_id=run_id,
+                               progress=progress)
             cls = params_type(fn)
             try:
                 metrics = fn(ctx, cls(**node.params) if cls else dict(node.params), **arguments(fn, inputs, store))

@@ -93,7 +93,8 @@ def ingest(ctx: StageContext, p: IngestParams, synth: SynthOutput | None = None)
                              shard_size=p.shard_size, workers=p.workers or None, strict=p.strict,
                              depth_range=tuple(p.depth_range), occupancy_root=occupancy,
                              version=card.version or None, cameras=list(card.cameras), progress=ctx.log.info,
-                             image_codec=p.image_codec, jpeg_quality=p.jpeg_quality, sweeps=p.sweeps)
+                             image_codec=p.image_codec, jpeg_quality=p.jpeg_quality, sweeps=p.sweeps,
+                             report=ctx.progress)
     metrics = summary.to_dict()
     metrics.pop("quarantine", None)  # the full list is in quarantine.parquet; the manifest keeps the count
     metrics.pop("out", None)  # a scratch path, meaningless once published
@@ -116,7 +117,7 @@ def pretrain(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
     train = ctx.train or TrainResources()
     data = ingest.folder  # called on each worker's machine
     summary = fit(p, data, ctx.out, scaling_config=train.scaling_config(), failure_config=train.failure_config(),
-                  storage_path=ctx.work, storage_filesystem=ctx.store.fs)
+                  storage_path=ctx.work, storage_filesystem=ctx.store.fs, progress=ctx.progress)
     ctx.log.info("pretrain: step %s, loss %s, PSNR %s dB, %s samples/s", summary.get("step"), summary.get("loss"),
                  summary.get("psnr"), summary.get("samples_per_s"))
     return summary | {"evaluation": evaluate_pretrained(ctx, p, ingest)}
@@ -152,7 +153,8 @@ def export(ctx: StageContext, p: ExportConfig, ingest: Dataset, pretrain: Pretra
     """
     from sqs.infer.export import export as export_queries
 
-    summary = export_queries(pretrain.dir(), ingest.root(), ctx.local_work(), p, progress=ctx.log.info)
+    summary = export_queries(pretrain.dir(), ingest.root(), ctx.local_work(), p, progress=ctx.log.info,
+                             report=ctx.progress)
     ctx.publish_work()
     return summary
 
@@ -179,7 +181,8 @@ def finetune_occupancy(ctx: StageContext, p: FinetuneConfig, ingest: Dataset, ex
     data = ingest.folder  # called on each worker's machine
     export_dir = export.folder if export is not None else None
     summary = fit(OCCUPANCY, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
-                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
+                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs,
+                  progress=ctx.progress)
     ctx.log.info("finetune_occupancy[%s]: step %s, loss %s, batch IoU %s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("batch_iou"))
     return dict(summary, mode=cfg.mode)
@@ -253,7 +256,8 @@ def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Da
     data = ingest.folder  # called on each worker's machine
     export_dir = export.folder if export is not None else None
     summary = fit(DETECTION, cfg, data, export_dir, ctx.out, scaling_config=train.scaling_config(),
-                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs)
+                  failure_config=train.failure_config(), storage_path=ctx.work, storage_filesystem=ctx.store.fs,
+                  progress=ctx.progress)
     ctx.log.info("finetune_detection[%s]: step %s, loss %s, %s samples/s", cfg.mode, summary.get("step"),
                  summary.get("loss"), summary.get("samples_per_s"))
     return dict(summary, variant=cfg.mode)

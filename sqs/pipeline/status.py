@@ -8,19 +8,24 @@
   `input` (an input's key, or an input rebuilt or missing since it was computed), `data` (the dataset card's
   data), or `key` (anything else in the key: variant, card fields, the key recipe). The reasons compare the
   current node with the latest manifest of the same node in the root.
+- running: no output for the current key yet; the latest run started it, has not ended, and still holds its
+  lock (a live heartbeat, so a killed run's stage is not shown running); with its latest `progress` event
 - failed: no output for the current key, and it failed in the latest run
 - missing: never computed
 """
 
 import json
 import re
+import time
 
 import pyarrow.fs as pafs
 
 from sqs.pipeline.cache import RUNS, Store
 from sqs.pipeline.events import parse_events
 from sqs.pipeline.graph import Graph
+from sqs.pipeline.lock import stage_lock
 from sqs.pipeline.verify import ManifestUnreadable, quick_problems
+from sqs.progress import describe, duration
 
 REASONS = ("code", "params", "input", "data")
 
@@ -51,13 +56,15 @@ def _events(store: Store, run_id: str) -> list:
 
 def pipeline_status(graph: Graph, store: Store) -> tuple[str, list]:
     """The latest run's id, and one row per node: node, state, reasons (for stale), problems (for corrupt), key,
-    seconds (of the run that computed it), location, other_keys."""
+    seconds (of the run that computed it), location, other_keys, progress (its latest progress event, while it
+    runs, else None)."""
     run_id, events = latest_run(store, graph.name)
     failed = {e["node"] for e in events if e["event"] == "failed"}
+    running = _running(events)
     rows, usable = [], {}  # usable: node id -> the manifest a run would serve for it
     for node in graph.nodes.values():
         row = {"node": node.id, "key": node.key, "seconds": None, "location": store.location(node.stage, node.key),
-               "other_keys": [], "reasons": [], "problems": []}
+               "other_keys": [], "reasons": [], "problems": [], "progress": None}
         try:
             manifest = store.manifest(node.stage, node.key)
         except ManifestUnreadable as e:  # `sqs run` recomputes it, as any corrupt output
@@ -65,10 +72,45 @@ def pipeline_status(graph: Graph, store: Store) -> tuple[str, list]:
         else:
             if manifest is not None:
                 _published(row, store, node, manifest, run_id, usable)
+            elif node.id in running and _holds_lock(store, node, run_id):
+                row["state"], row["progress"] = "running", running[node.id]
             else:
                 _unpublished(row, store, graph, node, failed)
         rows.append(row)
     return run_id, rows
+
+
+def _running(events: list) -> dict:
+    """node -> its latest progress event ({} before the first) for the nodes a run still going has started and not
+    ended; {} when the run has ended."""
+    if any(e["event"] in ("run_finished", "run_failed", "run_interrupted") for e in events):
+        return {}
+    running = {}
+    for e in events:
+        if e["event"] in ("started", "progress"):
+            running[e["node"]] = e if e["event"] == "progress" else running.get(e["node"], {})
+        elif e["event"] in ("finished", "failed", "cached", "skipped"):
+            running.pop(e.get("node"), None)
+    return running
+
+
+def _holds_lock(store: Store, node, run_id: str) -> bool:
+    """Whether `run_id` holds `node`'s key lock with a live heartbeat: the stage is computing now."""
+    lock = stage_lock(store, node.stage, node.key, run_id)
+    try:
+        holder = lock.holder()
+    except (OSError, ValueError):
+        return False
+    return holder is not None and holder.get("run") == run_id and not lock.is_stale(holder)
+
+
+def how_far(row: dict, now: float | None = None) -> str:
+    """`45/120 2.3 s/step ETA 3m (12s ago)` for a running row; `started` before its first progress event."""
+    fields = row.get("progress") or {}
+    if not fields:
+        return "started"
+    age = (time.time() if now is None else now) - fields["t"]
+    return f"{describe(fields)} ({duration(age)} ago)"
 
 
 def _published(row: dict, store: Store, node, manifest: dict, run_id: str, usable: dict) -> None:
@@ -123,6 +165,8 @@ def format_status(rows: list[dict], run_id: str = "") -> str:
         took = f"{r['seconds']:.1f}s" if r["seconds"] is not None else "-"
         if r["state"] in ("done", "cached"):
             where = r["location"]
+        elif r["state"] == "running":
+            where = how_far(r)
         elif r["state"] == "corrupt":
             where = "; ".join(r["problems"][:3]) + (f" (+{len(r['problems']) - 3} more)" if len(r["problems"]) > 3
                                                     else "")

@@ -43,6 +43,7 @@ from torch.utils.data import DataLoader
 
 from sqs.data.dataset import ShardDataset
 from sqs.model.exported_queries import read_config
+from sqs.progress import Meter
 from sqs.train.checkpoint import resume, save_and_report, step_seed
 from sqs.train.labels import write_label_subset
 from sqs.train.launch import launch
@@ -137,9 +138,11 @@ def make_optimizer(head: Head, cfg: Recipe, model: torch.nn.Module) -> torch.opt
 
 
 def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Path | None = None,
-          log_dir: str | Path | None = None, env: WorkerEnv | None = None) -> dict | None:  # fmt: skip
+          log_dir: str | Path | None = None, env: WorkerEnv | None = None,
+          progress: Callable[..., None] | None = None) -> dict | None:  # fmt: skip
     """Run (or resume) training on one rank. Returns rank 0's summary (the last logged metrics, steps,
-    resumed_from, world_size, labelled, what was loaded, median samples/s); None on the other ranks."""
+    resumed_from, world_size, labelled, what was loaded, median samples/s); None on the other ranks. Rank 0
+    tells `progress` (sqs/progress.py) each step: step / total, the last logged loss, the rate and the ETA."""
     env = env or WorkerEnv()
     rank, world, device = env.rank, env.world_size, env.device
     if cfg.batch_size % world:
@@ -170,6 +173,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     batches = iter(DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate,
                               num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
     step_log = StepLog(cfg.batch_size, len(samples), resumed_from)
+    meter = Meter(total, progress if rank == 0 else None, unit="step", per_unit=cfg.batch_size)
     while step < total:
         t0 = time.perf_counter()
         batch = head.to_device(next(batches), device)
@@ -210,6 +214,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
             run_log.preview(step, picture)
         if checkpointing:
             save_and_report(env, run_log, model, optimizer, schedule, step, cfg.seed, last)
+        meter.update(step, loss=last.get("loss"))
     if rank != 0:
         return None
     return dict(last, steps=total, resumed_from=resumed_from, world_size=world, labelled=len(positions),
@@ -227,19 +232,23 @@ def local(value):
 def train_worker(config: dict) -> dict | None:
     """Ray Train's function on every worker. config: {"head": the Head, "cfg": its configuration, "data" /
     "export": the dataset / export folder, or zero-argument callables returning them on the worker's machine
-    (export may be None), "log_dir": rank 0's live folder or None, "threads": torch threads per worker or None}."""
+    (export may be None), "log_dir": rank 0's live folder or None, "threads": torch threads per worker or None,
+    "progress": the stage's progress report or None}."""
     head, cfg = config["head"], config["cfg"]
     with ray_worker_env(config, find_unused_parameters=head.find_unused_parameters(cfg)) as env:
-        return train(head, cfg, local(config["data"]), local(config.get("export")), config.get("log_dir"), env)
+        return train(head, cfg, local(config["data"]), local(config.get("export")), config.get("log_dir"), env,
+                     config.get("progress"))
 
 
 def fit(head: Head, cfg: Recipe, data: str | Path | Callable[[], str], export: str | Path | Callable[[], str] | None,
         out: str | Path, *, scaling_config, storage_path: str, storage_filesystem=None, failure_config=None,
-        threads: int | None = None) -> dict:  # fmt: skip
+        threads: int | None = None, progress: Callable[..., None] | None = None) -> dict:  # fmt: skip
     """Run `train_worker` under a TorchTrainer and write into the local folder `out`: model.pt, config.json,
     metrics.jsonl, labelled_samples.json (module docstring). Calling it again with the same storage_path
-    resumes from the last checkpoint. Returns rank 0's summary."""
-    state, summary = launch(train_worker, {"head": head, "cfg": cfg, "data": data, "export": export}, out,
+    resumes from the last checkpoint. `progress` travels into rank 0 (it must pickle). Returns rank 0's
+    summary."""
+    state, summary = launch(train_worker, {"head": head, "cfg": cfg, "data": data, "export": export,
+                                           "progress": progress}, out,
                             scaling_config=scaling_config, storage_path=storage_path,
                             storage_filesystem=storage_filesystem, failure_config=failure_config, name=head.name,
                             threads=threads)  # fmt: skip

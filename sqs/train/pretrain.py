@@ -99,10 +99,10 @@ RECONSTRUCTION = Reconstruction()
 
 
 def train(cfg: PretrainConfig, data_root: str | Path, log_dir: str | Path | None = None,
-          env: WorkerEnv | None = None) -> dict | None:  # fmt: skip
+          env: WorkerEnv | None = None, progress: Callable[..., None] | None = None) -> dict | None:  # fmt: skip
     """Run (or resume) pre-training on one rank (sqs.train.loop.train with this head). Returns rank 0's summary
     (final metrics, steps, resumed_from, median samples/s of this attempt); None on the other ranks."""
-    return loop.train(RECONSTRUCTION, cfg, data_root, None, log_dir, env)
+    return loop.train(RECONSTRUCTION, cfg, data_root, None, log_dir, env, progress)
 
 
 # -- previews --------------------------------------------------------------------------------------------------
@@ -134,15 +134,17 @@ def preview_image(loss: LossOutput, cameras: int = 3) -> np.ndarray:
 
 def fit(cfg: PretrainConfig, data: str | Path | Callable[[], str], out: str | Path, *, scaling_config,
         storage_path: str, storage_filesystem=None, failure_config=None, name: str = "pretrain",
-        threads: int | None = None) -> dict:  # fmt: skip
+        threads: int | None = None, progress: Callable[..., None] | None = None) -> dict:  # fmt: skip
     """Run the loop's `train_worker` under a TorchTrainer and write the results into the local folder `out`:
     model.pt (the final model's state dict, plain tensors), config.json, metrics.jsonl, previews/.
 
     storage_path (in storage_filesystem) keeps Ray Train's checkpoints: calling fit again with the same
     storage_path and name resumes from the last one. threads: torch threads per worker (default: the worker's
-    CPUs on CPU, at least 1). Returns rank 0's summary (see `train`).
+    CPUs on CPU, at least 1). progress: told each step on rank 0 (sqs/progress.py; it must pickle). Returns rank
+    0's summary (see `train`).
     """
-    state, summary = launch(loop.train_worker, {"head": RECONSTRUCTION, "cfg": cfg, "data": data}, out,
+    state, summary = launch(loop.train_worker, {"head": RECONSTRUCTION, "cfg": cfg, "data": data,
+                                                "progress": progress}, out,
                             scaling_config=scaling_config, storage_path=storage_path,
                             storage_filesystem=storage_filesystem, failure_config=failure_config, name=name,
                             threads=threads)  # fmt: skip
