@@ -8,16 +8,14 @@ from the store by the stage and key each manifest names as an input), the run's 
 report describes exactly the outputs its inputs were computed from, and the same code reports a local run and
 one on a cluster with an s3:// root.
 
-The document is built once as a list of blocks (headings, paragraphs, tables, images) and rendered twice:
-Markdown that references its figures by relative path, and a self-contained HTML page with the figures inlined
-as base64 (it opens from anywhere, e-mail or artefact store included). A section whose inputs the pipeline does
+The document is built once as a list of blocks (headings, paragraphs, tables, images) and rendered twice
+(sqs/eval/report_blocks.py): Markdown that references its figures by relative path, and a self-contained HTML
+page with the figures inlined as base64 (it opens from anywhere, e-mail or artefact store included). A section whose inputs the pipeline does
 not have (no detection branches, one label fraction, no pre-training) says so instead of failing.
 """
 
 from __future__ import annotations
 
-import base64
-import html
 import json
 import math
 import os
@@ -28,11 +26,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqs.eval import report_plots
+from sqs.eval.report_blocks import FIGURES, to_html, to_markdown
 from sqs.eval.seed_statistics import paired_difference, t_interval
 
-# Figures live in `_report/` beside report.md, both in the stage output and in the run root's copy. Stage names
-# must start with a letter (sqs.pipeline.graph.NAME), so no stage's output folder can be called that.
-FIGURES = "_report"
 MODES = ("scratch", "backbone", "queries", "sqs")  # the Table 3 order of the fine-tuning modes
 
 
@@ -532,71 +528,6 @@ def data_efficiency_section(occupancy: list[Row], out: Path) -> list:
     fig = report_plots.data_efficiency(curves, out / FIGURES / "data_efficiency.png")
     return blocks + [("img", fig, "IoU and mIoU against the share of labelled fine-tuning samples (means over "
                                   "seeds where several ran).")]
-
-
-# -- rendering ---------------------------------------------------------------------------------------------------
-
-
-def to_markdown(blocks: list) -> str:
-    lines = []
-    for block in blocks:
-        kind = block[0]
-        if kind in ("h1", "h2", "h3"):
-            lines += ["#" * int(kind[1]) + " " + block[1], ""]
-        elif kind == "p":
-            lines += [block[1], ""]
-        elif kind == "table":
-            header, rows = block[1], block[2]
-            lines.append("| " + " | ".join(header) + " |")
-            lines.append("|" + "|".join("---" for _ in header) + "|")
-            lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-            lines.append("")
-        elif kind == "img":
-            lines += [f"![{block[2]}]({FIGURES}/{Path(block[1]).name})", "", f"*{block[2]}*", ""]
-        elif kind == "mermaid":
-            lines += ["<details><summary>as Mermaid</summary>", "", "```mermaid", block[1].rstrip(), "```", "",
-                      "</details>", ""]
-    return "\n".join(lines)
-
-
-def to_html(blocks: list, out: Path, title: str) -> str:
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title><style>"
-             "body{font-family:sans-serif;max-width:1200px;margin:2em auto;padding:0 1em;color:#222}"
-             "table{border-collapse:collapse;margin:1em 0;font-size:0.9em}"
-             "td,th{border:1px solid #ccc;padding:0.25em 0.6em;text-align:left}th{background:#f2f2f2}"
-             "img{max-width:100%;border:1px solid #ddd}code{background:#f6f6f6;padding:0 0.2em}"
-             "figcaption{font-style:italic;color:#555;margin-bottom:1.5em}</style></head><body>"]
-    for block in blocks:
-        kind = block[0]
-        if kind in ("h1", "h2", "h3"):
-            parts.append(f"<{kind}>{_inline(block[1])}</{kind}>")
-        elif kind == "p":
-            parts.append(f"<p>{_inline(block[1])}</p>")
-        elif kind == "table":
-            head = "".join(f"<th>{_inline(h)}</th>" for h in block[1])
-            body = "".join("<tr>" + "".join(f"<td>{_inline(str(c))}</td>" for c in row) + "</tr>" for row in block[2])
-            parts.append(f"<table><tr>{head}</tr>{body}</table>")
-        elif kind == "img":
-            data = base64.b64encode(Path(block[1]).read_bytes()).decode()
-            parts.append(f"<figure><img src='data:image/png;base64,{data}' alt='{html.escape(block[2])}'>"
-                         f"<figcaption>{html.escape(block[2])}</figcaption></figure>")
-        elif kind == "mermaid":
-            parts.append(f"<details><summary>as Mermaid</summary><pre>{html.escape(block[1])}</pre></details>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
-
-
-def _inline(text: str) -> str:
-    """The two bits of Markdown the blocks use, `code` and **bold**, as HTML."""
-    out, code = [], False
-    for i, piece in enumerate(html.escape(text).split("`")):
-        if i:
-            code = not code
-        out.append(f"<code>{piece}</code>" if code else piece.replace("**", "\0"))
-    joined = "".join(out)
-    while "\0" in joined:  # pair up the bold markers
-        joined = joined.replace("\0", "<b>", 1).replace("\0", "</b>", 1)
-    return joined
 
 
 def _num(value, digits: int) -> str:
