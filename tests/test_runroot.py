@@ -282,6 +282,9 @@ def test_two_runs_of_the_smoke_pipeline_on_one_root_each_finish_and_compute_ever
     computed = {n: sum(e["event"] == "finished" and e["node"] == n for e in events) for n in g.nodes}
     assert computed == {n: 1 for n in g.nodes}
     assert any(e["event"] == "waiting" for e in events)  # the second run waited on the first's locks
+    assert any(e["event"] == "progress" and e["node"] == "pretrain" and e["total"] for e in events)
+    ray_lines = [line for out in outputs for line in out.splitlines() if "(raylet)" in line or "pid=" in line]
+    assert not ray_lines, ray_lines  # Ray's own lines go to _runs/<run>/logs/ray.log
     waited = next(e for e in events if e["event"] == "waiting")
     assert waited["holder_run"] != waited["run"] and "pid" in waited["holder"]
     assert main(["verify", str(REPO / "pipelines" / "smoke.toml"), "--root", str(root), "--deep"]) == 0
