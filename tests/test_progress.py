@@ -172,6 +172,24 @@ def test_the_status_line_shows_each_running_stage_as_far_as_it_has_come(tmp_path
     assert "|" not in shown.getvalue().splitlines()[-1]  # finished: its progress goes from the line
 
 
+class Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_on_a_terminal_the_status_line_is_redrawn_in_place_and_a_note_goes_above_it(tmp_path):
+    shown = Terminal()
+    log = EventLog(tmp_path / "events.jsonl", "demo-1", ["pretrain"], shown, title="demo")
+    log.emit("started", "pretrain")
+    log.emit("progress", "pretrain", done=1, total=4, unit="step")
+    log.note("training curves: tensorboard --logdir runs/demo")
+    text = shown.getvalue()
+    assert text.count("\n") == 1 and text.count("\r\033[K") == 4  # three redraws and the note's own clearing
+    last = text.rsplit("\r\033[K", 1)[1]
+    assert last.startswith("demo ") and last.endswith("s 0/1 done: pretrain> | pretrain 1/4")  # no newline
+    assert "\r\033[Ktraining curves: tensorboard --logdir runs/demo\n" in text
+
+
 TOY_FILE = """name = "demo"
 [stages.ingest]
 kind = "counted"
