@@ -65,6 +65,8 @@ def test_floors_geometry_and_gates_of_a_frozen_network(three_scenes, pretrained)
     floor = min(val["per_pixel_median"]["l1"], val["mean_render"]["l1"])
     assert depth["value"] == pytest.approx(val["network"]["l1"] / floor)
     assert depth["passed"] is (depth["value"] <= 0.75)
+    auc = geo["probe_auc"]
+    assert ev["gates"]["probe"]["value"] == pytest.approx(auc["pretrained"] - max(auc["position"], auc["untrained"]))
     json.dumps(ev, allow_nan=False)  # JSON-ready: no NaN anywhere
 
 

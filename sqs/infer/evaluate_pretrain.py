@@ -18,7 +18,8 @@ and the three gates of the amortised test (docs/results.md, "Does pre-training l
 a threshold and whether it passes:
 - depth: held-out L1 / the better image-blind floor's (the per-pixel median, the own mean render) <= 0.75;
 - surface: own-scene share - other-scene share >= 0.15;
-- probe: AUC with pre-trained features - AUC with positions only >= 0.03.
+- probe: AUC with pre-trained features - the better of positions only and an untrained network's features >= 0.03
+  (an untrained network's queries already carry its anchors' positions: on the demo they add 0.07 AUC alone).
 """
 
 from __future__ import annotations
@@ -176,7 +177,7 @@ def gates(val_figures: dict, geometry: dict) -> dict:
     floor = min(val_figures["per_pixel_median"]["l1"], val_figures["mean_render"]["l1"])
     share, auc = geometry["surface_share"], geometry["probe_auc"]
     values = {"depth": val_figures["network"]["l1"] / floor, "surface": share["own"] - share["other_scene"],
-              "probe": auc["pretrained"] - auc["position"]}
+              "probe": auc["pretrained"] - max(auc["position"], auc["untrained"])}
     out = {}
     for name, value in values.items():
         threshold = GATES[name]
