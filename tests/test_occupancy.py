@@ -319,6 +319,20 @@ def test_iou_and_miou_equal_hand_computed_values(tmp_path):
     assert float(rows[-2]["iou"]) == pytest.approx(100 * 5 / 9) and rows[-1]["class"] == "mean"
 
 
+def test_an_absent_class_scores_100_even_where_predicted_as_gaussianformer_counts_it():
+    # docs/reference-model.md 2.9: GaussianFormer's MeanIoU gives a class with no labelled voxel IoU 1, even where
+    # it is predicted (SurroundOcc's cm_to_ious would give 0). 4 voxels: gt car car car empty; pred car truck
+    # truck empty. car (4): TP 1, gt 3, pred 1 -> 1/3; truck (10): gt 0, pred 2 -> absent, 100; the other 14
+    # classes are absent and unpredicted -> 100.
+    metric = OccupancyMetric()
+    metric.update(np.array([4, 10, 10, 0]), np.array([4, 4, 4, 0]))
+    result = metric.compute()
+    assert result["per_class"]["car"] == pytest.approx(100 / 3) and result["per_class"]["truck"] == 100.0
+    assert result["miou"] == pytest.approx(100 * (1 / 3 + 15) / 16)
+    assert result["miou_present"] == pytest.approx(100 / 3)
+    assert "truck" in result["absent"] and "car" not in result["absent"] and len(result["absent"]) == 15
+
+
 # -- the model ----------------------------------------------------------------------------------------------------
 
 

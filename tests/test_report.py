@@ -5,7 +5,8 @@ import os
 import re
 from pathlib import Path
 
-from sqs.eval.report import FIGURES, Row, data_efficiency_section, results_section, to_html, to_markdown
+from sqs.eval.report import (FIGURES, Row, data_efficiency_section, per_class_section, results_section, to_html,
+                              to_markdown)
 from sqs.pipeline.cache import Store
 from sqs.pipeline.executor import run_pipeline
 from sqs.pipeline.graph import load
@@ -91,6 +92,25 @@ def test_lineage_links_outputs_by_key_and_says_what_this_run_computed():
     assert got["nodes"] == {"ingest": "cached", "pretrain": "computed", "evaluate[sqs]": "computed"}
     assert sorted(got["edges"]) == [("ingest", "evaluate[sqs]"), ("ingest", "pretrain"), ("pretrain", "evaluate[sqs]")]
     assert 'n2["evaluate[sqs]<br/>computed"]' in got["mermaid"] and "n0 --> n1" in got["mermaid"]
+
+
+def test_an_absent_class_prints_as_a_dash_and_present_class_miou_leads():
+    # car labelled (IoU 40), trailer labelled nowhere (the convention's 100): mIoU (40 + 100) / 2 = 70 here,
+    # mIoU-present 40, and the results lead with mIoU-present where a class is absent.
+    metrics = {"iou": 50.0, "miou": 70.0, "miou_present": 40.0, "per_class": {"car": 40.0, "trailer": 100.0},
+               "absent": ["trailer"]}
+    rows = [Row(mode="scratch", objective="-", fraction=1.0, seed=0, node="evaluate_occupancy[scratch]",
+                label="scratch", metrics=metrics)]
+    per_class = to_markdown(per_class_section(rows))
+    assert "| trailer | — |" in per_class and "| car | 40.00 |" in per_class and "100.00" not in per_class
+    assert per_class.index("**mIoU-present** | 40.00") < per_class.index("**mIoU** | 70.00")
+    results = to_markdown(results_section(rows, []))
+    assert "| IoU | ΔIoU | mIoU-present | ΔmIoU-present | mIoU | ΔmIoU |" in results
+    assert "| 50.00 |  | 40.00 |  | 70.00 |  |" in results and "(trailer)" in results
+    # Every class present: the convention's mIoU leads and the per-class table has no dash.
+    metrics.update(absent=[], per_class={"car": 40.0}, miou=40.0)
+    assert "| IoU | ΔIoU | mIoU | ΔmIoU | mIoU-present |" in to_markdown(results_section(rows, []))
+    assert "—" not in to_markdown(per_class_section(rows))
 
 
 def _row(mode, fraction, miou, seed=0):

@@ -4,8 +4,11 @@ Labels are the shard's SurroundOcc labels (0 empty, 1-16 classes, 255 noise). Co
 whole evaluation set (not averaged per sample), on the voxels whose ground truth is not noise:
 - per class c in 1..16: TP_c = #(gt = c and pred = c), and IoU_c = TP_c / (#gt=c + #pred=c - TP_c);
 - mIoU = the mean of IoU_c over the 16 semantic classes; a class with no ground-truth voxel in the whole set
-  counts as IoU 1, as GaussianFormer's `MeanIoU` does (SurroundOcc's evaluation would divide 0 by its
-  predictions: on the real val set every class occurs, so the two agree there);
+  (an absent class) counts as IoU 1 even where it is predicted, as GaussianFormer's `misc/metric_util.py`
+  `MeanIoU` does; SurroundOcc's `cm_to_ious` would score it 0. On nuScenes val every class occurs and the two
+  agree; docs/reference-model.md section 2.9 says why sqs keeps GaussianFormer's;
+- mIoU-present = the mean over the classes with ground truth only, which is what a small or synthetic set
+  should be judged by (sqs/eval/report.py makes it the headline wherever a class is absent);
 - geometric IoU: the same with "occupied" = label != 0 on both sides (GaussianFormer's `total_*[-1]`,
   SurroundOcc's class-0 row); 1 when neither side has an occupied voxel (GaussianFormer would give NaN).
 Both are reported in percent, as in the papers' tables. Predictions are class indices in the same labels
@@ -72,15 +75,17 @@ class OccupancyMetric:
         return rows
 
     def compute(self) -> dict:
-        """{"iou": geometric IoU %, "miou": mIoU % over the 16 classes, "miou_present": the mean over the classes
-        with ground truth only (a diagnostic for small sets, not the papers' metric), "per_class": {name: IoU %}}."""
+        """{"iou": geometric IoU %, "miou": mIoU % over the 16 classes (absent ones at 100), "miou_present": the
+        mean over the classes with ground truth only (NaN when none has), "per_class": {name: IoU %}, "absent":
+        the names of the classes with no ground-truth voxel, in class order}."""
         union = self.gt[0] + self.pred[0] - self.tp[0]
         iou = 1.0 if union == 0 else self.tp[0] / union
         rows = self.per_class()
         present = [r["iou"] for r in rows if r["gt"] > 0]
         return {"iou": 100.0 * float(iou), "miou": float(np.mean([r["iou"] for r in rows])),
                 "miou_present": float(np.mean(present)) if present else float("nan"),
-                "per_class": {r["class"]: r["iou"] for r in rows}}  # fmt: skip
+                "per_class": {r["class"]: r["iou"] for r in rows},
+                "absent": [r["class"] for r in rows if r["gt"] == 0]}  # fmt: skip
 
     def write_csv(self, path: str | Path) -> None:
         """per_class.csv: class, iou, tp, gt, pred; then the rows "geometry" (IoU) and "mean" (mIoU)."""

@@ -32,6 +32,9 @@ from sqs.eval.seed_statistics import paired_difference, t_interval
 MODES = ("scratch", "backbone", "queries", "sqs")  # the Table 3 order of the fine-tuning modes
 
 
+ABSENT = "—"  # a per-class cell for a class no evaluated voxel is labelled with
+
+
 @dataclass
 class Row:
     """One fine-tuned branch's scores, identified by what distinguishes it from the others."""
@@ -305,7 +308,7 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
             seed_labels.setdefault((r.setting, r.seed), r.label)
     labels = {setting: _setting_label([label for (s, _), label in seed_labels.items() if s == setting])
               for setting, _ in seed_labels}
-    cols = _columns(bool(occupancy), bool(detection))
+    cols = _columns(bool(occupancy), bool(detection), _absent_classes(occupancy))
     rows = [[seed_labels[setting, seed]] + _result_row(setting, f"{seed}", values,
                                             keyed.get((("scratch", "-", setting[2]), seed), {}), cols)
             for (setting, seed), values in keyed.items()]
@@ -322,6 +325,10 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
     text = "IoU / mIoU: SurroundOcc definitions, in %; mIoU-present: the mean over the classes the evaluated " \
            "samples contain. NDS / mAP: nuScenes definitions, in %. Δ: this row minus " \
            "the scratch row of the same label fraction and seed."
+    if _absent_classes(occupancy):
+        text += " Some classes have no labelled voxel here (" + ", ".join(_absent_classes(occupancy)) + \
+                "), so mIoU-present is the headline; mIoU beside it scores each absent class 100 %, as " \
+                "GaussianFormer's MeanIoU does (docs/reference-model.md, section 2.9)."
     if notes:
         text += " Absent: " + "; ".join(notes) + "."
     blocks.append(("p", text))
@@ -446,12 +453,20 @@ def _comparisons(settings: list) -> list:
     return pairs
 
 
-def _columns(occ: bool, det: bool) -> list:
+def _absent_classes(occupancy: list[Row]) -> list[str]:
+    """The classes some evaluated branch has no labelled voxel of (its metrics' "absent"), in first-seen order."""
+    names = [c for r in occupancy for c in r.metrics.get("absent") or ()]
+    return list(dict.fromkeys(names))
+
+
+def _columns(occ: bool, det: bool, absent: list[str] = ()) -> list:
+    """The results' metric columns. Where a class is absent (synthetic data, a small subset) the convention's mIoU
+    scores it 100 %, which lifts mIoU above what was learnt: mIoU over the present classes leads, mIoU beside it.
+    On nuScenes val every class is present, the two are equal and mIoU leads."""
     cols = []
     if occ:
-        # mIoU over the classes with ground truth too: on a few synthetic scenes some classes never occur, and the
-        # metric scores an absent class that is never predicted as 100 %, which lifts mIoU above what was learnt.
-        cols += [("occ", "iou", "IoU", 1.0), ("occ", "miou", "mIoU", 1.0), ("occ", "miou_present", "mIoU-present", 1.0)]
+        miou, present = ("occ", "miou", "mIoU", 1.0), ("occ", "miou_present", "mIoU-present", 1.0)
+        cols += [("occ", "iou", "IoU", 1.0)] + ([present, miou] if absent else [miou, present])
     if det:  # the detection metrics are fractions (devkit convention): shown in % like the paper's tables
         cols += [("det", "NDS", "NDS", 100.0), ("det", "mAP", "mAP", 100.0)]
     return cols
@@ -495,14 +510,23 @@ def per_class_section(occupancy: list[Row]) -> list:
         return blocks + [("p", "Absent: no evaluate_occupancy stage upstream of the report.")]
     classes = list(rows_with[0].metrics["per_class"])
     header = ["class"] + [f"`{r.node}`" for r in rows_with]
-    rows = [[c] + [_num(r.metrics["per_class"].get(c), 2) for r in rows_with] for c in classes]
-    rows.append(["**mIoU**"] + [_num(r.metrics.get("miou"), 2) for r in rows_with])
+    rows = [[c] + [_class_cell(r.metrics, c) for r in rows_with] for c in classes]
+    means = [("**mIoU**", "miou"), ("**mIoU-present**", "miou_present")]
+    for name, key in means[::-1] if _absent_classes(rows_with) else means[:1]:
+        rows.append([name] + [_num(r.metrics.get(key), 2) for r in rows_with])
     rows.append(["**IoU** (geometry)"] + [_num(r.metrics.get("iou"), 2) for r in rows_with])
     samples = sorted({str(r.metrics.get("samples", "?")) for r in rows_with})
     splits = sorted({str(r.metrics.get("split") or "all") for r in rows_with})
     return blocks + [("table", header, rows),
                      ("p", f"IoU in % per class, over {', '.join(samples)} samples of split {', '.join(splits)}; "
-                           "each evaluate stage's per_class.csv has the counts.")]
+                           + (f"{ABSENT}: no evaluated voxel is labelled with the class (mIoU counts it as 100 %, "
+                              "mIoU-present leaves it out); " if _absent_classes(rows_with) else "")
+                           + "each evaluate stage's per_class.csv has the counts.")]
+
+
+def _class_cell(metrics: dict, name: str) -> str:
+    """A class's IoU in %, or ABSENT where the evaluated voxels hold none of it."""
+    return ABSENT if name in (metrics.get("absent") or ()) else _num(metrics["per_class"].get(name), 2)
 
 
 def data_efficiency_section(occupancy: list[Row], out: Path) -> list:
