@@ -9,7 +9,7 @@ import torch.nn.functional as F
 
 from sqs.cli import main
 from sqs.model.backbone import FCOS3D_DCN, NO_DCN, ResNet
-from sqs.model.backbone_weights import BackboneWeightsError, load_backbone
+from sqs.model.backbone_weights import BackboneWeightsError, load_backbone, load_initial_weights
 from sqs.model.deform_conv import ModulatedDeformConv2dPack
 from sqs.model.image_encoder import ImageEncoder
 
@@ -86,6 +86,61 @@ def test_fcos3d_checkpoint_loads_into_the_caffe_r101_dcn(fcos3d_file):
         assert torch.equal(v, state["backbone." + k]), k
     assert isinstance(net.layer3[0].conv2, ModulatedDeformConv2dPack) and not hasattr(net.layer2[0].conv2, "conv_offset")
     assert net.layer2[0].conv1.stride == (2, 2)  # caffe: the stride is on the 1x1
+
+
+def test_both_fcos3d_layouts_load_through_the_recipe_with_their_declared_ignores(fcos3d_file, tmp_path):
+    # mmdetection3d's file (backbone.* / neck.* / bbox_head.*) with the presets' FCOS3D_WEIGHTS, and DETR3D's
+    # conversion that GaussianFormer loads (img_backbone.* / img_neck.*, no head) with FCOS3D_DETR3D_WEIGHTS.
+    from dataclasses import replace
+
+    from sqs.train.finetune_occupancy_config import PRESETS
+    from sqs.train.recipe import FCOS3D_DETR3D_WEIGHTS, FCOS3D_WEIGHTS
+
+    path, state = fcos3d_file
+    detr3d = {"img_" + k: v for k, v in state.items() if not k.startswith("bbox_head.")}
+    torch.save({"state_dict": detr3d}, tmp_path / "detr3d.pth")
+    net = ResNet(101, norm="frozen", frozen_stages=1, style="caffe", dcn_stages=FCOS3D_DCN)
+    for file, decl, ignored in ((path, FCOS3D_WEIGHTS, ("neck.", "bbox_head.")),
+                                (str(tmp_path / "detr3d.pth"), FCOS3D_DETR3D_WEIGHTS, ("img_neck.",))):
+        cfg = replace(PRESETS["paper"], backbone_weights=file, **decl)
+        report = load_initial_weights(net, cfg, "finetune_occupancy")
+        prefix = decl["backbone_key_prefix"]
+        assert sorted(report.loaded) == sorted(f"{prefix}backbone.{k}" for k in net.state_dict())
+        assert report.ignored and all(k.startswith(ignored) for k in report.ignored) and not report.renamed
+    assert torch.equal(net.layer3[1].conv2.conv_offset.weight, state["backbone.layer3.1.conv2.conv_offset.weight"])
+    # The DETR3D file declared as mmdetection3d's: nothing under backbone.*, the keys named.
+    cfg = replace(PRESETS["paper"], backbone_weights=str(tmp_path / "detr3d.pth"), **FCOS3D_WEIGHTS)
+    with pytest.raises(BackboneWeightsError, match=r"no backbone\.layer3\.\*\.conv2\.conv_offset"):
+        load_initial_weights(net, cfg, "finetune_occupancy")
+
+
+def test_mmcv_legacy_offset_keys_are_renamed_on_load(fcos3d_file, tmp_path):
+    # mmcv's ModulatedDeformConv2dPack before version 2: layer3.0.conv2_offset.weight for layer3.0.conv2.conv_offset.
+    path, state = fcos3d_file
+    legacy = {k.replace(".conv2.conv_offset.", ".conv2_offset."): v for k, v in state.items()}
+    torch.save(legacy, tmp_path / "legacy.pth")
+    net = ResNet(101, norm="frozen", frozen_stages=1, style="caffe", dcn_stages=FCOS3D_DCN)
+    report = load_backbone(net, str(tmp_path / "legacy.pth"), "mmdet", **FCOS3D)
+    offsets = [k for k in state if k.startswith("backbone.") and ".conv2.conv_offset." in k]
+    assert sorted(report.renamed) == sorted(k.replace(".conv2.conv_offset.", ".conv2_offset.") for k in offsets)
+    assert len(offsets) == 2 * (23 + 3) and "bbox_head.cls_convs.1.conv.conv_offset.weight" in report.ignored
+    assert torch.equal(net.layer4[2].conv2.conv_offset.bias, state["backbone.layer4.2.conv2.conv_offset.bias"])
+    both = {**legacy, "backbone.layer3.0.conv2.conv_offset.weight": state["backbone.layer3.0.conv2.conv_offset.weight"]}
+    torch.save(both, tmp_path / "both.pth")
+    with pytest.raises(BackboneWeightsError, match=r"both backbone\.layer3\.0\.conv2_offset\.weight"):
+        load_backbone(net, str(tmp_path / "both.pth"), "mmdet", **FCOS3D)
+
+
+def test_weights_info_names_a_file_s_layout(fcos3d_file, tmp_path, capsys):
+    _, state = fcos3d_file
+    small = {"img_" + k.replace(".conv2.conv_offset.", ".conv2_offset."): v for k, v in state.items()
+             if k.startswith(("backbone.layer4.", "neck.fpn_convs.0."))}  # fmt: skip
+    torch.save(small, tmp_path / "small.pth")
+    assert main(["weights-info", str(tmp_path / "small.pth"), "--keys"]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(small)} tensors" in out and "img_neck.*  2 keys, 590,080 values" in out
+    assert "backbone_key_prefix 'img_'" in out and "[False, False, False, True]; 6 legacy conv2_offset.*" in out
+    assert "img_backbone.layer4.0.conv2_offset.weight (27, 512, 3, 3)" in out
 
 
 @pytest.mark.parametrize(("net_args", "decl", "match"), [

@@ -1,4 +1,5 @@
-"""`sqs convert-mcap`, `sqs export-mcap` and `sqs export-weights`: files for other tools (Foxglove, mmdetection)."""
+"""`sqs convert-mcap`, `sqs export-mcap`, `sqs export-weights` and `sqs weights-info`: files for other tools
+(Foxglove, mmdetection) and what a checkpoint file holds."""
 
 
 def add_parsers(verbs) -> None:
@@ -30,6 +31,14 @@ def add_parsers(verbs) -> None:
                         "GaussianFormer's and SparseBEV's model keys for a plain load_from")
     p.set_defaults(func=cmd_export_weights)
 
+    p = verbs.add_parser("weights-info", help="what a checkpoint file's keys are (for backbone_weights)",
+                         description="List a checkpoint's top-level key prefixes with their key and value counts, "
+                                     "the backbone_key_prefix its layout needs, its DCN offset stages and any "
+                                     "legacy conv2_offset keys (checkpoints/README.md).")
+    p.add_argument("file", metavar="FILE", help="a .pth file (loaded with weights_only=True)")
+    p.add_argument("--keys", action="store_true", help="also print every key with its shape")
+    p.set_defaults(func=cmd_weights_info)
+
 
 def cmd_convert_mcap(args, stages=None) -> int:
     from sqs.data.mcap_convert import convert_dataset
@@ -57,4 +66,16 @@ def cmd_export_weights(args, stages=None) -> int:
     b, n = meta["backbone"], meta["neck"]
     print(f"export-weights: ResNet-{b['depth']} ({b['style']}, DCN {b['stage_with_dcn']}) + FPN "
           f"{n['out_channels']} x {n['num_outs']} levels -> {args.out}")
+    return 0
+
+
+def cmd_weights_info(args, stages=None) -> int:
+    from sqs.model.backbone_weights import describe_keys, read_state_dict
+
+    state, _ = read_state_dict(args.file, "weights-info")
+    print(f"{args.file}: {len(state)} tensors")
+    print(describe_keys(state))
+    if args.keys:
+        for key, value in state.items():
+            print(f"  {key} {tuple(value.shape)}")
     return 0

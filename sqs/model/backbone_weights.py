@@ -1,7 +1,10 @@
 """Backbone (and FPN) weights in and out, with key maps written out and nothing dropped silently.
 
-    report = load_backbone(resnet, "checkpoints/r101_dcn_fcos3d_pretrain.pth", "mmdet", style="caffe",
+    report = load_backbone(resnet, "checkpoints/fcos3d_r101_dcn.pth", "mmdet", style="caffe",
                            dcn_stages=(False, False, True, True), ignore=("neck.*", "bbox_head.*"))
+    report = load_backbone(resnet, "checkpoints/r101_dcn_fcos3d_pretrain.pth", "mmdet", style="caffe",
+                           dcn_stages=(False, False, True, True), ignore=("img_neck.*",), key_prefix="img_")
+    print(describe_keys(read_state_dict("some.pth", "weights-info")[0]))  # `sqs weights-info FILE`
     save_mmdet(encoder.backbone, encoder.fpn, "sqs_r101_dcn.pth", meta={...})   # sqs/infer/export_weights.py
 
 Formats (the file is read with `torch.load(weights_only=True)`; an mmengine checkpoint's `state_dict` is unwrapped):
@@ -21,11 +24,17 @@ declared). BatchNorm's `num_batches_tracked` counters are not weights: a FrozenB
 them and a BatchNorm2d keeps its own when the file has none. The style and DCN layout the configuration declares
 for the file are checked against the network's and against the file's offset keys, each mismatch an error that
 names the keys. Errors name `where` (the config field) and the file.
+
+Legacy DCN keys: files written before mmcv's ModulatedDeformConv2dPack took version 2 hold a block's offset
+branch beside its convolution, `layerI.J.conv2_offset.{weight,bias}`; mmcv (`mmcv/ops/modulated_deform_conv.py`,
+`_load_from_state_dict`) renames them on load to `layerI.J.conv2.conv_offset.*`, and so does `load_backbone`
+(LoadReport.renamed lists them).
 """
 
 from __future__ import annotations
 
 import fnmatch
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -52,6 +61,45 @@ class LoadReport:
     loaded: list[str] = field(default_factory=list)
     ignored: list[str] = field(default_factory=list)
     counters_skipped: list[str] = field(default_factory=list)
+    renamed: list[str] = field(default_factory=list)  # legacy `conv2_offset.*` keys, by their names in the file
+
+
+LEGACY_OFFSET = re.compile(r"^(.*\.conv2)_offset\.(weight|bias)$")
+
+
+def rename_legacy_offsets(state: dict[str, Tensor], where: str) -> tuple[dict[str, Tensor], list[str]]:
+    """(state with every legacy `X.conv2_offset.P` key as `X.conv2.conv_offset.P`, the renamed keys): the rename
+    mmcv applies to a DCNv2 state dict older than version 2. A file holding both names of one key is an error."""
+    out, renamed = {}, []
+    for key, value in state.items():
+        match = LEGACY_OFFSET.match(key)
+        new = f"{match[1]}.conv_offset.{match[2]}" if match else key
+        if match and new in state:
+            raise BackboneWeightsError(f"{where}: holds both {key} (mmcv's legacy name) and {new}")
+        out[new] = value
+        if match:
+            renamed.append(key)
+    return out, renamed
+
+
+def describe_keys(state: Mapping[str, Tensor]) -> str:
+    """What a state dict holds, for `sqs weights-info`: per top-level prefix its key count and parameter count,
+    the layout it looks like (`img_backbone.*`: key_prefix "img_"), and its DCN offset keys (legacy or not)."""
+    groups: dict[str, list[int]] = {}
+    for key, value in state.items():
+        group = groups.setdefault(key.split(".", 1)[0], [0, 0])
+        group[0] += 1
+        group[1] += value.numel()
+    lines = [f"{name}.*  {keys} keys, {numel:,} values" for name, (keys, numel) in groups.items()]
+    prefix = "img_" if "img_backbone" in groups else ""
+    if prefix or "backbone" in groups:
+        lines.append(f"layout: mmdet with backbone_key_prefix {prefix!r} (the other prefixes are for "
+                     "backbone_weights_ignore)")
+    legacy = [k for k in state if LEGACY_OFFSET.match(k)]
+    offsets = _stages_with_offsets(rename_legacy_offsets(dict(state), "weights-info")[0], f"{prefix}backbone.")
+    lines.append(f"DCN offsets per stage (layer1..4): {list(offsets)}" + (f"; {len(legacy)} legacy conv2_offset.* "
+                 "keys, renamed on load" if legacy else ""))  # fmt: skip
+    return "\n".join(lines)
 
 
 def _listing(keys: Sequence[str], limit: int = 8) -> str:
@@ -150,7 +198,7 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
     if format not in FORMATS:
         raise BackboneWeightsError(f"{where}: format must be one of {FORMATS}, got {format!r}")
     where = f"{where} {path} ({format})"
-    state, _ = read_state_dict(path, where)
+    state, renamed = rename_legacy_offsets(read_state_dict(path, where)[0], where)
     prefix = key_prefix + BACKBONE_PREFIX[format]
     check_layout(backbone, state, prefix, style, dcn_stages, where)
 
@@ -165,7 +213,7 @@ def load_backbone(backbone: ResNet, path: str, format: str, *, style: str, dcn_s
         targets.update({src: (fpn, own) for own, src in names.items()})
     frozen = {prefix + p for p in _frozen_bn_prefixes(backbone)}
 
-    report = LoadReport()
+    report = LoadReport(renamed=renamed)
     unmatched_file, bad_shapes, values = [], [], {}
     for key, value in state.items():
         if key in targets:

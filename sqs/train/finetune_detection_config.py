@@ -87,6 +87,7 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                backbone_weights="", backbone_format="mmdet", backbone_weights_style="pytorch",
                backbone_weights_dcn=(False, False, False, False),
                backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
+               backbone_key_prefix="",
                offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, precision="fp32",
                autocast_scope="model", loss_scale="dynamic",
                augment=DetectionAugmentConfig(),

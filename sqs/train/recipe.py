@@ -39,12 +39,15 @@ RANDOM = "random"  # backbone_weights that says "random init" explicitly
 # the file or say "random"; the presets themselves leave the path to the user ("", the file is not redistributed).
 WEIGHTS_REQUIRED_PREFIX = "paper"
 
-# What the FCOS3D ResNet-101-DCN checkpoint (mmdetection3d's `fcos3d_r101_caffe_fpn_gn-head_dcn_2x8_1x_nus-mono3d`,
-# GaussianFormer's `ckpts/r101_dcn_fcos3d_pretrain.pth`) is: caffe style, DCNv2 in stages 3 and 4, with its FPN
-# (256 wide, not this model's) and its mono-3D head beside the backbone.
+# What mmdetection3d's FCOS3D ResNet-101-DCN checkpoint (`fcos3d_r101_caffe_fpn_gn-head_dcn_2x8_1x_nus-mono3d`) is:
+# caffe style, DCNv2 in stages 3 and 4, with its FPN (256 wide, not this model's) and its mono-3D head beside the
+# backbone, under a detector's `backbone.*` / `neck.*` / `bbox_head.*`.
 FCOS3D_WEIGHTS = dict(backbone_format="mmdet", backbone_weights_style="caffe",
                       backbone_weights_dcn=(False, False, True, True),
-                      backbone_weights_ignore=("neck.*", "bbox_head.*"))  # fmt: skip
+                      backbone_weights_ignore=("neck.*", "bbox_head.*"), backbone_key_prefix="")  # fmt: skip
+# The same network as DETR3D converted it (GaussianFormer's `ckpts/r101_dcn_fcos3d_pretrain.pth`, which its configs
+# load into `img_backbone`): `img_backbone.*` and `img_neck.*`, no head (checkpoints/README.md).
+FCOS3D_DETR3D_WEIGHTS = dict(FCOS3D_WEIGHTS, backbone_weights_ignore=("img_neck.*",), backbone_key_prefix="img_")
 # Both papers' fine-tuning optimiser (GaussianFormer `config/_base_/misc.py`, SparseBEV
 # `configs/r50_nuimg_704x256.py`): AdamW peak 2e-4 at a global batch of 8, the image backbone at 0.1 x that.
 PAPER_LR, PAPER_BATCH, PAPER_BACKBONE_LR_MULT = 2e-4, 8, 0.1
@@ -58,7 +61,8 @@ def lr_for_batch(batch_size: int, lr: float = PAPER_LR, batch: int = PAPER_BATCH
 
 # A torchvision ImageNet ResNet: pytorch style, no DCN, its classifier beside the trunk.
 TORCHVISION_WEIGHTS = dict(backbone_format="torchvision", backbone_weights_style="pytorch",
-                           backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",))
+                           backbone_weights_dcn=(False, False, False, False), backbone_weights_ignore=("fc.*",),
+                           backbone_key_prefix="")
 
 
 @dataclass(frozen=True)
@@ -85,6 +89,9 @@ class Recipe:
         its DCN layout per stage (layer1..4); a network or file that disagrees is an error naming the keys.
     backbone_weights_ignore: fnmatch patterns of the file's keys that are not the backbone's (an FCOS3D
         checkpoint's "neck.*", "bbox_head.*"); loading fails unless the unmatched keys are exactly these.
+    backbone_key_prefix: what the file puts before the format's `backbone.` / `neck.`: "" (a detector's keys,
+        mmdetection3d's FCOS3D file) or "img_" (`img_backbone.*`, DETR3D's converted FCOS3D file that GaussianFormer
+        loads; FCOS3D_DETR3D_WEIGHTS declares it). `sqs weights-info FILE` says which a file has.
     checkpoint_every, log_every: intervals in steps (the last step always does both).
     seed: model init, data order, flips, dropout. flip_prob: the consistent horizontal flip's probability.
     precision: "fp32" | "bf16" | "fp16", the autocast on CUDA (sqs/train/mixed_precision.py; fp16 with a loss
@@ -124,6 +131,7 @@ class Recipe:
     backbone_weights_style: Annotated[str, OneOf(("pytorch", "caffe"))] | None = None
     backbone_weights_dcn: tuple[bool, bool, bool, bool] | None = None
     backbone_weights_ignore: tuple[str, ...] | None = None
+    backbone_key_prefix: Annotated[str, OneOf(("", "img_"))] | None = None
     checkpoint_every: Annotated[int, POSITIVE] | None = None
     log_every: Annotated[int, POSITIVE] | None = None
     seed: Annotated[int, NON_NEGATIVE] | None = None
@@ -159,7 +167,8 @@ class Recipe:
     def weight_declaration(self) -> dict:
         """load_backbone's keyword arguments for `backbone_weights` (sqs/model/backbone_weights.py)."""
         return {"format": self.backbone_format, "style": self.backbone_weights_style,
-                "dcn_stages": self.backbone_weights_dcn, "ignore": self.backbone_weights_ignore}  # fmt: skip
+                "dcn_stages": self.backbone_weights_dcn, "ignore": self.backbone_weights_ignore,
+                "key_prefix": self.backbone_key_prefix}  # fmt: skip
 
     def check_weights(self, where: str) -> None:
         """A configuration built on a paper preset (WEIGHTS_REQUIRED_PREFIX) (not the preset value itself) must set
