@@ -89,18 +89,19 @@ _COMMON = dict(split="train", label_fraction=1.0, label_seed=0, weight_decay=0.0
                backbone_weights_ignore=("neck.*", "rpn_head.*", "roi_head.*"),  # nuImages Cascade Mask R-CNN's
                backbone_key_prefix="",
                offset_lr_mult=0.1, seed=0, fail_at_step=0, skip_nonfinite=0, precision="fp32",
-               autocast_scope="model", loss_scale="dynamic",
+               autocast_scope="model", loss_scale="dynamic", schedule_by="step",
                augment=DetectionAugmentConfig(),
                photometric=PhotometricConfig())
 # SparseBEV's schedule (configs/r50_nuimg_704x256.py): AdamW 2e-4 at a global batch of 8, 500 warm-up steps from
-# 1/3 of the peak, cosine to 1e-3 of it, clip 35; 8 frames and its image and BEV augmentations.
+# 1/3 of the peak, cosine to 1e-3 of it moved once per epoch (mmcv's by_epoch=True), clip 35; 8 frames and its
+# image and BEV augmentations.
 _SPARSEBEV = dict(steps=0, batch_size=PAPER_BATCH, lr=PAPER_LR, warmup_steps=500, warmup_init_lr=1 / 3 * PAPER_LR,
                   min_lr_ratio=1e-3,
                   checkpoint_every=2000, log_every=10, flip_prob=0.0, loader_workers=2)
 # mmcv's fp16 as SparseBEV runs it (`fp16 = dict(loss_scale=512)`: @auto_fp16 on extract_img_feat only, the
-# head in float32, Fp16OptimizerHook's static scale 512); CUDA only, float32 on CPU
+# head in float32, Fp16OptimizerHook's static scale 512); CUDA only, float32 on CPU. With it mmcv's per-epoch cosine.
 _SPARSEBEV_AUG = {"augment": DetectionAugmentConfig(enabled=True), "photometric": PhotometricConfig(enabled=True),
-                  "precision": "fp16", "autocast_scope": "encoder", "loss_scale": "static"}
+                  "precision": "fp16", "autocast_scope": "encoder", "loss_scale": "static", "schedule_by": "epoch"}
 _R50 = dataclasses.replace(detectors.PRESETS["paper"], num_frames=8, grad_checkpoint=True)
 _R101 = dataclasses.replace(detectors.PRESETS["paper_r101"], num_frames=8, grad_checkpoint=True)
 PRESETS.update({

@@ -62,8 +62,8 @@ _DEMO_NET = ModelConfig(depth=18, backbone_norm="batch", frozen_stages=0, embed_
 MEMORY_SAVERS = dict(grad_checkpoint=True, sampling_chunk=4096)  # the paper presets' memory savers
 _PAPER = dict(
     split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0, batch_size=PAPER_BATCH, lr=PAPER_LR,
-    warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0,
-    backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
+    warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, schedule_by="step", weight_decay=0.01,
+    clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
     backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
     loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(),
     autocast_scope="model", loss_scale="dynamic",
@@ -96,7 +96,8 @@ PRESETS.update({
     # empty Gaussian starts at weight 10, so at this LR the class scores take longer to lift voxels off "empty".
     "demo": OccupancyFinetuneConfig(
         preset="demo", split="train", label_fraction=1.0, label_seed=0, steps=300, epochs=0.0, batch_size=1,
-        lr=lr_for_batch(1), warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
+        lr=lr_for_batch(1), warmup_steps=30, warmup_init_lr=1e-6, min_lr_ratio=0.1, schedule_by="step",
+        weight_decay=0.01,
         clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT, backbone_weights="", **TORCHVISION_WEIGHTS,
         checkpoint_every=100, log_every=1,
         seed=0, flip_prob=0.5, loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", model=_DEMO_NET,

@@ -157,7 +157,8 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     samples = head.samples(cfg, dataset, positions, export_root, model)
     model.to(device)
     optimizer = make_optimizer(head, cfg, model)
-    schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio)
+    schedule = Schedule(cfg.lr, cfg.warmup_steps, total, cfg.warmup_init_lr, cfg.min_lr_ratio,
+                        cfg.steps_per_epoch(len(positions)))
     step_fn = head.losses(cfg, model)
     run_log = RunLog(log_dir) if rank == 0 and log_dir is not None else None
     if run_log:

@@ -9,6 +9,11 @@ The backbone multiplier lives in the param groups: every group carries `lr_mult`
 `lr * lr_mult` into each group, so the schedule stays one number per step.
 Departure: timm's cosine (GaussianFormer) counts the cosine from step 0 underneath the warm-up; here it starts
 where the warm-up ends (timm's `warmup_prefix=True`), so the peak is actually reached.
+
+SparseBEV's cosine (`configs/r50_nuimg_704x256.py`, `lr_config = dict(policy='CosineAnnealing', by_epoch=True)`,
+mmcv `runner/hooks/lr_updater.py`) moves once per epoch: every step of epoch e (counted from 0) after the warm-up
+gets the cosine at e / epochs, so the last epoch trains at cos((E - 1) / E), above the minimum. `steps_per_epoch`
+selects that (the recipe's `schedule_by = "epoch"`); 0 keeps the per-step cosine.
 """
 
 from __future__ import annotations
@@ -27,7 +32,8 @@ class Schedule:
 
     peak_lr: the LR reached when the warm-up ends; warmup_steps: its length (0: start at the peak);
     total_steps: the run's length; warmup_init_lr: the LR of step 0; min_lr_ratio: the last step's LR as a
-    fraction of the peak.
+    fraction of the peak (per step; per epoch the floor the cosine heads for); steps_per_epoch: 0 for a cosine
+    that moves every step, else the steps of one epoch, the cosine moving once per epoch as mmcv's by_epoch.
     """
 
     peak_lr: float
@@ -35,15 +41,23 @@ class Schedule:
     total_steps: int
     warmup_init_lr: float = 1e-6
     min_lr_ratio: float = 0.1
+    steps_per_epoch: int = 0
 
     def __call__(self, step: int) -> float:
         """LR for the update that follows `step` completed updates (step 0 is the first update)."""
         if step < self.warmup_steps:
             return self.warmup_init_lr + (self.peak_lr - self.warmup_init_lr) * step / self.warmup_steps
-        decay_steps = max(1, self.total_steps - 1 - self.warmup_steps)  # the last update gets the minimum
-        progress = min(1.0, (step - self.warmup_steps) / decay_steps)
+        progress = self._epoch_progress(step) if self.steps_per_epoch > 0 else self._step_progress(step)
         min_lr = self.min_lr_ratio * self.peak_lr
         return min_lr + 0.5 * (self.peak_lr - min_lr) * (1.0 + math.cos(math.pi * progress))
+
+    def _step_progress(self, step: int) -> float:
+        decay_steps = max(1, self.total_steps - 1 - self.warmup_steps)  # the last update gets the minimum
+        return min(1.0, (step - self.warmup_steps) / decay_steps)
+
+    def _epoch_progress(self, step: int) -> float:
+        epochs = max(1, math.ceil(self.total_steps / self.steps_per_epoch))
+        return min(1.0, (step // self.steps_per_epoch) / epochs)
 
     def to_dict(self) -> dict:
         return asdict(self)

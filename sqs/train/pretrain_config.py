@@ -83,7 +83,7 @@ PRESETS.update({
         batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
         clip_grad_norm=35.0, backbone_lr_mult=0.1, checkpoint_every=2000, preview_every=1000, preview_cameras=3,
         log_every=10, seed=0, flip_prob=0.5, loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32",
-        autocast_scope="model", loss_scale="dynamic",
+        autocast_scope="model", loss_scale="dynamic", schedule_by="step",
     ),
     # Minutes on 2 CPU cores: the demo model (ResNet-18, D = 64) with 2,000 Gaussians on 128 x 352 inputs
     # (the 256 x 704 shards halved), rendered at 64 x 176; 200 steps of 2 samples, one per worker. Measured
@@ -103,6 +103,6 @@ PRESETS.update({
         warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=1.0,
         checkpoint_every=50, preview_every=25, preview_cameras=3, log_every=1, seed=0, flip_prob=0.5,
         loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", autocast_scope="model",
-        loss_scale="dynamic",
+        loss_scale="dynamic", schedule_by="step",
     ),
 })  # fmt: skip

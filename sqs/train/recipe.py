@@ -79,6 +79,8 @@ class Recipe:
     batch_size: the global batch (samples per step over all workers); must divide by the worker count.
     lr, warmup_steps, warmup_init_lr, min_lr_ratio: the schedule (sqs.train.optim.Schedule): a linear warm-up
         from warmup_init_lr (an LR, not a ratio) to lr, then a cosine to min_lr_ratio x lr.
+    schedule_by: "step" (the cosine moves every step, GaussianFormer's timm scheduler) or "epoch" (once per epoch
+        of the labelled samples, mmcv's `by_epoch=True` that SparseBEV's configs use; sqs/train/optim.py).
     weight_decay: AdamW's. clip_grad_norm: max total gradient L2 norm (0 = off).
     backbone_lr_mult: the image backbone's LR as a fraction of the rest's.
     backbone_weights: the checkpoint the backbone starts from where the run does not load a pre-trained one:
@@ -123,6 +125,7 @@ class Recipe:
     warmup_steps: Annotated[int, NON_NEGATIVE] | None = None
     warmup_init_lr: Annotated[float, NON_NEGATIVE] | None = None
     min_lr_ratio: Annotated[float, PROBABILITY] | None = None
+    schedule_by: Annotated[str, OneOf(("step", "epoch"))] | None = None
     weight_decay: Annotated[float, NON_NEGATIVE] | None = None
     clip_grad_norm: Annotated[float, NON_NEGATIVE] | None = None
     backbone_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
@@ -153,6 +156,10 @@ class Recipe:
             raise ValueError(f"epochs: {self.epochs:g} epochs of {num_samples:,} samples at batch_size "
                              f"{self.batch_size} are {steps:,} steps, more than {MAX_STEPS:,} (sqs/train/recipe.py)")
         return steps
+
+    def steps_per_epoch(self, num_samples: int) -> int:
+        """Schedule's steps_per_epoch: 0 for schedule_by "step", else the steps one pass over num_samples takes."""
+        return math.ceil(num_samples / self.batch_size) if self.schedule_by == "epoch" else 0
 
     def sample_positions(self, num_samples: int) -> list[int]:
         """The split's sample positions this run trains on: the label subset (sqs/train/labels.py)."""
