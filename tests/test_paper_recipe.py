@@ -95,6 +95,11 @@ def test_distortion_steps_and_seeding():
     torch.testing.assert_close(distort(red, P(None, True, None, None, 120.0, None)), torch.tensor([[[0.0, 255.0, 0.0]]]))
     grey = distort(pixel, P(None, True, None, 0.0, None, None))  # saturation x 0: a grey of the value
     torch.testing.assert_close(grey, torch.full_like(pixel, 200.0))
+    # The HSV round trip runs whatever was drawn, as GaussianFormer's: (10, 5, 2) - 30 = (-20, -25, -28) has V -20,
+    # S = 8 / |-20| = 0.4, H = 60 x 3 / 8 = 22.5 degrees, and comes back as (V, V(1 - S(1 - H/60)), V(1 - S)) =
+    # (-20, -15, -12), what OpenCV's float BGR -> HSV -> BGR gives, not the (-20, -25, -28) it went in as.
+    dark = distort(torch.tensor([[[10.0, 5.0, 2.0]]]), P(-30.0, True, None, None, None, None))
+    torch.testing.assert_close(dark, torch.tensor([[[-20.0, -15.0, -12.0]]]))
     # Per camera, seeded by (seed, epoch, position, camera): the same call repeats, cameras and epochs differ.
     cams = torch.randint(0, 256, (6, 4, 5, 3), dtype=torch.uint8)
     cfg = PhotometricConfig(enabled=True)

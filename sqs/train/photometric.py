@@ -7,11 +7,15 @@ huang-yh/GaussianFormer `dataset/transform_3d.py`), seeded.
 Per camera, in the reference's order, each step with probability `prob` (its `randint(2)`):
   1. brightness: + U(-brightness_delta, brightness_delta);
   2. a coin `contrast_first` decides where the contrast step goes; if first: x U(contrast_range);
-  3. to HSV (OpenCV's float conversion: V = max, S = (V - min) / V, H in degrees); saturation x U(range);
+  3. to HSV, always (OpenCV's float conversion: V = max, S = (V - min) / (|V| + FLT_EPSILON), H in degrees);
+     saturation x U(range);
   4. hue + U(-hue_delta, hue_delta), wrapped into [0, 360);
-  5. back to RGB; the contrast step here if it was not first;
+  5. back to RGB, always; the contrast step here if it was not first;
   6. a random permutation of the three channels.
-Nothing is clipped, as in the reference (its values go on to the normalisation). The reference works on BGR
+Nothing is clipped, as in the reference (its values go on to the normalisation). The reference converts to HSV
+and back whether or not it draws saturation or hue, and with OpenCV's |V| that round trip is not the identity
+where the brightness step left a pixel's brightest channel at or below 0 (it comes back with its channels
+reflected about V, or as 0), so this does it always too. The reference works on BGR
 images and swaps BGR channels; on RGB images the same colour maps to the same HSV, and a random channel order
 is a random channel order, so the distribution is the same.
 """
@@ -26,6 +30,7 @@ from torch import Tensor
 
 from sqs.train.photometric_config import PhotometricConfig
 
+FLT_EPSILON = float(np.finfo(np.float32).eps)  # OpenCV's guard in its float RGB -> HSV
 SEED_SALT = 0x9A07  # keeps these draws apart from the flips' (seed, epoch, index) stream
 
 
@@ -58,11 +63,12 @@ def draw_params(cfg: PhotometricConfig, rng: np.random.Generator) -> DistortionP
 
 
 def rgb_to_hsv(rgb: Tensor) -> Tensor:
-    """(..., 3) float RGB -> (..., 3) H (degrees, [0, 360)), S, V, by OpenCV's float formulas."""
+    """(..., 3) float RGB -> (..., 3) H (degrees, [0, 360)), S, V, by OpenCV's float formulas (S divides by
+    |V| + FLT_EPSILON, so a pixel whose V is 0 or negative does not come back as it was)."""
     r, g, b = rgb.unbind(-1)
     v, _ = rgb.max(-1)
     spread = v - rgb.min(-1).values
-    s = torch.where(v != 0, spread / torch.where(v != 0, v, 1.0), 0.0)
+    s = spread / (v.abs() + FLT_EPSILON)
     safe = torch.where(spread != 0, spread, 1.0)
     h = torch.where(v == r, 60 * (g - b) / safe,
                     torch.where(v == g, 120 + 60 * (b - r) / safe, 240 + 60 * (r - g) / safe))
@@ -92,15 +98,13 @@ def distort(image: Tensor, params: DistortionParams) -> Tensor:
         x = x + params.brightness
     if params.contrast_first and params.contrast is not None:
         x = x * params.contrast
-    if params.saturation is not None or params.hue is not None:
-        hsv = rgb_to_hsv(x)
-        h, s, v = hsv.unbind(-1)
-        if params.saturation is not None:
-            s = s * params.saturation
-        if params.hue is not None:
-            h = h + params.hue
-            h = torch.where(h > 360, h - 360, torch.where(h < 0, h + 360, h))
-        x = hsv_to_rgb(torch.stack((h, s, v), -1))
+    h, s, v = rgb_to_hsv(x).unbind(-1)
+    if params.saturation is not None:
+        s = s * params.saturation
+    if params.hue is not None:
+        h = h + params.hue
+        h = torch.where(h > 360, h - 360, torch.where(h < 0, h + 360, h))
+    x = hsv_to_rgb(torch.stack((h, s, v), -1))
     if not params.contrast_first and params.contrast is not None:
         x = x * params.contrast
     if params.permutation is not None:
