@@ -109,7 +109,8 @@ def test_the_detection_head_reads_past_frames_trains_and_predicts(ray_session, t
     from sqs.train.loop import train
 
     write_dataset(tmp_path / "src", scenes=1, samples_per_scene=3, seed=2, image_size=(72, 128), sweeps=True)
-    ingest(tmp_path / "src", "nuscenes", tmp_path / "data", image_size=(61, 128), sweeps=True, progress=False)  # 61 rows: the cover of the resize draws (cover_hw)
+    # 61 rows: the cover of the resize draws below (sqs/train/detection_augment.py cover_hw)
+    ingest(tmp_path / "src", "nuscenes", tmp_path / "data", image_size=(61, 128), sweeps=True, progress=False)
     augment = DetectionAugmentConfig(enabled=True, source_hw=(72, 128), final_hw=(48, 128), resize=(0.9, 1.1))
     cfg = DetectionFinetuneConfig(preset="tiny", steps=2, checkpoint_every=2, split="", precision="fp16",
                                   model=dict(num_frames=3, image_size=(48, 128)), augment=augment)  # fmt: skip
