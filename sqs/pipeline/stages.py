@@ -104,7 +104,8 @@ def ingest(ctx: StageContext, p: IngestParams, synth: SynthOutput | None = None)
 
 def pretrain(ctx: StageContext, p: PretrainConfig, ingest: Dataset) -> dict:
     """SQS pre-training on the ingest stage's shards with Ray Train (sqs.train.pretrain), into `out/`:
-    model.pt (the final weights, a plain state dict), config.json, metrics.jsonl, previews/*.png.
+    model.pt (the final weights, a plain state dict), config.json, metrics.jsonl, previews/*.png, and
+    evaluation.json (evaluate_pretrained, below: the frozen network against the floors, with the gates).
 
     The `train` table sets the workers and `max_failures`; the stage's own task asks for no CPU (it waits on
     `fit()`). Checkpoints live in `ctx.work`, which outlives a failed attempt, so rerunning the pipeline
