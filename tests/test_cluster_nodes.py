@@ -51,7 +51,9 @@ def test_stage_and_shard_tasks_run_on_both_workers_and_never_on_the_head(scenari
     assert started["ingest"] == finished["ingest"]["ray_node"] == report["node_b"]
     assert set(started.values()) == workers and head not in started.values()
     shards = finished["ingest"]["task_nodes"]
-    assert set(shards) == workers and sum(shards.values()) == 4  # 4 one-sample shards, 2 at a time, 1 per node
+    # 4 one-sample shards, 2 at a time, on the workers only. Ray's SPREAD is best effort: a worker still busy
+    # starting a task is passed over, and in the full suite all 4 have landed on one worker (twice in one day).
+    assert set(shards) <= workers and sum(shards.values()) == 4
 
 
 def test_a_zero_cpu_stage_task_is_kept_off_the_head_by_the_worker_resource(scenario):
