@@ -23,6 +23,7 @@ from sqs.pipeline.executor import plan, run_local, run_pipeline
 from sqs.pipeline.graph import load
 from sqs.pipeline.lock import FileLock, describe
 from sqs.pipeline.outputs import Output, Pretrained
+from nuscenes_tables import keyframe_files
 
 # -- toy stages ---------------------------------------------------------------------------------------------------
 
@@ -265,7 +266,7 @@ def test_ingest_quarantines_special_and_sparse_camera_and_lidar_files_and_lands_
 
     root = tmp_path / "d"
     write_dataset(root, scenes=1, samples_per_scene=5, image_size=(36, 64))
-    samples = _keyframe_files(root)
+    samples = keyframe_files(root)
     swaps = {0: ("CAM_FRONT", "zero", "camera image is a character device"),
              1: ("CAM_BACK", "fifo", "camera image is a FIFO"),
              2: ("LIDAR_TOP", "fifo", "LiDAR sweep is a FIFO"),
@@ -283,20 +284,6 @@ def test_ingest_quarantines_special_and_sparse_camera_and_lidar_files_and_lands_
     for token, (file, reason) in expected.items():
         assert quarantine[token]["file"] == file and reason in quarantine[token]["reason"], quarantine[token]
     assert summary.samples == 1
-
-
-def _keyframe_files(root: Path, version="v1.0-mini") -> list[tuple[str, dict]]:
-    """(sample token, {channel: sample_data row}) of every keyframe, in time order."""
-    tables = {n: json.loads((root / version / f"{n}.json").read_text())
-              for n in ("sample", "sample_data", "calibrated_sensor", "sensor")}
-    sensor = {s["token"]: s["channel"] for s in tables["sensor"]}
-    channel = {c["token"]: sensor[c["sensor_token"]] for c in tables["calibrated_sensor"]}
-    by_sample = {}
-    for sd in tables["sample_data"]:
-        if sd["is_key_frame"]:
-            by_sample.setdefault(sd["sample_token"], {})[channel[sd["calibrated_sensor_token"]]] = sd
-    order = sorted(tables["sample"], key=lambda s: s["timestamp"])
-    return [(s["token"], by_sample[s["token"]]) for s in order]
 
 
 # -- 3. ingest deletes only what it wrote ------------------------------------------------------------------------
@@ -607,7 +594,7 @@ def test_an_ingest_with_no_usable_sample_fails_and_publishes_nothing(ray_session
 
     root = tmp_path / "d"
     write_dataset(root, scenes=1, samples_per_scene=2, image_size=(36, 64))
-    for token, rows in _keyframe_files(root):
+    for token, rows in keyframe_files(root):
         (root / rows["CAM_FRONT"]["filename"]).unlink()
     with pytest.raises(ValueError, match=r"^ingest: no usable sample in .*: all 2 inputs quarantined \(see .*"
                                          r"quarantine.parquet\), first: .*CAM_FRONT.*file not found$"):

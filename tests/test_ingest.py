@@ -11,6 +11,7 @@ import pytest
 from sqs.data.dataset import ShardDataset
 from sqs.data.ingest import KEPT_WITHOUT_OCCUPANCY, SKIPPED, ingest
 from sqs.data.shard import read_shard, write_shard
+from nuscenes_tables import keyframe_files
 
 IMAGE = (180, 320)  # synthetic camera images (H, W)
 SHARD = (64, 176)  # shard images
@@ -125,20 +126,6 @@ def test_a_writer_killed_mid_write_leaves_no_partial_shard(ray_session, syntheti
     assert sorted(p.name for p in shard.parent.iterdir()) == ["shard_00000_x.zarr"]
 
 
-def _sample_files(root: Path, version="v1.0-mini"):
-    """sample token -> {channel: sample_data row} for the keyframes, in time order."""
-    tables = {n: json.loads((root / version / f"{n}.json").read_text())
-              for n in ("sample", "sample_data", "calibrated_sensor", "sensor")}
-    sensor = {s["token"]: s["channel"] for s in tables["sensor"]}
-    channel = {c["token"]: sensor[c["sensor_token"]] for c in tables["calibrated_sensor"]}
-    by_sample = {}
-    for sd in tables["sample_data"]:
-        if sd["is_key_frame"]:
-            by_sample.setdefault(sd["sample_token"], {})[channel[sd["calibrated_sensor_token"]]] = sd
-    order = sorted(tables["sample"], key=lambda s: (s["scene_token"], s["timestamp"]))
-    return [(s["token"], by_sample[s["token"]]) for s in order]
-
-
 def _edit_table(root: Path, name: str, edit, version="v1.0-mini"):
     path = root / version / f"{name}.json"
     rows = json.loads(path.read_text())
@@ -152,7 +139,7 @@ def test_every_kind_of_bad_input_is_quarantined_and_the_rest_lands(ray_session, 
 
     root = tmp_path / "broken"
     shutil.copytree(synthetic, root)
-    samples = _sample_files(root)
+    samples = keyframe_files(root)
     assert len(samples) == 12
     expected = {}  # sample token -> a phrase its quarantine reason must contain
 
