@@ -56,7 +56,7 @@ def test_floors_geometry_and_gates_of_a_frozen_network(three_scenes, pretrained)
     assert 0 < train["constant_depth"]["value_m"] < 50
     geo = ev["geometry"]
     assert geo["position_spread_m"] is None  # one held-out sample: no spread to measure
-    for value in geo["surface_share"].values():
+    for value in [*geo["surface_share"].values(), *geo["train_surface_share"].values()]:
         assert 0.0 <= value <= 1.0
     for value in geo["probe_auc"].values():
         assert value is None or 0.0 <= value <= 1.0

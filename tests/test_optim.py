@@ -69,3 +69,21 @@ def test_sparsebev_recipes_schedule_by_epoch_and_gaussianformer_s_by_step():
     assert PRETRAIN["paper"].schedule_by == "step"
     # 1,000 labelled samples at batch 8: 125 steps an epoch; per step: 0 (the cosine moves every step).
     assert DETECTION["paper"].steps_per_epoch(1000) == 125 and OCCUPANCY["paper"].steps_per_epoch(1000) == 0
+
+
+def test_the_anchor_lr_factor_reaches_the_pretrainer_s_shared_anchors_only():
+    from sqs.model.pretrainer import SQSPretrainer
+    from sqs.model.pretrainer_config import ModelConfig
+    from sqs.train.pretrain_config import PretrainConfig
+
+    assert PretrainConfig(preset="demo").name_mults() == {}  # the paper's: one LR for anchors and network
+    cfg = PretrainConfig(preset="demo", anchor_lr_mult=0.1)
+    assert cfg.name_mults() == {"anchors": 0.1}
+    model = SQSPretrainer(ModelConfig(depth=18, embed_dims=16, num_gaussians=8, sh_degree=None, ffn_dims=32,
+                                      image_size=(32, 64)))  # fmt: skip
+    opt = build_optimizer(model, 1e-3, name_mults=cfg.name_mults())
+    groups = {g["name"]: g for g in opt.param_groups}
+    assert [p is model.anchors.anchor for p in groups["anchors"]["params"]] == [True]  # a whole-part match only
+    assert groups["anchors"]["lr"] == pytest.approx(1e-4)
+    set_lr(opt, 2e-3)
+    assert groups["anchors"]["lr"] == pytest.approx(2e-4) and groups["rest"]["lr"] == pytest.approx(2e-3)

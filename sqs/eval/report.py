@@ -280,8 +280,11 @@ def learnt_vs_floor(node: str, ev: dict) -> list:
                          "train PSNR (dB)"], rows)]  # fmt: skip
     geo = ev["geometry"]
     share, auc = geo["surface_share"], geo["probe_auc"]
+    train_share = geo.get("train_surface_share", {})  # absent from evaluations written before it existed
     facts = [["position spread across samples (m, median)", _num(geo["position_spread_m"], 2)],
              ["surface share: own scene / other scene", f"{_num(share['own'], 3)} / {_num(share['other_scene'], 3)}"],
+             ["surface share on the train subset: own scene / other scene",
+              f"{_num(train_share.get('own'), 3)} / {_num(train_share.get('other_scene'), 3)}"],
              ["surface share: untrained network / random points",
               f"{_num(share['untrained'], 3)} / {_num(share['random'], 3)}"],
              ["probe AUC: positions / + pre-trained features / + untrained",

@@ -151,11 +151,13 @@ def probe(train: Views, val: Views, pc_range, with_queries: bool, seed: int) -> 
 
 def geometry_figures(val: Views, train: Views, untrained_val: Views, untrained_train: Views, pc_range,
                      seed: int) -> dict:  # fmt: skip
-    """Where the Gaussians are on the held-out split: spread, surface shares, probe AUCs."""
+    """Where the Gaussians are on the held-out split (spread, surface shares, probe AUCs) and their surface shares
+    on the train subset."""
     lo, hi = torch.tensor(pc_range[:3]), torch.tensor(pc_range[3:])
     g = torch.Generator().manual_seed(seed)
     random_means = lo + torch.rand(val.means.shape, generator=g) * (hi - lo)
     others = [other_scene_grid(i, val, train) for i in range(len(val.scenes))]
+    train_others = [other_scene_grid(i, train, train) for i in range(len(train.scenes))]
     return {
         "position_spread_m": sg.position_spread(val.means) if len(val.scenes) > 1 else float("nan"),
         "surface_share": {
@@ -163,6 +165,11 @@ def geometry_figures(val: Views, train: Views, untrained_val: Views, untrained_t
             "other_scene": mean_share(val.means, val.opacities, others),
             "untrained": mean_share(untrained_val.means, untrained_val.opacities, untrained_val.grids),
             "random": mean_share(random_means, torch.ones(random_means.shape[:2]), val.grids),
+        },
+        # The same on the train subset: what a recipe may be chosen by (the held-out figures may not).
+        "train_surface_share": {
+            "own": mean_share(train.means, train.opacities, train.grids),
+            "other_scene": mean_share(train.means, train.opacities, train_others),
         },
         "probe_auc": {
             "position": probe(train, val, pc_range, False, seed),

@@ -67,8 +67,9 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.01, bac
                     betas: tuple[float, float] = (0.9, 0.999),
                     name_mults: dict[str, float] | None = None) -> torch.optim.AdamW:  # fmt: skip
     """AdamW over the trainable parameters of `model` in groups: "backbone" (the parameters under
-    `model.backbone`, LR x backbone_lr_mult), one group per `name_mults` key (parameters with ".key." in their
-    name, LR x its value: SparseBEV's paramwise_cfg gives the sampling offsets 0.1) and "rest". Frozen
+    `model.backbone`, LR x backbone_lr_mult), one group per `name_mults` key (parameters whose dotted name has
+    `key` as one or more whole parts, "anchors" matching "anchors.anchor", LR x its value: SparseBEV's paramwise_cfg
+    gives the sampling offsets 0.1) and "rest". Frozen
     parameters (requires_grad False) are left out; empty groups too.
 
     Weight decay applies to every parameter, norms and biases included, as in GaussianFormer's config.
@@ -85,7 +86,7 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.01, bac
         if id(p) in backbone_ids:
             groups["backbone"].append(p)
         else:
-            groups[next((key for key in name_mults if f".{key}." in name), "rest")].append(p)
+            groups[next((key for key in name_mults if f".{key}." in f".{name}."), "rest")].append(p)
     mults = {"backbone": backbone_lr_mult, **name_mults, "rest": 1.0}
     param_groups = [{"params": ps, "name": name, "lr_mult": mults[name], "lr": lr * mults[name]}
                     for name, ps in groups.items() if ps]  # fmt: skip

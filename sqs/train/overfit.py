@@ -56,7 +56,7 @@ def overfit(cfg: PretrainConfig, sample: dict, steps: int, every: int = 25, came
     torch.manual_seed(cfg.seed)
     model = SQSPretrainer(cfg.model)
     model.train()
-    optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult)
+    optimizer = build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=cfg.name_mults())
     schedule = Schedule(cfg.lr, cfg.warmup_steps, steps, cfg.warmup_init_lr, cfg.min_lr_ratio)
     batch = {k: sample[k][cameras][None] for k in ("images", "depth", "intrinsics", "cam2lidar")}
     grid = surface_grid(sample.get("occupancy"), sample["depth"][cameras], sample["intrinsics"][cameras],

@@ -90,6 +90,9 @@ class Reconstruction(loop.Head):
             return preview_image(loss, cfg.preview_cameras)
         return None
 
+    def name_mults(self, cfg: PretrainConfig) -> dict[str, float]:
+        return cfg.name_mults()
+
     def find_unused_parameters(self, cfg: PretrainConfig) -> bool:
         # DDP must not wait for the colour head's gradients when the depth-only objective leaves it unused.
         return cfg.loss.objective == "depth"

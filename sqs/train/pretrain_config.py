@@ -25,6 +25,9 @@ class PretrainConfig(Recipe):
     input_size: (H, W) pixels the images are resized to before the network (intrinsics scaled with them);
         the loss's targets still come from the stored images. A model, input and render size whose step needs
         more than a GPU holds are refused (sqs/train/memory_floor.py).
+    anchor_lr_mult: the LR factor of the K learnable anchors (`anchors.anchor`, shared by every sample) against
+        the rest of the network; 1 is the paper's. Below 1 the per-sample refinement has to do more of the
+        placing (docs/results.md, "The amortised gate"); 0 keeps the anchors at their initialisation.
     preview_every: steps between render previews (the last step always writes one); preview_cameras: cameras
         of the first sample shown per preview.
     data_fraction, data_seed, load_interval: the share of the split pre-trained on (sqs.train.samples.data_subset):
@@ -38,6 +41,7 @@ class PretrainConfig(Recipe):
     model: ModelConfig | None = None
     loss: LossConfig | None = None
     input_size: Annotated[tuple[int, int], IMAGE_SIDE] | None = None
+    anchor_lr_mult: Annotated[float, NON_NEGATIVE] | None = None
     preview_every: Annotated[int, POSITIVE] | None = None
     preview_cameras: Annotated[int, NON_NEGATIVE] | None = None
     data_fraction: Annotated[float, FRACTION] | None = None
@@ -63,6 +67,10 @@ class PretrainConfig(Recipe):
 
         return data_subset(num_samples, self.data_fraction, self.data_seed, self.load_interval)
 
+    def name_mults(self) -> dict[str, float]:
+        """{parameter name part: LR factor} for sqs.train.optim.build_optimizer: the shared anchors'."""
+        return {} if self.anchor_lr_mult == 1.0 else {"anchors": self.anchor_lr_mult}
+
     def model_config(self) -> ModelConfig:
         return self.model
 
@@ -78,7 +86,7 @@ PRESETS.update({
     # 20 epochs at a global batch of 8, AdamW 2e-4 with the backbone at 0.1x, 500 warm-up steps, all the data.
     "paper": PretrainConfig(
         preset="paper", model=ModelConfig(**PAPER_BACKBONE), loss=LossConfig(render_size=(432, 800)),
-        backbone_weights="", **FCOS3D_WEIGHTS, data_fraction=1.0, data_seed=0, load_interval=1,
+        backbone_weights="", **FCOS3D_WEIGHTS, data_fraction=1.0, data_seed=0, load_interval=1, anchor_lr_mult=1.0,
         input_size=(864, 1600), split="train", label_fraction=1.0, label_seed=0, steps=0, epochs=20.0,
         batch_size=8, lr=2e-4, warmup_steps=500, warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01,
         clip_grad_norm=35.0, backbone_lr_mult=0.1, checkpoint_every=2000, preview_every=1000, preview_cameras=3,
@@ -97,7 +105,7 @@ PRESETS.update({
                                          num_gaussians=2000, sh_degree=None, scale_range=(0.1, 2.0), ffn_dims=256,
                                          image_size=(128, 352)),
         loss=LossConfig(render_size=(64, 176), opacity_weight=0.05), backbone_weights="", **TORCHVISION_WEIGHTS,
-        data_fraction=1.0,
+        data_fraction=1.0, anchor_lr_mult=1.0,
         data_seed=0, load_interval=1, input_size=(128, 352), split="train",
         label_fraction=1.0, label_seed=0, steps=200, epochs=0.0, batch_size=2, lr=3e-3, warmup_steps=30,
         warmup_init_lr=1e-6, min_lr_ratio=0.1, weight_decay=0.01, clip_grad_norm=35.0, backbone_lr_mult=1.0,
