@@ -7,7 +7,8 @@ uses unchanged, has this layer order:
     other layers:  self-encoding -> norm -> deformable -> FFN -> norm -> head
 
 - self-encoding: the Gaussians' means are voxelised (0.5 m) and a kernel-5 submanifold sparse conv (no bias)
-  then a Linear mixes neighbouring queries; its output *replaces* the queries (no residual). The first layer
+  then a Linear mixes neighbouring queries (gs25600's `use_out_proj=True`; gs144000 has no Linear:
+  `self_encoding_proj=False`); its output *replaces* the queries (no residual). The first layer
   skips it because the queries are still all zero there (`self_encoding_first_layer` turns it on).
 - deformable: cross-attention to the image features (deformable.py), output cat([attended, queries]) of width 2D.
 - FFN (`AsymmetricFFN`): x = LN(x_2D); Linear(2D->F), ReLU, Dropout, Linear(F->D), Dropout, plus Linear(2D->D)(x).
@@ -15,8 +16,8 @@ uses unchanged, has this layer order:
   Only the position is a delta: xyz_logit += (2 sigmoid(out) - 1) * 4 unit_xyz / range, so a step moves at most
   about unit_xyz metres (GaussianFormer's restrict_xyz, unit_xyz = (4, 4, 1) m in gs25600). Scale, rotation,
   opacity, colour and semantics (whichever the layout has) are re-predicted each layer; the rotation is
-  L2-normalised. Activations (sigmoid on position, scale, opacity, softplus on semantics) are applied when the
-  anchor is decoded (gaussians.decode_anchor).
+  L2-normalised. Activations (sigmoid on position, scale, opacity, softplus or identity on semantics) are applied
+  when the anchor is decoded (gaussians.decode_anchor).
 - anchor embedding: one encoder shared by all layers embeds each part of the raw anchor (xyz, scale, quat, opacity,
   colour) with its own MLP, sums them and applies an output MLP; it is recomputed after every head but the last.
 
@@ -60,21 +61,22 @@ class AnchorEncoder(nn.Module):
 class SelfEncoding(nn.Module):
     """Sparse 3D self-encoding: queries (B, K, D) at Gaussian means (B, K, 3) -> new queries (B, K, D).
 
-    Submanifold conv over the voxelised means (see sparse_conv.py for duplicates), then a Linear
-    (GaussianFormer's `use_out_proj=True`). No residual: the output replaces the queries.
+    Submanifold conv over the voxelised means (see sparse_conv.py for duplicates), then a Linear when
+    `output_proj` (GaussianFormer's `use_out_proj`: True in gs25600; gs144000 leaves it out and has no such
+    parameters). No residual: the output replaces the queries.
     """
 
     def __init__(self, embed_dims: int, pc_range: Sequence[float], voxel_size: float = 0.5, kernel_size: int = 5,
-                 pool: str = "first"):  # fmt: skip
+                 pool: str = "first", output_proj: bool = True):  # fmt: skip
         super().__init__()
         self.pc_range, self.voxel_size = tuple(pc_range), voxel_size
         self.conv = SubMConv3d(embed_dims, embed_dims, kernel_size, bias=False, pool=pool)
-        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        self.output_proj = nn.Linear(embed_dims, embed_dims) if output_proj else None
 
     def forward(self, queries: Tensor, means: Tensor) -> Tensor:
         coords, shape = voxelize(means, self.pc_range, self.voxel_size)
-        out = self.conv(queries.flatten(0, 1), coords, shape)
-        return self.output_proj(out.unflatten(0, queries.shape[:2]))
+        out = self.conv(queries.flatten(0, 1), coords, shape).unflatten(0, queries.shape[:2])
+        return out if self.output_proj is None else self.output_proj(out)
 
 
 class AsymmetricFFN(nn.Module):
@@ -135,12 +137,13 @@ class DecoderLayer(nn.Module):
                  scale_range: Sequence[float], strides: Sequence[int], self_encoding: bool, *, voxel_size: float,
                  kernel_size: int, sparse_pool: str, num_groups: int, fixed_points: Sequence[Sequence[float]],
                  num_learnable_points: int, attn_drop: float, ffn_dims: int, ffn_drop: float,
-                 unit_xyz: Sequence[float], sampling_chunk: int = 0):  # fmt: skip
+                 unit_xyz: Sequence[float], sampling_chunk: int = 0, self_encoding_proj: bool = True):  # fmt: skip
         super().__init__()
         self.layout, self.pc_range, self.scale_range = layout, tuple(pc_range), tuple(scale_range)
         self.self_encoding = (
-            SelfEncoding(embed_dims, pc_range, voxel_size, kernel_size, sparse_pool) if self_encoding else None
-        )
+            SelfEncoding(embed_dims, pc_range, voxel_size, kernel_size, sparse_pool, self_encoding_proj)
+            if self_encoding else None
+        )  # fmt: skip
         self.self_encoding_norm = nn.LayerNorm(embed_dims) if self_encoding else None
         self.deformable = DeformableAggregation(embed_dims, strides, num_groups, fixed_points, num_learnable_points,
                                                 attn_drop, sampling_chunk)  # fmt: skip

@@ -9,14 +9,19 @@ summed over the Gaussians g whose box contains p's voxel: the axis-aligned cube 
 r_g = max(1, ceil(3 max(scale_g) / voxel_size)) voxels around the voxel of μ_g, clipped to the grid (GaussianFormer's
 3σ rule on the largest scale; a cube, not the ellipsoid). r_g uses detached scales, as the CUDA op does; the
 sum is differentiable in the means, scales, rotations, opacities and semantics. The logits are unnormalised
-non-negative sums (softplus semantics), fed to the loss as they are.
+sums (non-negative under softplus semantics), fed to the loss as they are.
 
 Channels follow the shard's SurroundOcc labels (sqs/data/surroundocc.py): channel 0 is "empty", channels 1..16 the
-semantic classes. The Gaussians carry 16 class scores (channels 1..16) and add nothing to "empty"; one extra
-"empty" Gaussian, mean (0, 0, -1) m, scales (100, 100, 8) m, identity rotation, opacity 1, adds
-`empty_scalar · exp(-½ ...)` to channel 0 of every voxel, with `empty_scalar` learnable (init 10), as in
-GaussianFormer-25600 (`with_empty=True`). GaussianFormer's unsupervised "noise" channel (its label 0, masked from
-the loss and the metric) is not kept: an argmax could only pick it wrongly.
+semantic classes. Two heads, as GaussianFormer's `with_empty` chooses:
+- with the empty Gaussian (gs25600, `empty_gaussian=True`): the Gaussians carry 16 class scores (channels 1..16)
+  and add nothing to "empty"; one extra "empty" Gaussian, mean (0, 0, -1) m, scales (100, 100, 8) m, identity
+  rotation, opacity 1, adds `empty_scalar · exp(-½ ...)` to channel 0 of every voxel, with `empty_scalar`
+  learnable (init 10). GaussianFormer's unsupervised "noise" channel (its label 0, masked from the loss and the
+  metric) is not kept: an argmax could only pick it wrongly;
+- without it (gs144000, `empty_gaussian=False`): the Gaussians' S class scores are the channels themselves, the
+  empty class included, so the Gaussians predict it directly. gs144000's 18 are channel 0 empty, 1..16 the
+  classes, and 17 GaussianFormer's noise channel (its label 0: never a target, it only competes in the softmax),
+  its 18 channels in this project's order.
 
 Covariance: Σ = R S² Rᵀ with R from the (w, x, y, z) quaternion, the renderer's and the decoder's convention
 (gaussians.py); GaussianFormer's head uses Rᵀ S² R. One convention for every Gaussian of the project; a learned
@@ -227,37 +232,48 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
     return out[:, 1:] if lead is None else out
 
 
+def empty_falloff(pc_min: Sequence[float], voxel_size: float, grid: Sequence[int]) -> Tensor:
+    """(X * Y * Z,) float32 exp(-½ dᵀ Σ⁻¹ d) of the empty Gaussian (EMPTY_MEAN, EMPTY_SCALE, no rotation) at every
+    voxel centre, x-major; pc_min metres, voxel_size metres, grid (X, Y, Z) voxels."""
+    axes = [lo + voxel_size * (torch.arange(n, dtype=torch.float32) + 0.5) for lo, n in zip(pc_min, grid)]
+    centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    z = (centres - torch.tensor(EMPTY_MEAN)) / torch.tensor(EMPTY_SCALE)
+    return torch.exp(-0.5 * z.square().sum(-1))
+
+
 class GaussianToVoxel(nn.Module):
-    """Gaussians with semantics -> voxel logits (B, X, Y, Z, 1 + S), channel 0 = empty (see the module docstring).
+    """Gaussians with semantics -> voxel logits (B, X, Y, Z, 1 + S) with the empty Gaussian on channel 0, or
+    (B, X, Y, Z, S) without it (see the module docstring).
 
     Args:
         pc_min, voxel_size, grid: the occupancy grid (SurroundOcc: (-50, -50, -5) m, 0.5 m, 200 x 200 x 16).
         empty_scalar_init: the learnable empty Gaussian's initial weight (GaussianFormer: 10).
         pairs_per_chunk: (Gaussian, voxel) pairs per chunk, the memory bound (about 4 x (C + 16) bytes a pair).
+        empty_gaussian: add the empty Gaussian (GaussianFormer's `with_empty`); without it the head has no
+            parameters.
 
     forward(gaussians: Gaussians with means (B, G, 3), scales, quats, opacities (B, G), semantics (B, G, S))
-        -> logits (B, X, Y, Z, 1 + S).
+        -> logits (B, X, Y, Z, 1 + S), or (B, X, Y, Z, S) without the empty Gaussian.
     """
 
     def __init__(self, pc_min: Sequence[float] = POINT_CLOUD_RANGE[:3], voxel_size: float = VOXEL_SIZE,
                  grid: Sequence[int] = GRID, empty_scalar_init: float = EMPTY_SCALAR_INIT,
-                 pairs_per_chunk: int = PAIRS_PER_CHUNK):  # fmt: skip
+                 pairs_per_chunk: int = PAIRS_PER_CHUNK, empty_gaussian: bool = True):  # fmt: skip
         super().__init__()
         self.pc_min, self.voxel_size, self.grid = tuple(pc_min), voxel_size, tuple(int(n) for n in grid)
         self.pairs_per_chunk = pairs_per_chunk
-        self.empty_scalar = nn.Parameter(torch.tensor(float(empty_scalar_init)))
-        axes = [lo + voxel_size * (torch.arange(n, dtype=torch.float32) + 0.5) for lo, n in zip(pc_min, self.grid)]
-        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        z = (centres - torch.tensor(EMPTY_MEAN)) / torch.tensor(EMPTY_SCALE)
-        # The empty Gaussian never moves: its exp(-½ ...) at every voxel centre is a constant (V,) buffer.
-        self.register_buffer("empty_weight", torch.exp(-0.5 * z.square().sum(-1)), persistent=False)
+        self.empty_gaussian = empty_gaussian
+        if empty_gaussian:
+            self.empty_scalar = nn.Parameter(torch.tensor(float(empty_scalar_init)))
+            # The empty Gaussian never moves: its falloff at every voxel centre is a constant (V,) buffer.
+            self.register_buffer("empty_weight", empty_falloff(self.pc_min, voxel_size, self.grid), persistent=False)
 
     def forward(self, gaussians: Gaussians) -> Tensor:
         if gaussians.semantics is None:
             raise ValueError("GaussianToVoxel: the Gaussians have no semantics (AnchorLayout.num_semantics = 0)")
         logits = []
         dtype = full_precision_dtype(gaussians.means)
-        empty = self.empty_scalar.to(dtype) * self.empty_weight.to(dtype)
+        empty = self.empty_scalar.to(dtype) * self.empty_weight.to(dtype) if self.empty_gaussian else None
         for b in range(gaussians.means.shape[0]):
             logits.append(splat_semantics(gaussians.means[b], gaussians.scales[b], gaussians.quats[b],
                                           gaussians.opacities[b], gaussians.semantics[b], self.pc_min,

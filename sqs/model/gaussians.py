@@ -5,17 +5,19 @@ An anchor is one row of raw numbers, laid out as in GaussianFormer's lifter with
 
     [ xyz 3 | scale 3 | quat 4 (w, x, y, z) | opacity 1 | colour | semantics ]
 
-colour (present unless `has_color=False`) is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic
+opacity is present unless `has_opacity=False` (GaussianFormer-144000's `include_opa=False`: every Gaussian is
+then decoded with opacity 1, what its head substitutes for the missing column). colour (present unless `has_color=False`) is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic
 coefficients, coefficient-major (coefficient 0's RGB, then coefficient 1's, ...: the renderer's (..., K, 3) order;
 the SQS fork stores them channel-major). Decoding (`decode_anchor`):
 - means = pc_min + sigmoid(xyz) * (pc_max - pc_min), metres in the LiDAR frame;
 - scales = s_min + sigmoid(scale) * (s_max - s_min), metres;
 - quats = quat / |quat|;
-- opacities = sigmoid(opacity);
+- opacities = sigmoid(opacity), or ones without an opacity column;
 - colours: RGB = sigmoid(colour) in [0, 1]; SH coefficients are multiplied by the SQS fork's `sh_mask`
   (1 for degree 0, 0.1 * 0.25**l for degree l >= 1) so that view dependence starts small;
 - semantics (`num_semantics` > 0, the occupancy model's Gaussians): softplus(semantics), non-negative class
-  scores (GaussianFormer-25600's activation).
+  scores (GaussianFormer-25600's activation), or the raw numbers as they are with
+  `semantics_activation="identity"` (GaussianFormer-144000's `semantics_activation='identity'`).
 The sigmoids clamp their input to +-9.21 (GaussianFormer's `safe_sigmoid`), keeping inverse sigmoids finite.
 
 Initialisation (GaussianFormer's lifter): xyz and scale are logit(U(0, 1)), i.e. uniform in the point-cloud and
@@ -35,6 +37,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from sqs.model.pretrainer_config import SEMANTICS_ACTIVATIONS
+
 LOGIT_CLAMP = 9.21  # sigmoid(9.21) = 1 - 1e-4: GaussianFormer's safe_sigmoid bound
 
 
@@ -46,7 +50,8 @@ class Gaussians:
     scales: (B, K, 3) standard deviations along the rotated axes, metres. opacities: (B, K) in (0, 1).
     colors: (B, K, 3) RGB in (0, 1), or (B, K, (deg + 1)², 3) SH coefficients (renderer convention: colour =
     max(0, 0.5 + Σ c_i Y_i(dir))); None for Gaussians without colour.
-    semantics: (B, K, S) non-negative class scores, or None for Gaussians without semantics.
+    semantics: (B, K, S) class scores (non-negative under softplus, any sign under the identity activation), or
+    None for Gaussians without semantics.
     """
 
     means: Tensor
@@ -64,12 +69,15 @@ class Gaussians:
 
 @dataclass(frozen=True)
 class AnchorLayout:
-    """Where each attribute sits in an anchor row; `sh_degree=None` means RGB colour, `has_color=False` none;
-    `num_semantics` class scores follow the colour."""
+    """Where each attribute sits in an anchor row and how its semantics decode: `sh_degree=None` means RGB colour,
+    `has_color=False` none; `has_opacity=False` drops the opacity column (opacity 1); `num_semantics` class scores
+    follow the colour, decoded by `semantics_activation` ("softplus" or "identity")."""
 
     sh_degree: int | None = None
     num_semantics: int = 0
     has_color: bool = True
+    has_opacity: bool = True
+    semantics_activation: str = "softplus"
 
     def __post_init__(self):
         if self.sh_degree is not None and not 0 <= self.sh_degree <= 3:
@@ -77,11 +85,18 @@ class AnchorLayout:
                              f"got {self.sh_degree}")  # fmt: skip
         if self.num_semantics < 0:
             raise ValueError(f"num_semantics: expected >= 0, got {self.num_semantics}")
+        if self.semantics_activation not in SEMANTICS_ACTIVATIONS:
+            raise ValueError(f"semantics_activation: expected one of {SEMANTICS_ACTIVATIONS}, "
+                             f"got {self.semantics_activation!r}")  # fmt: skip
 
     xyz = slice(0, 3)
     scale = slice(3, 6)
     quat = slice(6, 10)
-    opacity = slice(10, 11)
+
+    @property
+    def opacity(self) -> slice:
+        """The opacity number (an empty slice without opacity)."""
+        return slice(10, 11 if self.has_opacity else 10)
 
     @property
     def num_sh(self) -> int:
@@ -91,7 +106,8 @@ class AnchorLayout:
     @property
     def color(self) -> slice:
         """The colour numbers (an empty slice without colour)."""
-        return slice(11, 11 + 3 * self.num_sh if self.has_color else 11)
+        start = self.opacity.stop
+        return slice(start, start + 3 * self.num_sh if self.has_color else start)
 
     @property
     def semantics(self) -> slice:
@@ -103,7 +119,9 @@ class AnchorLayout:
 
     def parts(self) -> dict[str, slice]:
         """Name -> slice, in row order (what the anchor encoder embeds one by one)."""
-        parts = {"xyz": self.xyz, "scale": self.scale, "quat": self.quat, "opacity": self.opacity}
+        parts = {"xyz": self.xyz, "scale": self.scale, "quat": self.quat}
+        if self.has_opacity:
+            parts["opacity"] = self.opacity
         if self.has_color:
             parts["color"] = self.color
         if self.num_semantics:
@@ -139,16 +157,22 @@ def decode_anchor(anchor: Tensor, layout: AnchorLayout, pc_range: Sequence[float
     s_min, s_max = scale_range
     scales = s_min + safe_sigmoid(anchor[..., layout.scale]) * (s_max - s_min)
     quats = nn.functional.normalize(anchor[..., layout.quat], dim=-1)
-    opacities = safe_sigmoid(anchor[..., layout.opacity]).squeeze(-1)
-    raw = anchor[..., layout.color]
+    if layout.has_opacity:
+        opacities = safe_sigmoid(anchor[..., layout.opacity]).squeeze(-1)
+    else:  # constant ones, no gradient: what GaussianFormer's head uses for a layout without opacity
+        opacities = anchor.new_ones(anchor.shape[:-1])
+    raw_color = anchor[..., layout.color]
     if not layout.has_color:
         colors = None
     elif layout.sh_degree is None:
-        colors = safe_sigmoid(raw)
+        colors = safe_sigmoid(raw_color)
     else:
-        coeffs = raw.unflatten(-1, (layout.num_sh, 3))
+        coeffs = raw_color.unflatten(-1, (layout.num_sh, 3))
         colors = coeffs * sh_mask(layout.sh_degree, anchor.device, anchor.dtype)[:, None]
-    semantics = nn.functional.softplus(anchor[..., layout.semantics]) if layout.num_semantics else None
+    semantics = None
+    if layout.num_semantics:
+        raw = anchor[..., layout.semantics]
+        semantics = nn.functional.softplus(raw) if layout.semantics_activation == "softplus" else raw
     return Gaussians(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors,
                      semantics=semantics)
 

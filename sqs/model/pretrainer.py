@@ -60,6 +60,7 @@ class SQSPretrainer(ImageEncoder):
             sparse_pool=cfg.sparse_pool, num_groups=cfg.num_groups, fixed_points=cfg.fixed_points,
             num_learnable_points=cfg.num_learnable_points, attn_drop=cfg.attn_drop, ffn_dims=cfg.ffn_dims,
             ffn_drop=cfg.ffn_drop, unit_xyz=cfg.unit_xyz, sampling_chunk=cfg.sampling_chunk,
+            self_encoding_proj=cfg.self_encoding_proj,
         )  # fmt: skip
 
     def forward(self, images: Tensor, intrinsics: Tensor, cam2lidar: Tensor, interactions=None) -> PretrainOutput:

@@ -16,6 +16,7 @@ BACKBONE_STRIDES = (4, 8, 16, 32)  # sqs.model.fpn.BACKBONE_STRIDES: C2..C5
 # GPU (sqs/train/memory_floor.py)
 MAX_GAUSSIANS = 1_000_000
 MAX_LAYERS = 64  # decoder layers (the papers use 2 to 6)
+SEMANTICS_ACTIVATIONS = ("softplus", "identity")  # GaussianFormer-25600's and -144000's (sqs/model/gaussians.py)
 
 
 @dataclass(frozen=True)
@@ -38,11 +39,16 @@ class ModelConfig:
         sh_degree: None for RGB colours, else 0..3 SH (the SQS fork configures 4; its rasteriser uses <= 3).
         has_color, num_semantics: colour channels on or off, and class scores per Gaussian; pre-training uses
             colour and no semantics, the occupancy model (sqs/model/occupancy_model.py) the reverse.
+        has_opacity: an opacity per Gaussian (GaussianFormer's `include_opa`: True in gs25600, False in
+            gs144000, whose Gaussians all have opacity 1).
+        semantics_activation: "softplus" (gs25600) or "identity" (gs144000) on the class scores.
         pc_range: (x_min, y_min, z_min, x_max, y_max, z_max) metres, LiDAR frame: where the means live.
         scale_range: (s_min, s_max) metres for the Gaussians' scales (GaussianFormer: 0.08-0.64).
     Decoder:
         num_layers: L (paper: 2; GaussianFormer: 4).
         self_encoding_first_layer: GaussianFormer skips the sparse conv in the first layer (queries are zero).
+        self_encoding_proj: a Linear after the sparse conv (GaussianFormer's `use_out_proj`: gs25600 True,
+            gs144000 False).
         voxel_size, conv_kernel: the self-encoding's voxels (0.5 m) and kernel (5).
         sparse_pool: how Gaussians sharing a voxel feed the sparse conv: "first" (GaussianFormer-like) or "mean".
         num_groups, fixed_points, num_learnable_points, attn_drop: the deformable attention (4, 7, 2, 0.15).
@@ -67,10 +73,13 @@ class ModelConfig:
     sh_degree: Annotated[int, Range(ge=0, le=3)] | None = 3
     has_color: bool = True
     num_semantics: Annotated[int, NON_NEGATIVE] = 0
+    has_opacity: bool = True
+    semantics_activation: Annotated[str, OneOf(SEMANTICS_ACTIVATIONS)] = "softplus"
     pc_range: Annotated[tuple[float, ...], BOX] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
     scale_range: Annotated[tuple[float, float], POSITIVE, INCREASING] = (0.08, 0.64)
     num_layers: Annotated[int, Range(gt=0, le=MAX_LAYERS)] = 2
     self_encoding_first_layer: bool = False
+    self_encoding_proj: bool = True
     voxel_size: Annotated[float, POSITIVE] = 0.5
     conv_kernel: Annotated[int, POSITIVE] = 5
     sparse_pool: Annotated[str, OneOf(("first", "mean"))] = "first"
@@ -100,7 +109,8 @@ class ModelConfig:
         """The anchors' AnchorLayout (sqs/model/gaussians.py)."""
         from sqs.model.gaussians import AnchorLayout
 
-        return AnchorLayout(self.sh_degree, self.num_semantics, self.has_color)
+        return AnchorLayout(self.sh_degree, self.num_semantics, self.has_color, self.has_opacity,
+                            self.semantics_activation)  # fmt: skip
 
 
 # The paper's image encoder: FCOS3D's ResNet-101-DCN (caffe style, DCNv2 in stages 3 and 4), its BatchNorm and

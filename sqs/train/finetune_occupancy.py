@@ -8,8 +8,9 @@ sqs. "Starts as in scratch" is `backbone_weights` (a checkpoint declared by form
 FCOS3D R101-DCN GaussianFormer starts from; sqs/model/backbone_weights.py) or random init ("random", or "" outside
 the paper presets), for every mode that does not load the pre-trained one. A step resizes the images to
 `input_size`, runs the occupancy model
-(sqs/model/occupancy_model.py) and its loss (sqs/train/occupancy_loss.py: CE + Lovász); each logged step also
-gives the batch's IoU and mIoU of present classes. The `paper` preset is GaussianFormer's training recipe
+(sqs/model/occupancy_model.py) and its loss (sqs/train/occupancy_loss.py: CE + Lovász, on the last decoder layer
+or, with `loss.all_layers`, the mean over every layer's); each logged step also gives the batch's IoU and mIoU of
+present classes (the last layer's). The `paper` preset is GaussianFormer's training recipe
 (docs/reference-model.md §2.11): AdamW 2e-4, weight decay 0.01, backbone x 0.1, 500 warm-up steps, cosine to
 0.1 x, clip 35, 20 epochs, random flip, GaussianFormer's per-camera photometric distortion
 (sqs/train/photometric.py; docs/reference-model.md §2.12 says which flip and why).
@@ -35,7 +36,7 @@ from sqs.model.pretrainer_config import ModelConfig
 from sqs.train.finetune_occupancy_config import OccupancyFinetuneConfig
 from sqs.train.loop import Head, read_export_config, read_output
 from sqs.train.modes import check_mode, loads_backbone, uses_queries
-from sqs.train.occupancy_loss import occupancy_loss
+from sqs.train.occupancy_loss import occupancy_loss, occupancy_loss_over_layers
 from sqs.train.photometric import distort_cameras
 from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.samples import TrainingSamples
@@ -86,7 +87,7 @@ class Occupancy(Head):
             interaction = dataclasses.replace(interaction, gaussian_dims=export_meta["feature_dims"],
                                               param_dims=export_meta["param_dims"],
                                               pc_range=tuple(export_meta["pc_range"]))  # fmt: skip
-        return OccupancyConfig(net=cfg.model, interaction=interaction)
+        return OccupancyConfig(net=cfg.model, interaction=interaction, empty_gaussian=cfg.empty_gaussian)
 
     def build(self, cfg: OccupancyFinetuneConfig, export_dir: str | Path | None) -> tuple[OccupancyModel, dict]:
         """The occupancy model of `cfg.mode`, its backbone loaded as the mode says (module docstring)."""
@@ -105,7 +106,9 @@ class Occupancy(Head):
         return OccupancyModel(OccupancyConfig(net=ModelConfig(**as_tuples(config["net"])),
                                               interaction=InteractionConfig(**as_tuples(config["interaction"])),
                                               empty_scalar_init=config["empty_scalar_init"],
-                                              pairs_per_chunk=config["pairs_per_chunk"]))  # fmt: skip
+                                              pairs_per_chunk=config["pairs_per_chunk"],
+                                              # configurations written before the field had the empty Gaussian
+                                              empty_gaussian=config.get("empty_gaussian", True)))  # fmt: skip
 
     def samples(self, cfg, dataset: ShardDataset, positions: list[int], export_dir, model) -> OccupancySamples:
         exported = ExportedQueries(export_dir) if export_dir and model.placement else None
@@ -114,8 +117,11 @@ class Occupancy(Head):
     def losses(self, cfg: OccupancyFinetuneConfig, model):
         def step(model, batch: dict):
             images, intrinsics = network_inputs(batch["images"], batch["intrinsics"], cfg.input_size)
-            out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"))
-            return occupancy_loss(out.logits, batch["occupancy"], cfg.loss), out
+            if not cfg.loss.all_layers:
+                out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"))
+                return occupancy_loss(out.logits, batch["occupancy"], cfg.loss), out
+            out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"), all_layers=True)
+            return occupancy_loss_over_layers(out.layer_logits, batch["occupancy"], cfg.loss), out
 
         return step
 

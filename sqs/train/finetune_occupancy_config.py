@@ -17,8 +17,10 @@ from sqs.train.photometric_config import PhotometricConfig
 from sqs.train.recipe import (FCOS3D_WEIGHTS, PAPER_BACKBONE_LR_MULT, PAPER_BATCH, PAPER_LR,
                               TORCHVISION_WEIGHTS, Recipe, lr_for_batch)
 
-# The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net).
+# The occupancy Gaussians' layout: class scores, no colour (OccupancyConfig.gaussian_net); without the head's
+# empty Gaussian the scores include the empty class (gs144000's 18).
 LAYOUT = {"has_color": False, "num_semantics": 16, "sh_degree": None}  # 16: NUM_SEMANTIC_CLASSES
+LAYOUT_NO_EMPTY = dict(LAYOUT, num_semantics=18)  # 18: NUM_DIRECT_SEMANTICS (sqs/model/occupancy_model.py)
 
 
 @dataclass(frozen=True)
@@ -27,10 +29,13 @@ class OccupancyFinetuneConfig(Recipe):
 
     mode: scratch | backbone | queries | sqs (sqs/train/modes.py); "" in a pipeline = the branch's variant label.
     model: the Gaussian network (a ModelConfig; a table sets some fields over the preset's); depth, embed_dims
-        and fpn_strides must match the pre-training's when the backbone is loaded; its layout fields are LAYOUT.
+        and fpn_strides must match the pre-training's when the backbone is loaded; its layout fields are LAYOUT
+        (LAYOUT_NO_EMPTY without the empty Gaussian).
+    empty_gaussian: the head's learnt empty Gaussian (GaussianFormer's `with_empty`: True in gs25600; False in
+        gs144000, whose Gaussians score the empty class themselves).
     interaction: the query interaction (k, num_heads, dropout, layers, knn_chunk); `enabled` and the widths
         follow the mode and the export.
-    loss: OccupancyLossConfig (ce_weight, lovasz_weight, class_weighted).
+    loss: OccupancyLossConfig (ce_weight, lovasz_weight, class_weighted, all_layers).
     input_size: (H, W) the images are resized to before the network.
     photometric: GaussianFormer's per-camera colour distortion (a PhotometricConfig, sqs/train/photometric.py),
         seeded by (seed, epoch, sample, camera); on in the paper presets, off in the demo.
@@ -39,6 +44,7 @@ class OccupancyFinetuneConfig(Recipe):
     preset: str = "demo"
     mode: str = ""
     model: ModelConfig | None = None
+    empty_gaussian: bool | None = None
     interaction: InteractionConfig | None = None
     loss: OccupancyLossConfig | None = None
     input_size: Annotated[tuple[int, int], IMAGE_SIDE] | None = None
@@ -47,9 +53,11 @@ class OccupancyFinetuneConfig(Recipe):
     def __post_init__(self):
         resolve_preset(self, "finetune_occupancy", nested=("model", "interaction", "loss", "photometric"))
         check_mode(self.mode, "finetune_occupancy")
-        wrong = [k for k, v in LAYOUT.items() if getattr(self.model, k) != v]
+        layout = LAYOUT if self.empty_gaussian else LAYOUT_NO_EMPTY
+        wrong = [k for k, v in layout.items() if getattr(self.model, k) != v]
         if wrong:
-            raise ValueError(f"finetune_occupancy.model: {wrong} are fixed by the occupancy layout ({LAYOUT})")
+            raise ValueError(f"finetune_occupancy.model: {wrong} are fixed by the occupancy layout ({layout}, "
+                             f"empty_gaussian = {self.empty_gaussian})")  # fmt: skip
         self.check_recipe("finetune_occupancy")
         check_step_floor("finetune_occupancy", self.model, self.input_size)
 
@@ -66,6 +74,7 @@ _PAPER = dict(
     clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT,
     backbone_weights="", **FCOS3D_WEIGHTS, checkpoint_every=2000, log_every=10, seed=0, flip_prob=0.5,
     loader_workers=2, fail_at_step=0, skip_nonfinite=0, precision="fp32", interaction=InteractionConfig(),
+    empty_gaussian=True,
     autocast_scope="model", loss_scale="dynamic",
     loss=OccupancyLossConfig(),
     input_size=(864, 1600), photometric=PhotometricConfig(enabled=True),
@@ -79,16 +88,18 @@ PRESETS.update({
     # backward, over a 24 GB GPU; with them 13 GiB (bench/memory.py, docs/scale.md).
     "paper": OccupancyFinetuneConfig(preset="paper", model=ModelConfig(num_layers=4, **PAPER_BACKBONE, **LAYOUT,
                                                                        **MEMORY_SAVERS), **_PAPER),
-    # Table 1's baseline row (29.83 IoU / 19.10 mIoU): GaussianFormer with 144,000 Gaussians
-    # (config/nuscenes_gs144000.py): scales 0.08-0.32 m, steps of at most (2, 2, 0.5) m; the same recipe.
-    # Departures (this model's head is gs25600's): an opacity per Gaussian and the learnt empty Gaussian
-    # (gs144000 has neither and predicts the empty class), softplus class scores (gs144000: identity), the
-    # self-encoding's output projection (gs144000: none) and last-layer supervision (gs144000: every layer).
+    # Table 1's baseline row (29.83 IoU / 19.10 mIoU): GaussianFormer with 144,000 Gaussians, as
+    # config/nuscenes_gs144000.py builds it (docs/reference-model.md §2.13): scales 0.08-0.32 m, steps of at most
+    # (2, 2, 0.5) m, no opacity (`include_opa=False`), no empty Gaussian (`with_empty=False`: 18 class scores,
+    # empty and GaussianFormer's noise channel among them), identity-activated scores, the sparse conv without
+    # its output projection, the loss on every decoder layer (`apply_loss_type='all'`, the layers' mean); the
+    # same backbone and recipe.
     "paper_gs144000": OccupancyFinetuneConfig(
-        preset="paper_gs144000", model=ModelConfig(num_layers=4, num_gaussians=144_000, scale_range=(0.08, 0.32),
-                                                   unit_xyz=(2.0, 2.0, 0.5), **PAPER_BACKBONE, **LAYOUT,
-                                                   **MEMORY_SAVERS),
-        **_PAPER),
+        preset="paper_gs144000",
+        model=ModelConfig(num_layers=4, num_gaussians=144_000, scale_range=(0.08, 0.32), unit_xyz=(2.0, 2.0, 0.5),
+                          has_opacity=False, semantics_activation="identity", self_encoding_proj=False,
+                          **PAPER_BACKBONE, **LAYOUT_NO_EMPTY, **MEMORY_SAVERS),
+        **dict(_PAPER, empty_gaussian=False, loss=OccupancyLossConfig(all_layers=True))),
     # Minutes on 2 CPU cores: the demo network with 1,000 Gaussians of 0.08-1.0 m on 128 x 352 inputs, 300 steps
     # of 1 sample with a short warm-up, at the paper's optimiser: its peak LR scaled to the batch of 1 (2.5e-5)
     # and the backbone at 0.1 x, in every mode, scratch included (issue 27: the former 5e-3 at backbone x 1 moved
@@ -101,6 +112,7 @@ PRESETS.update({
         clip_grad_norm=35.0, backbone_lr_mult=PAPER_BACKBONE_LR_MULT, backbone_weights="", **TORCHVISION_WEIGHTS,
         checkpoint_every=100, log_every=1,
         seed=0, flip_prob=0.5, loader_workers=0, fail_at_step=0, skip_nonfinite=0, precision="fp32", model=_DEMO_NET,
+        empty_gaussian=True,
         autocast_scope="model", loss_scale="dynamic",
         interaction=InteractionConfig(gaussian_dims=64, param_dims=14),
         loss=OccupancyLossConfig(), input_size=(128, 352), photometric=PhotometricConfig(enabled=False),

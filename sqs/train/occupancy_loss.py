@@ -15,8 +15,14 @@ this project's labels:
 
 Class weights are GaussianFormer's `manual_class_weight`, listed in its label order, normalised as it does
 (18 · w / Σw over all 18 entries, the unused noise weight included, so loss values match its), then moved to
-our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of class c for c = 1..16.
+our channels: weight[0] = its empty weight (0.5), weight[c] = its weight of class c for c = 1..16, and, for an
+18-channel head (no empty Gaussian, gs144000), weight[17] = its noise weight (never a target, so never used).
 `nn.CrossEntropyLoss(weight=...)` divides by the summed weights of the counted voxels, and so does this.
+Every channel, the noise channel of an 18-channel head included, is in both softmaxes, as in GaussianFormer.
+
+Layers. GaussianFormer-25600 supervises the last layer only (`apply_loss_type='random_1'`); gs144000 every layer
+(`'all'`), and its `OccupancyLoss` returns the plain mean over the layers of each layer's 10 CE + Lovász
+(`tot_loss / len(pred_occ)`): `occupancy_loss_over_layers`, with `OccupancyLossConfig.all_layers`.
 """
 
 from __future__ import annotations
@@ -33,11 +39,15 @@ GAUSSIANFORMER_CLASS_WEIGHTS = (1.0155, 1.0690, 1.3001, 1.0725, 0.9464, 1.1009, 
                                 1.0060, 0.8571, 1.0392, 0.9087, 0.8936, 0.8549, 0.8528, 0.5)  # fmt: skip
 
 
-def class_weights() -> Tensor:
-    """(17,) CE weights in the shard's label order (0 empty, 1..16 classes), GaussianFormer's normalisation."""
+def class_weights(channels: int = 17) -> Tensor:
+    """(channels,) CE weights in the shard's label order (0 empty, 1..16 classes, and 17 GaussianFormer's noise
+    channel when `channels` = 18), GaussianFormer's normalisation."""
+    if channels not in (17, 18):
+        raise ValueError(f"class weights: expected 17 channels (0 empty + 16 classes) or 18 (+ the noise channel), "
+                         f"got {channels}")  # fmt: skip
     w = torch.tensor(GAUSSIANFORMER_CLASS_WEIGHTS, dtype=torch.float64)
     w = len(w) * w / w.sum()
-    return torch.cat([w[17:], w[1:17]]).float()
+    return torch.cat([w[17:], w[1:17], w[:channels - 17]]).float()
 
 
 def lovasz_grad(gt_sorted: Tensor) -> Tensor:
@@ -133,10 +143,7 @@ def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = Oc
                          f"and (B, X, Y, Z)")  # fmt: skip
     flat_logits = logits.reshape(-1, logits.shape[-1])
     flat_labels = labels.reshape(-1).long()
-    weight = class_weights().to(logits.device, logits.dtype) if cfg.class_weighted else None
-    if weight is not None and weight.numel() != flat_logits.shape[1]:
-        raise ValueError(f"logits have {flat_logits.shape[1]} channels; the class weights cover {weight.numel()} "
-                         f"(0 empty + 16 classes)")  # fmt: skip
+    weight = class_weights(flat_logits.shape[1]).to(logits.device, logits.dtype) if cfg.class_weighted else None
     # Softmax only where Lovász looks (non-empty, non-noise voxels, a few percent of the grid): same value.
     rows = _kept(flat_labels, (EMPTY, NOISE)).nonzero().squeeze(1)
     if (flat_labels != NOISE).any():
@@ -145,3 +152,18 @@ def occupancy_loss(logits: Tensor, labels: Tensor, cfg: OccupancyLossConfig = Oc
         ce, kept_logits = flat_logits.sum() * 0.0, flat_logits[rows]
     lovasz = lovasz_softmax(kept_logits.softmax(-1), flat_labels[rows])
     return {"loss": cfg.ce_weight * ce + cfg.lovasz_weight * lovasz, "ce": ce, "lovasz": lovasz}
+
+
+def occupancy_loss_over_layers(layer_logits: list[Tensor], labels: Tensor,
+                               cfg: OccupancyLossConfig = OccupancyLossConfig()) -> dict:  # fmt: skip
+    """GaussianFormer's loss on several decoder layers: each term the plain mean over the layers.
+
+    layer_logits: L tensors (B, X, Y, Z, C), first layer to last; labels (B, X, Y, Z) as in `occupancy_loss`.
+    Returns {"loss", "ce", "lovasz"} averaged over the L layers (so "loss" is still ce_weight · ce + lovasz_weight ·
+    lovasz), and "loss_last", the last layer's loss (the one a last-layer run reports, for comparison).
+    """
+    if not layer_logits:
+        raise ValueError("occupancy_loss_over_layers: expected the logits of at least one layer, got none")
+    per_layer = [occupancy_loss(logits, labels, cfg) for logits in layer_logits]
+    mean = {k: sum(terms[k] for terms in per_layer) / len(per_layer) for k in ("loss", "ce", "lovasz")}
+    return dict(mean, loss_last=per_layer[-1]["loss"].detach())
