@@ -32,7 +32,7 @@ REDUCED = [
     "finetune_detection.train.cpus_per_worker=0.5",
     "evaluate_detection.resources.num_cpus=0.5",
 ]  # fmt: skip
-SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results",
+SECTIONS = ["## Stage graph", "## Stages", "## Pre-training", "### Render previews", "## Results", "## Floors",
             "## Fine-tuning curves", "## Per-class occupancy IoU", "## Data efficiency"]
 
 
@@ -61,6 +61,9 @@ def test_reduced_demo_runs_end_to_end_and_its_report_has_every_section(ray_sessi
     results = md.split("## Results")[1].split("## Per-class")[0]
     assert "| scratch | scratch | - | 100 % | 0 |" in results and "| sqs | sqs | both, 2 steps | 100 % | 0 |" in results
     assert all(h in results for h in ("IoU", "mIoU", "NDS", "mAP", "ΔmIoU", "ΔNDS"))
+    floors = md.split("## Floors")[1].split("## Fine-tuning curves")[0]
+    assert "### Occupancy against its floors" in floors and "### Detection against its floors" in floors
+    assert floors.count("| 0.00 / 0.00 |") >= 2  # predicting nothing: NDS and mAP 0, in both detection rows
     per_class = md.split("## Per-class occupancy IoU")[1].split("## Data efficiency")[0]
     assert "| car |" in per_class and "`evaluate_occupancy[sqs]`" in per_class
     assert "Absent: this pipeline ran only 100 % of the labels" in md

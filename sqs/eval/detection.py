@@ -173,6 +173,16 @@ def load_ground_truth(dataset_root: str | Path, split: str | None = None, tokens
     split: keep that split's samples; tokens: keep these samples (in this order); annotations: box token ->
     (attribute, num_radar_pts) (`read_annotation_extras`), else attributes are '' and radar counts 0.
     """
+    gt = GroundTruth({}, {}, {})
+    for row, lidar2ego, ego2global in rows_with_poses(dataset_root, split, tokens):
+        gt.ego_translation[row["token"]] = ego2global[:3, 3].astype(np.float64)
+        gt.boxes[row["token"]], gt.bike_racks[row["token"]] = _row_boxes(row, lidar2ego, ego2global, annotations)
+    return gt
+
+
+def rows_with_poses(dataset_root: str | Path, split: str | None = None, tokens: Iterable[str] | None = None):
+    """Yield (samples.parquet row, lidar2ego (4, 4), ego2global (4, 4)) of an ingest output's samples: `split`'s
+    (None: all), or the samples `tokens` names, in that order. The rows' boxes are in the LiDAR frame."""
     import pyarrow.parquet as pq
     import zarr
 
@@ -188,15 +198,11 @@ def load_ground_truth(dataset_root: str | Path, split: str | None = None, tokens
             raise ValueError(f"{root}/samples.parquet: no samples {lost[:3]} ({len(lost)} missing)")
         rows = [by_token[t] for t in wanted]
     groups: dict[str, zarr.Group] = {}
-    gt = GroundTruth({}, {}, {})
     for row in rows:
         if row["shard"] not in groups:
             groups[row["shard"]] = zarr.open_group(str(root / "shards" / row["shard"]), mode="r")
         g = groups[row["shard"]]
-        lidar2ego, ego2global = np.asarray(g["lidar2ego"][row["row"]]), np.asarray(g["ego2global"][row["row"]])
-        gt.ego_translation[row["token"]] = ego2global[:3, 3].astype(np.float64)
-        gt.boxes[row["token"]], gt.bike_racks[row["token"]] = _row_boxes(row, lidar2ego, ego2global, annotations)
-    return gt
+        yield row, np.asarray(g["lidar2ego"][row["row"]]), np.asarray(g["ego2global"][row["row"]])
 
 
 def _row_boxes(row: dict, lidar2ego, ego2global, annotations) -> tuple[Boxes, list]:

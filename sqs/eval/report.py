@@ -74,6 +74,7 @@ def write_report(inputs: dict, store, run_id: str, out: Path, title: str = "", p
     blocks += stages_section(manifests, events, run_id)
     blocks += pretrain_section(pretrains, store, out, previews)
     blocks += results_section(occupancy, detection)
+    blocks += floors_section(occupancy, detection)
     blocks += finetune_section({"occupancy": occupancy, "detection": detection}, store, out)
     blocks += per_class_section(occupancy)
     blocks += data_efficiency_section(occupancy, out)
@@ -336,6 +337,42 @@ def results_section(occupancy: list[Row], detection: list[Row]) -> list:
         text += " Absent: " + "; ".join(notes) + "."
     blocks.append(("p", text))
     return blocks
+
+
+def floors_section(occupancy: list[Row], detection: list[Row]) -> list:
+    """Each evaluated branch beside what predictors that never look at the cameras score on the same samples
+    (the evaluations' `floors`: sqs/eval/occupancy_floors.py, sqs/eval/detection_floors.py), fitted on the
+    labelled samples of that branch's fine-tuning."""
+    blocks = []
+    occ = [r for r in occupancy if r.metrics.get("floors")]
+    if occ:
+        rows = []
+        for r in occ:
+            prior, ground = r.metrics["floors"]["frequency_prior"], r.metrics["floors"]["ground_only"]
+            rows.append([r.label, str(r.seed), _pair(r.metrics, "iou", "miou_present"),
+                         _pair(prior, "iou", "miou_present"), _pair(ground, "iou", "miou_present")])
+        blocks += [("h3", "Occupancy against its floors"),
+                   ("table", ["branch", "seed", "model IoU / mIoU-present (%)", "frequency prior",
+                              "ground only"], rows)]  # fmt: skip
+    det = [r for r in detection if r.metrics.get("floors")]
+    if det:
+        rows = []
+        for r in det:
+            nothing, mean = r.metrics["floors"]["nothing"], r.metrics["floors"]["class_mean"]
+            rows.append([r.label, str(r.seed), _pair(r.metrics, "NDS", "mAP", 100), _pair(nothing, "NDS", "mAP", 100),
+                         _pair(mean, "NDS", "mAP", 100)])  # fmt: skip
+        blocks += [("h3", "Detection against its floors"),
+                   ("table", ["branch", "seed", "model NDS / mAP (%)", "predicting nothing", "class-mean boxes"],
+                    rows)]  # fmt: skip
+    if blocks:
+        blocks = [("h2", "Floors")] + blocks + [("p", "A model that does not clear its floors has learnt where "
+                                                      "things usually are, not what the cameras show.")]
+    return blocks
+
+
+def _pair(metrics: dict, a: str, b: str, scale: float = 1.0) -> str:
+    value = lambda k: None if metrics.get(k) is None else scale * metrics[k]  # noqa: E731
+    return f"{_num(value(a), 2)} / {_num(value(b), 2)}"
 
 
 def finetune_section(tasks: dict, store, out: Path) -> list:

@@ -284,15 +284,21 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Da
     Inputs: the ingest and finetune_detection stages, the export stage when the model uses the query interaction,
     and (for synthetic data) the synth stage: ground-truth attributes and radar counts come from the nuScenes
     tables (the synth output, or a nuscenes card's root); without tables AAE cannot be measured.
+
+    `floors` holds what detectors that never look at the cameras score on the same samples
+    (sqs.eval.detection_floors): predicting nothing, and each class's mean box over the samples whose labels the
+    fine-tuning saw (its labelled_samples.json).
     """
     import json
 
     import torch
 
     from sqs.eval.detection import evaluate, load_ground_truth, read_annotation_extras, to_jsonable, write_csv
+    from sqs.eval.detection_floors import floors as detection_floors
     from sqs.eval.nuscenes_json import write_results
     from sqs.infer.predict_detection import predict
     from sqs.train.finetune_detection import load_trained
+    from sqs.train.labels import SUBSET
 
     model, config = load_trained(finetune_detection.dir())
     data = ingest.root()
@@ -307,10 +313,18 @@ def evaluate_detection(ctx: StageContext, p: EvaluateDetectionParams, ingest: Da
     gt = load_ground_truth(data, tokens=list(results), annotations=read_annotation_extras(*tables) if tables else None)
     metrics = evaluate(results, gt)
     (ctx.out / "metrics.json").write_text(json.dumps(to_jsonable(metrics), indent=2))
+    labelled = finetune_detection.dir() / SUBSET
+    if not labelled.is_file():
+        raise FileNotFoundError(f"stage {ctx.node.id}: {labelled} is missing; the class-mean floor is counted over "
+                                f"the samples it lists (rerun the finetune_detection stage to write it)")
+    floors = detection_floors(data, json.loads(labelled.read_text())["tokens"], gt)
+    ctx.log.info("evaluate_detection: floors: nothing NDS %.4f; class-mean boxes NDS %.4f, mAP %.4f",
+                 floors["nothing"]["NDS"], floors["class_mean"]["NDS"], floors["class_mean"]["mAP"])
     write_csv(ctx.out / "per_class.csv", metrics)
     summary = {k: metrics[k] for k in ("NDS", "mAP", "mATE", "mASE", "mAOE", "mAVE", "mAAE", "mAP_present")}
     summary.update({f"AP_{name}": c["mAP"] for name, c in metrics["per_class"].items()})
-    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["mode"] or "scratch")
+    summary.update(samples=metrics["num_samples"], split=split, variant=config["finetune"]["mode"] or "scratch",
+                   floors=floors)
     ctx.log.info("evaluate_detection: NDS %.4f, mAP %.4f over %d samples", metrics["NDS"], metrics["mAP"],
                  len(results))
     return to_jsonable(summary)
