@@ -333,6 +333,16 @@ def test_an_absent_class_scores_100_even_where_predicted_as_gaussianformer_count
     assert "truck" in result["absent"] and "car" not in result["absent"] and len(result["absent"]) == 15
 
 
+def test_a_noise_channel_prediction_is_occupied_and_of_no_class():
+    # gs144000's 18th channel (17): GaussianFormer's MeanIoU counts it occupied (not empty) and as no class.
+    # gt car car empty empty; pred 17 car 17 empty -> occupied TP 2, FP 1, FN 0: IoU 2/3; car TP 1, gt 2, pred 1.
+    metric = OccupancyMetric()
+    metric.update(np.array([17, 4, 17, 0]), np.array([4, 4, 0, 0]))
+    result = metric.compute()
+    assert result["iou"] == pytest.approx(100 * 2 / 3)
+    assert result["per_class"]["car"] == pytest.approx(50.0)
+
+
 # -- the model ----------------------------------------------------------------------------------------------------
 
 

@@ -12,7 +12,8 @@ whole evaluation set (not averaged per sample), on the voxels whose ground truth
 - geometric IoU: the same with "occupied" = label != 0 on both sides (GaussianFormer's `total_*[-1]`,
   SurroundOcc's class-0 row); 1 when neither side has an occupied voxel (GaussianFormer would give NaN).
 Both are reported in percent, as in the papers' tables. Predictions are class indices in the same labels
-(the argmax of the head's channels, channel c = label c).
+(the argmax of the head's channels, channel c = label c); a prediction of 17 (the noise channel of a model
+without the empty Gaussian, paper_gs144000) is occupied and of no class.
 """
 
 from __future__ import annotations
@@ -46,13 +47,15 @@ class OccupancyMetric:
         self.samples += 1
         keep = target != NOISE
         p, t = pred[keep].astype(np.int64), target[keep].astype(np.int64)
-        # Confusion counts in one pass: bincount over (gt, pred) pairs of the 17 labels.
-        p = np.where((p >= 0) & (p < 17), p, 0)
-        hist = np.bincount(t * 17 + p, minlength=17 * 17).reshape(17, 17)
-        diag = np.diag(hist)
+        # Confusion counts in one pass: bincount over (gt, pred) pairs, gt in the 17 labels, pred in 18 columns:
+        # a prediction above 16 (GaussianFormer-144000's noise channel, 17) is occupied but of no class, as in
+        # GaussianFormer's MeanIoU, where only the empty label counts as free.
+        p = np.where(p > 16, 17, np.maximum(p, 0))
+        hist = np.bincount(t * 18 + p, minlength=17 * 18).reshape(17, 18)
+        diag = np.diag(hist[:, :17])
         self.tp[1:] += diag[1:]
         self.gt[1:] += hist.sum(1)[1:]
-        self.pred[1:] += hist.sum(0)[1:]
+        self.pred[1:] += hist.sum(0)[1:17]
         self.tp[0] += hist[1:, 1:].sum()
         self.gt[0] += hist[1:].sum()
         self.pred[0] += hist[:, 1:].sum()
