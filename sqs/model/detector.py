@@ -47,7 +47,7 @@ from sqs.model.detector_config import DetectorConfig
 from sqs.model.grid_mask import GridMask
 from sqs.model.image_encoder import ImageEncoder
 from sqs.model.interaction import PretrainedQueries, QueryInteractions
-from sqs.model.sparsebev import SparseBEVLayer
+from sqs.model.sparsebev import SparseBEVLayer, feature_table
 
 
 @dataclass
@@ -142,11 +142,14 @@ class SparseBEVDetector(ImageEncoder):
             boxes, queries = torch.cat([dn_boxes, boxes], 1), torch.cat([dn_queries, queries], 1)
         if pretrained is not None:
             pretrained = pretrained.to(boxes.device, dtype)
+        # The channels-last table every layer and frame samples from, built once: autograd saves one copy of the
+        # feature maps for backward, not one per layer and frame (sparsebev.feature_table).
+        table = feature_table(feature_maps, cfg.num_groups)
         logits_all, boxes_all = [], []
         for step in range(cfg.num_layers):
             here = self.interactions.at(step, pretrained)
             queries, logits, refined = self.layer(step)(queries, boxes, feature_maps, lidar2img, image_hw, blocked,
-                                                        here, time_diff)  # fmt: skip
+                                                        here, time_diff, table)  # fmt: skip
             logits_all.append(logits)
             boxes_all.append(to_metric_code(refined, cfg.pc_range))
             boxes = refined.detach()

@@ -6,7 +6,8 @@ An anchor is one row of raw numbers, laid out as in GaussianFormer's lifter with
     [ xyz 3 | scale 3 | quat 4 (w, x, y, z) | opacity 1 | colour | semantics ]
 
 opacity is present unless `has_opacity=False` (GaussianFormer-144000's `include_opa=False`: every Gaussian is
-then decoded with opacity 1, what its head substitutes for the missing column). colour (present unless `has_color=False`) is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic
+then decoded with opacity 1, what its head substitutes for the missing column). colour (present unless
+`has_color=False`) is 3 numbers (RGB, `sh_degree=None`) or (deg + 1)² x 3 spherical-harmonic
 coefficients, coefficient-major (coefficient 0's RGB, then coefficient 1's, ...: the renderer's (..., K, 3) order;
 the SQS fork stores them channel-major). Decoding (`decode_anchor`):
 - means = pc_min + sigmoid(xyz) * (pc_max - pc_min), metres in the LiDAR frame;

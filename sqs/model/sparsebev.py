@@ -38,7 +38,8 @@ Departures, all deliberate:
   bilinear padding gives nearly zeros);
 - feature maps are sampled as this project's deformable aggregation does (align_corners=False, level of stride s
   sampled at (u / s, v / s)), where SparseBEV stretches normalised image coordinates over each level with
-  align_corners=True; the bilinear taps of every level are read by one embedding bag (`sample_one_view`), and
+  align_corners=True; the bilinear taps of every level and frame are read by one embedding bag
+  (`sample_one_view`) from one channels-last table the detector builds once per forward (`feature_table`), and
   the attention is written out over nn.MultiheadAttention's parameters (`ScaleAdaptiveSelfAttention`), both
   equal to the grid_sample / nn.MultiheadAttention formulation (tests/test_detector_equivalence.py);
 - no gradient checkpointing and no CUDA sampling kernel.
@@ -124,39 +125,58 @@ def sample_points(box_code: Tensor, offsets: Tensor) -> Tensor:
 
 
 def sample_one_view(feature_maps: Sequence[Tensor], strides: Sequence[int], points: Tensor, lidar2img: Tensor,
-                    image_hw: Sequence[int], level_weights: Tensor, num_groups: int) -> Tensor:  # fmt: skip
+                    image_hw: Sequence[int], level_weights: Tensor, num_groups: int,
+                    table: Tensor | None = None) -> Tensor:  # fmt: skip
     """Bilinear features of each point in the first camera that sees it, weighted over the levels.
 
     feature_maps: L x (B, N, D, H_l, W_l); strides: L pixel strides; points (B, Q, G, P, 3) metres;
     lidar2img (B, N, 3, 4); image_hw (H, W); level_weights (B, Q, G, P, L) (zero where no camera sees a point is
-    applied here). Group g reads channels [g D/G, (g+1) D/G). Returns (B, Q, G, P, D/G).
+    applied here); table: `feature_table(feature_maps, num_groups)` when the caller built it (the detector builds
+    it once per forward for every layer), None to build it here. Group g reads channels [g D/G, (g+1) D/G).
+    Returns (B, Q, G, P, D/G).
 
-    One weighted gather (`WeightedGather`, an embedding bag) reads every point's 4 bilinear neighbours on every level from a channels-last table of
-    all the levels whose rows are (level, b, camera, pixel, group) with D/G channels, the level weights folded
-    into the neighbours' weights: no per-level dense volume or sample. grid_sample's rule (align_corners=False,
-    zeros outside): level pixel (i, j) of stride s has its centre at image pixel ((j + 0.5) s, (i + 0.5) s).
+    One weighted gather (`WeightedGather`, an embedding bag) reads every point's 4 bilinear neighbours on every
+    level from a channels-last table of all the levels (`feature_table`), the level weights folded into the
+    neighbours' weights (`view_taps`): no per-level dense volume or sample.
     """
     b, q, g, p, _ = points.shape
-    n = lidar2img.shape[1]
+    if table is None:
+        table = feature_table(feature_maps, num_groups)
+    level_hw = [tuple(f.shape[-2:]) for f in feature_maps]
+    rows, weights = view_taps(level_hw, strides, points, lidar2img, image_hw, level_weights, lidar2img.shape[1])
+    return WeightedGather.apply(table, rows, weights.to(table.dtype)).view(b, q, g, p, -1)
+
+
+def view_taps(level_hw: Sequence[tuple[int, int]], strides: Sequence[int], points: Tensor, lidar2img: Tensor,
+              image_hw: Sequence[int], level_weights: Tensor, table_cameras: int,
+              first_camera: int = 0) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """The rows of a `feature_table` and their weights that `sample_one_view` sums, for a table over
+    `table_cameras` cameras per sample of which lidar2img's N are cameras first_camera .. first_camera + N - 1
+    (one frame's cameras inside a table of all T frames: table_cameras = T N, first_camera = t N).
+
+    level_hw: L x (H_l, W_l); points (B, Q, G, P, 3) metres; lidar2img (B, N, 3, 4); level_weights (B, Q, G, P, L).
+    Returns rows (B Q G P, 4 L) int64 and weights (B Q G P, 4 L): each point's 4 bilinear neighbours on every level
+    in the first camera that sees it, weighted by its level weight (all zero where no camera sees it).
+    grid_sample's rule (align_corners=False, zeros outside): level pixel (i, j) of stride s has its centre at
+    image pixel ((j + 0.5) s, (i + 0.5) s).
+    """
+    b, q, g, p, _ = points.shape
     uv, valid = project(points.reshape(b, q, g * p, 3), lidar2img, image_hw)  # (B, N, Q, GP, 2), (B, N, Q, GP)
     view = valid.to(torch.uint8).argmax(dim=1)  # (B, Q, GP): the first camera that sees the point (0 if none)
     seen = valid.any(dim=1)
     uv = uv.gather(1, view[:, None, :, :, None].expand(b, 1, q, g * p, 2))[:, 0]  # (B, Q, GP, 2)
-    table = feature_table(feature_maps, num_groups)
     weights = level_weights * seen.reshape(b, q, g, p, 1).to(level_weights.dtype)
     u, v = uv.reshape(-1, 2).unbind(-1)  # (B Q G P,) pixels, float32 under autocast too
-    camera = (torch.arange(b, device=view.device)[:, None, None] * n + view).reshape(-1)  # (B Q G P,) b N + n
+    batch = torch.arange(b, device=view.device)[:, None, None] * table_cameras
+    camera = (batch + first_camera + view).reshape(-1)  # (B Q G P,) b table_cameras + first_camera + n
     group = torch.arange(g, device=view.device).repeat_interleave(p).repeat(b * q)  # (B Q G P,)
     taps, tap_weights, first_row = [], [], 0
-    for level, (fmap, stride) in enumerate(zip(feature_maps, strides)):
-        h, w = fmap.shape[-2:]
+    for level, ((h, w), stride) in enumerate(zip(level_hw, strides)):
         index, weight = bilinear_taps(u / stride - 0.5, v / stride - 0.5, h, w)  # (B Q G P, 4)
         taps.append((first_row + camera * (h * w))[:, None] + index)
         tap_weights.append(weight * weights[..., level].reshape(-1, 1))
-        first_row += b * n * h * w
-    rows = torch.cat(taps, 1) * g + group[:, None]  # (B Q G P, 4 L) rows of the table
-    out = WeightedGather.apply(table, rows, torch.cat(tap_weights, 1).to(table.dtype))
-    return out.view(b, q, g, p, -1)
+        first_row += b * table_cameras * h * w
+    return torch.cat(taps, 1) * g + group[:, None], torch.cat(tap_weights, 1)
 
 
 class WeightedGather(torch.autograd.Function):
@@ -186,7 +206,12 @@ class WeightedGather(torch.autograd.Function):
 
 def feature_table(feature_maps: Sequence[Tensor], num_groups: int) -> Tensor:
     """L x (B, N, D, H_l, W_l) -> (Σ_l B N H_l W_l G, D/G): the levels channels-last, one row per (level, b,
-    camera, pixel, group), stacked in level order."""
+    camera, pixel, group), stacked in level order.
+
+    A copy of every feature map that autograd keeps for backward where it is gathered from: built once per
+    forward and handed to every decoder layer and frame (SparseBEVDetector.decode), autograd saves it once;
+    built per layer and frame it would be saved num_layers x T times (about 4.1 GiB in float32 for the R50
+    8-frame detector at 256 x 704; bench/sparsebev_table.py)."""
     rows = [f.permute(0, 1, 3, 4, 2).reshape(-1, f.shape[2] // num_groups) for f in feature_maps]
     return torch.cat(rows)
 
@@ -213,28 +238,35 @@ class AdaptiveSampling(nn.Module):
         nn.init.uniform_(self.sampling_offset.bias, -0.5, 0.5)
 
     def forward(self, queries: Tensor, box_code: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
-                image_hw: Sequence[int], time_diff: Tensor | None = None) -> Tensor:  # fmt: skip
+                image_hw: Sequence[int], time_diff: Tensor | None = None,
+                table: Tensor | None = None) -> Tensor:  # fmt: skip
         b, q = queries.shape[:2]
         g, p, num_levels = self.num_groups, self.num_points, len(self.strides)
         offsets = self.sampling_offset(queries).view(b, q, g * p, 3)
         points = sample_points(box_code, offsets).view(b, q, g, p, 3)
         weights = self.scale_weights(queries).view(b, q, g, p, num_levels).softmax(dim=-1)
+        if table is None:  # on its own, the layer builds its own table (in the detector: once per forward)
+            table = feature_table(feature_maps, g)
         if time_diff is None:
-            return sample_one_view(feature_maps, self.strides, points, lidar2img, image_hw, weights, g)
+            return sample_one_view(feature_maps, self.strides, points, lidar2img, image_hw, weights, g, table)
         frames = time_diff.shape[1]
         cameras = lidar2img.shape[1] // frames
         if cameras * frames != lidar2img.shape[1]:
             raise ValueError(f"lidar2img has {lidar2img.shape[1]} cameras, not a multiple of the {frames} frames "
                              "of time_diff")  # fmt: skip
         velocity = box_code[..., 8:10].detach()  # (B, Q, 2) m/s
-        out = []
-        for t in range(frames):
+        level_hw = [tuple(f.shape[-2:]) for f in feature_maps]
+        rows, tap_weights = [], []
+        for t in range(frames):  # every frame's taps into the one table of all T N cameras, one gather
             shift = velocity * time_diff[:, t, None, None].to(velocity.dtype)  # (B, Q, 2) metres
             moved = torch.cat([points[..., :2] - shift[:, :, None, None], points[..., 2:]], dim=-1)
             cams = slice(t * cameras, (t + 1) * cameras)
-            out.append(sample_one_view([f[:, cams] for f in feature_maps], self.strides, moved, lidar2img[:, cams],
-                                       image_hw, weights, g))  # fmt: skip
-        return torch.cat(out, dim=3)
+            r, w = view_taps(level_hw, self.strides, moved, lidar2img[:, cams], image_hw, weights, frames * cameras,
+                             t * cameras)  # fmt: skip
+            rows.append(r)
+            tap_weights.append(w)
+        out = WeightedGather.apply(table, torch.cat(rows), torch.cat(tap_weights).to(table.dtype))
+        return out.view(frames, b, q, g, p, -1).permute(1, 2, 3, 0, 4, 5).reshape(b, q, g, frames * p, -1)
 
 
 class AdaptiveMixing(nn.Module):
@@ -282,7 +314,9 @@ class SparseBEVLayer(nn.Module):
 
     forward(queries (B, Q, D), box (B, Q, 10) query code, feature_maps [L x (B, T N, D, H_l, W_l)],
             lidar2img (B, T N, 3, 4), image_hw, blocked (Q, Q) bool or None, interact: callable(queries,
-            centers (B, Q, 3) metres) -> queries, or None, time_diff (B, T) seconds or None for one frame)
+            centers (B, Q, 3) metres) -> queries, or None, time_diff (B, T) seconds or None for one frame,
+            table: `feature_table(feature_maps, num_groups)`, built once by the caller for every layer, or None
+            to build it here)
       -> (queries (B, Q, D), logits (B, Q, C), box (B, Q, 10) query code, refined).
 
     With T = num_frames > 1 frames the mixing sees T P points per group, and the regression's velocity is a
@@ -314,7 +348,7 @@ class SparseBEVLayer(nn.Module):
 
     def forward(self, queries: Tensor, box: Tensor, feature_maps: Sequence[Tensor], lidar2img: Tensor,
                 image_hw: Sequence[int], blocked: Tensor | None = None, interact=None,
-                time_diff: Tensor | None = None):  # fmt: skip
+                time_diff: Tensor | None = None, table: Tensor | None = None):  # fmt: skip
         frames = 1 if time_diff is None else time_diff.shape[1]
         if frames != self.num_frames:
             raise ValueError(f"this layer was built for {self.num_frames} frame(s), got time_diff for {frames}")
@@ -323,7 +357,7 @@ class SparseBEVLayer(nn.Module):
         queries = self.norm1(self.self_attn(queries, metric[..., :2], blocked))
         if interact is not None:
             queries = interact(queries, metric[..., :3])
-        sampled = self.sampling(queries, metric, feature_maps, lidar2img, image_hw, time_diff)
+        sampled = self.sampling(queries, metric, feature_maps, lidar2img, image_hw, time_diff, table)
         queries = self.norm2(self.mixing(sampled, queries))
         queries = self.norm3(self.ffn(queries))
         logits = self.cls_branch(queries)
