@@ -1,5 +1,6 @@
 """Issue 29's hot loops, held on CPU: SparseBEV's feature table built once per forward (the same outputs and
-gradients as one per layer and frame, and one table saved)."""
+gradients as one per layer and frame, and one table saved), the neighbour search without per-block host syncs
+(the same answers), pinned batches copied with non_blocking, and cudnn.benchmark on CUDA only."""
 
 import dataclasses
 import importlib.util
@@ -8,10 +9,11 @@ from pathlib import Path
 import pytest
 import torch
 
+from sqs.model import interaction
 from sqs.model.box_coder import encode_boxes
 from sqs.model.detector import SparseBEVDetector
 from sqs.model.detector_config import PRESETS
-from sqs.model.interaction import PretrainedQueries, gaussian_params
+from sqs.model.interaction import PretrainedQueries, _knn_dense, _morton, gaussian_params, knn
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,3 +111,166 @@ def test_autograd_saves_one_table_per_forward():
     assert line["layers"] == 3 and line["frames"] == 4 and line["max_abs_diff"] == 0.0
     assert drop == pytest.approx((line["layers"] - 1) * table, rel=0.02, abs=0.02), line
     assert line["decoder_ratio"] > 1 and line["ratio"] > 1
+
+
+# -- the neighbour search ---------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def knn_before(query_pos, points, k, mask=None, chunk=256):
+    """sqs.model.interaction.knn before issue 29: three host syncs per block of queries."""
+    b, q = query_pos.shape[:2]
+    g = points.shape[1]
+    kk = min(k, g)
+    idx = torch.zeros(b, q, kk, dtype=torch.long)
+    dist = torch.full((b, q, kk), float("inf"), dtype=query_pos.dtype)
+    for bi in range(b):
+        keep = torch.arange(g) if mask is None else mask[bi].nonzero().squeeze(1)
+        pts, qs = points[bi, keep], query_pos[bi]
+        kv = min(kk, pts.shape[0])
+        if kv == 0 or q == 0:
+            continue
+        d2 = torch.empty(q, kv, dtype=qs.dtype)
+        found = torch.empty(q, kv, dtype=torch.long)
+        sample = qs[torch.linspace(0, q - 1, min(q, 64)).long()]
+        _, sample_d2 = _knn_dense(sample, pts, kv, 64)
+        radius = sample_d2[:, -1].sqrt().quantile(0.9) if sample.shape[0] > 1 else sample_d2[:, -1].sqrt().max()
+        lo_all = qs.min(0).values
+        cell = (qs.max(0).values - lo_all).max().clamp_min(1e-6) / 1023
+        order = _morton(((qs - lo_all) / cell).long().clamp(0, 1023)).argsort()
+        redo = []
+        for start in range(0, q, chunk):
+            rows = order[start:start + chunk]
+            a = qs[rows]
+            lo, hi = a.min(0).values - radius, a.max(0).values + radius
+            inside = ((pts >= lo) & (pts <= hi)).all(-1).nonzero().squeeze(1)
+            if inside.numel() < kv:
+                redo.append(rows)
+                continue
+            near, near_d2 = _knn_dense(a, pts[inside], kv, chunk)
+            margin = torch.minimum(a - lo, hi - a).min(-1).values
+            exact = near_d2[:, -1] <= margin.square()
+            found[rows], d2[rows] = inside[near], near_d2
+            if not exact.all():
+                redo.append(rows[~exact])
+        if redo:
+            rows = torch.cat(redo)
+            found[rows], d2[rows] = _knn_dense(qs[rows], pts, kv, chunk)
+        idx[bi, :, :kv] = keep[found]
+        dist[bi, :, :kv] = d2.sqrt()
+    return idx, dist, torch.isfinite(dist)
+
+
+def scene(b, q, g, seed):
+    gen = torch.Generator().manual_seed(seed)
+    extent = torch.tensor([100.0, 100.0, 8.0])
+    blob = torch.randn(b, g // 4, 3, generator=gen) * 0.5  # clusters and far queries: some blocks fail the test
+    points = torch.cat([torch.rand(b, g - g // 4, 3, generator=gen) * extent - extent / 2, blob], 1)
+    far = torch.rand(b, q // 8, 3, generator=gen) * 400 - 200
+    queries = torch.cat([torch.rand(b, q - q // 8, 3, generator=gen) * extent - extent / 2, far], 1)
+    return queries, points, torch.rand(b, g, generator=gen) > 0.3
+
+
+@pytest.mark.parametrize("b, q, g, k, chunk, masked", [(2, 300, 500, 16, 32, True), (1, 257, 400, 5, 256, False),
+                                                      (2, 40, 12, 16, 8, True), (1, 900, 2000, 8, 64, True)])
+def test_knn_answers_as_it_did_with_a_sync_per_block(b, q, g, k, chunk, masked, monkeypatch):
+    queries, points, mask = scene(b, q, g, seed=q + g)
+    mask = mask if masked else None
+    want = knn_before(queries, points, k, mask, chunk)
+    got = knn(queries, points, k, mask, chunk)
+    for x, y in zip(got, want):
+        assert torch.equal(x, y)
+    monkeypatch.setattr(interaction, "CANDIDATE_MASK_ELEMENTS", 3 * g)  # several candidate masks per sample
+    for x, y in zip(knn(queries, points, k, mask, chunk), want):
+        assert torch.equal(x, y)
+
+
+def test_knn_host_syncs_do_not_grow_with_the_blocks(monkeypatch):
+    """Every way a tensor reaches the host here (.tolist, .item, nonzero, bool/int/float of a tensor) is
+    counted: 2 blocks and 64 blocks of queries cost the same few."""
+    calls = []
+    for name in ("tolist", "item", "nonzero", "__bool__", "__int__", "__float__", "__index__"):
+        original = getattr(torch.Tensor, name)
+
+        def counted(self, *args, _original=original, **kwargs):
+            calls.append(1)
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+
+    def syncs(q):
+        queries, points, mask = scene(1, q, 3000, seed=1)
+        calls.clear()
+        knn(queries, points, 8, mask, chunk=32)
+        return len(calls)
+
+    few, many = syncs(64), syncs(64 * 32)
+    assert few == many and many <= 5, (few, many)
+
+
+# -- pinned batches, non_blocking copies, cudnn.benchmark -----------------------------------------------------------
+
+
+def test_batches_are_pinned_on_cuda_only():
+    from sqs.train.loop import batch_loader
+    from sqs.train.step_batches import StepBatches
+
+    class Samples(list):
+        def collate(self, items):
+            return items
+
+    samples, sampler = Samples(range(4)), StepBatches(4, 0, 1, 2, 0, 0)
+    assert batch_loader(samples, sampler, 0, torch.device("cuda")).pin_memory
+    assert batch_loader(samples, sampler, 0, torch.device("cuda", 1)).pin_memory
+    assert not batch_loader(samples, sampler, 0, torch.device("cpu")).pin_memory
+    assert not batch_loader(samples, sampler, 0, "cpu").pin_memory
+
+
+def test_pinning_reaches_the_exported_queries(monkeypatch):
+    """A DataLoader's pin_memory pins what it knows (tensors, dicts, lists) and objects with a pin_memory
+    method: the PretrainedQueries of a batch are pinned too (Tensor.pin_memory faked: no CUDA here)."""
+    from torch.utils.data._utils.pin_memory import pin_memory
+
+    pinned = []
+    monkeypatch.setattr(torch.Tensor, "pin_memory", lambda self, *a: pinned.append(self) or self)
+    queries = pretrained((-40.0, -40.0, -5.0, 40.0, 40.0, 3.0), g=4)
+    batch = {"images": torch.zeros(1, 2), "targets": [{"boxes": torch.zeros(2, 10)}], "pretrained": queries,
+             "tokens": ["t"]}  # fmt: skip
+    out = pin_memory(batch)
+    assert isinstance(out["pretrained"], PretrainedQueries) and len(pinned) == 2 + 4
+
+
+def test_every_copy_to_the_device_is_non_blocking(monkeypatch):
+    from sqs.train.finetune_detection import DETECTION
+    from sqs.train.pretrain import RECONSTRUCTION
+
+    copies = []
+    original = torch.Tensor.to
+
+    def to(self, *args, **kwargs):
+        copies.append(kwargs.get("non_blocking", False))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "to", to)
+    queries = pretrained((-40.0, -40.0, -5.0, 40.0, 40.0, 3.0), g=4)
+    batch = {"images": torch.zeros(1, 2, 8, 8, 3, dtype=torch.uint8), "intrinsics": torch.zeros(1, 2, 3, 3),
+             "cam2lidar": torch.zeros(1, 2, 4, 4), "time_diff": torch.zeros(1, 1), "pretrained": queries,
+             "targets": [{"labels": torch.zeros(2, dtype=torch.long), "boxes": torch.zeros(2, 10)}],
+             "tokens": ["t"]}  # fmt: skip
+    for head in (DETECTION, RECONSTRUCTION):  # the detection head's own to_device, and the loop's default
+        copies.clear()
+        head.to_device(batch, torch.device("cpu"))
+        assert len(copies) >= 8 and all(copies), (head.name, copies)
+
+
+def test_cudnn_benchmark_on_cuda_only():
+    from sqs.train.worker_env import use_device
+
+    before = torch.backends.cudnn.benchmark
+    try:
+        torch.backends.cudnn.benchmark = False
+        assert use_device("cpu") == torch.device("cpu") and not torch.backends.cudnn.benchmark
+        assert use_device(torch.device("cuda", 0)) == torch.device("cuda", 0)
+        assert torch.backends.cudnn.benchmark
+    finally:
+        torch.backends.cudnn.benchmark = before

@@ -76,9 +76,19 @@ class PretrainedQueries:
     means: Tensor
     mask: Tensor
 
-    def to(self, device=None, dtype=None) -> PretrainedQueries:
-        return PretrainedQueries(self.feats.to(device, dtype), self.params.to(device, dtype),
-                                 self.means.to(device, dtype), self.mask.to(device))  # fmt: skip
+    def to(self, device=None, dtype=None, non_blocking: bool = False) -> PretrainedQueries:
+        return PretrainedQueries(self.feats.to(device, dtype, non_blocking=non_blocking),
+                                 self.params.to(device, dtype, non_blocking=non_blocking),
+                                 self.means.to(device, dtype, non_blocking=non_blocking),
+                                 self.mask.to(device, non_blocking=non_blocking))  # fmt: skip
+
+    def pin_memory(self) -> PretrainedQueries:
+        """In page-locked memory (a DataLoader with pin_memory=True calls it), for asynchronous copies to CUDA."""
+        return PretrainedQueries(self.feats.pin_memory(), self.params.pin_memory(), self.means.pin_memory(),
+                                 self.mask.pin_memory())  # fmt: skip
+
+
+CANDIDATE_MASK_ELEMENTS = 1 << 22  # (blocks x points) booleans per candidate search of `knn`
 
 
 def _morton(cells: Tensor) -> Tensor:
@@ -127,7 +137,8 @@ def knn(query_pos: Tensor, points: Tensor, k: int, mask: Tensor | None = None,
     neighbour distance of 64 evenly picked queries, found by brute force). A query's answer is provably exact when
     its k-th distance is at most its distance to the grown box's faces (every point outside is farther); the
     few queries that fail this test are searched again against all points. Memory: chunk x (candidates)
-    distances at a time; time about Q x (candidates per block) instead of Q x G.
+    distances at a time; time about Q x (candidates per block) instead of Q x G. Host syncs: a few per sample
+    (the mask's nonzero, the candidate counts of all blocks, the list to search again), none per block.
     """
     b, q = query_pos.shape[:2]
     g = points.shape[1]
@@ -150,24 +161,34 @@ def knn(query_pos: Tensor, points: Tensor, k: int, mask: Tensor | None = None,
         lo_all = qs.min(0).values
         cell = (qs.max(0).values - lo_all).max().clamp_min(1e-6) / 1023
         order = _morton(((qs - lo_all) / cell).long().clamp(0, 1023)).argsort()
-        redo = []
-        for start in range(0, q, chunk):
-            rows = order[start:start + chunk]
-            a = qs[rows]
-            lo, hi = a.min(0).values - radius, a.max(0).values + radius
-            inside = ((pts >= lo) & (pts <= hi)).all(-1).nonzero().squeeze(1)
-            if inside.numel() < kv:
-                redo.append(rows)
-                continue
-            near, near_d2 = _knn_dense(a, pts[inside], kv, chunk)
-            margin = torch.minimum(a - lo, hi - a).min(-1).values
-            exact = near_d2[:, -1] <= margin.square()
-            found[rows], d2[rows] = inside[near], near_d2
-            if not exact.all():
-                redo.append(rows[~exact])
-        if redo:
-            rows = torch.cat(redo)
-            found[rows], d2[rows] = _knn_dense(qs[rows], pts, kv, chunk)
+        # Every block's grown box at once (the last block padded with its own last query: same box), and each
+        # block's candidates from one nonzero over (blocks, points): a few host syncs per sample, not three per
+        # block (a CUDA stream would wait on each).
+        blocks = -(-q // chunk)
+        padded = torch.cat([order, order[-1:].expand(blocks * chunk - q)]).view(blocks, chunk)
+        members = qs[padded]  # (blocks, chunk, 3)
+        block_lo, block_hi = members.min(1).values - radius, members.max(1).values + radius  # (blocks, 3)
+        ok = torch.zeros(q, dtype=torch.bool, device=device)  # per position in `order`: answered exactly
+        per = max(1, CANDIDATE_MASK_ELEMENTS // pts.shape[0])  # blocks per candidate mask
+        for first in range(0, blocks, per):
+            lo, hi = block_lo[first:first + per, None], block_hi[first:first + per, None]  # (n, 1, 3)
+            within = ((pts >= lo) & (pts <= hi)).all(-1)  # (n, G')
+            counts = within.sum(1).tolist()
+            candidates = within.nonzero()[:, 1].split(counts)  # per block, ascending point indices
+            for block, (count, inside) in enumerate(zip(counts, candidates), start=first):
+                if count < kv:
+                    continue  # searched again against all points below
+                start = block * chunk
+                rows = order[start:start + chunk]
+                a = qs[rows]
+                lo, hi = block_lo[block], block_hi[block]
+                near, near_d2 = _knn_dense(a, pts[inside], kv, chunk)
+                margin = torch.minimum(a - lo, hi - a).min(-1).values
+                ok[start:start + chunk] = near_d2[:, -1] <= margin.square()
+                found[rows], d2[rows] = inside[near], near_d2
+        redo = order[(~ok).nonzero().squeeze(1)]  # block by block, in block order, as they were found
+        if redo.numel():
+            found[redo], d2[redo] = _knn_dense(qs[redo], pts, kv, chunk)
         idx[bi, :, :kv] = keep[found]
         dist[bi, :, :kv] = d2.sqrt()
     return idx, dist, torch.isfinite(dist)

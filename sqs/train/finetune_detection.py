@@ -156,9 +156,9 @@ class Detection(Head):
         for k in ("images", "intrinsics", "cam2lidar", "time_diff"):
             if k in batch:
                 out[k] = batch[k].to(device, non_blocking=True)
-        out["targets"] = [{k: v.to(device) for k, v in t.items()} for t in batch["targets"]]
+        out["targets"] = [{k: v.to(device, non_blocking=True) for k, v in t.items()} for t in batch["targets"]]
         if "pretrained" in batch:
-            out["pretrained"] = batch["pretrained"].to(device)
+            out["pretrained"] = batch["pretrained"].to(device, non_blocking=True)
         return out
 
     def losses(self, cfg: DetectionFinetuneConfig, model: SparseBEVDetector):

@@ -19,7 +19,8 @@ is this loop's, the same for every head:
 - rank 0's metrics.jsonl (and TensorBoard events) and previews/ (sqs/train/run_log.py), checkpoints with resume
   (sqs/train/checkpoint.py); the `fail_at_step` test hook;
 - where it runs: one process, or a Ray Train worker (sqs/train/worker_env.py) under the launcher
-  (sqs/train/launch.py).
+  (sqs/train/launch.py); on CUDA, pinned batches copied with non_blocking (`batch_loader`, the heads'
+  to_device) and cudnn.benchmark (worker_env.use_device).
 
 `fit` (for the fine-tuning heads; pre-training's own fit writes its config.json) writes model.pt (the state dict,
 checked finite), config.json ({"finetune": the resolved configuration, "model": the model's configuration,
@@ -53,7 +54,7 @@ from sqs.train.optim import Schedule, build_optimizer, clip_gradients, set_lr
 from sqs.train.recipe import Recipe
 from sqs.train.run_log import RunLog, StepLog, mean_over_ranks
 from sqs.train.step_batches import EpochIndexed, StepBatches
-from sqs.train.worker_env import WorkerEnv, ray_worker_env
+from sqs.train.worker_env import WorkerEnv, ray_worker_env, use_device
 
 log = logging.getLogger("sqs.train.loop")
 
@@ -110,7 +111,7 @@ class Head:
     def to_device(self, batch: dict, device) -> dict:
         out = {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
         if "pretrained" in batch:  # sqs.model.interaction.PretrainedQueries
-            out["pretrained"] = batch["pretrained"].to(device)
+            out["pretrained"] = batch["pretrained"].to(device, non_blocking=True)
         return out
 
     def batch_metrics(self, output: Any, batch: dict) -> dict:
@@ -137,6 +138,13 @@ def make_optimizer(head: Head, cfg: Recipe, model: torch.nn.Module) -> torch.opt
     return build_optimizer(model, cfg.lr, cfg.weight_decay, cfg.backbone_lr_mult, name_mults=head.name_mults(cfg))
 
 
+def batch_loader(samples, sampler: StepBatches, workers: int, device: torch.device) -> DataLoader:
+    """The DataLoader of one rank's step batches. Pinned on CUDA, so that to_device's non_blocking copies are
+    asynchronous (from pageable memory they are synchronous); on CPU pinning would cost a copy for nothing."""
+    return DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate, num_workers=workers,
+                      persistent_workers=workers > 0, pin_memory=torch.device(device).type == "cuda")
+
+
 def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Path | None = None,
           log_dir: str | Path | None = None, env: WorkerEnv | None = None,
           progress: Callable[..., None] | None = None) -> dict | None:  # fmt: skip
@@ -144,7 +152,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     resumed_from, world_size, labelled, what was loaded, median samples/s); None on the other ranks. Rank 0
     tells `progress` (sqs/progress.py) each step: step / total, the last logged loss, the rate and the ETA."""
     env = env or WorkerEnv()
-    rank, world, device = env.rank, env.world_size, env.device
+    rank, world, device = env.rank, env.world_size, use_device(env.device)
     if cfg.batch_size % world:
         raise ValueError(f"{head.name}.batch_size ({cfg.batch_size}) must be a multiple of the {world} workers")
     dataset = ShardDataset(data_root, split=cfg.split or None, flip_prob=cfg.flip_prob, seed=cfg.seed,
@@ -171,8 +179,7 @@ def train(head: Head, cfg: Recipe, data_root: str | Path, export_root: str | Pat
     model = env.wrap(amp.prepare(model))
     model.train()
     sampler = StepBatches(len(samples), rank, world, cfg.batch_size // world, cfg.seed, step)
-    batches = iter(DataLoader(EpochIndexed(samples), batch_sampler=sampler, collate_fn=samples.collate,
-                              num_workers=cfg.loader_workers, persistent_workers=cfg.loader_workers > 0))  # fmt: skip
+    batches = iter(batch_loader(samples, sampler, cfg.loader_workers, device))
     step_log = StepLog(cfg.batch_size, len(samples), resumed_from)
     meter = Meter(total, progress if rank == 0 else None, unit="step", per_unit=cfg.batch_size)
     while step < total:

@@ -34,6 +34,15 @@ class WorkerEnv:
     checkpoint: str | None = None
 
 
+def use_device(device: torch.device | str) -> torch.device:
+    """`device` as a torch.device, with the process-wide settings a training loop on it wants (set once per
+    worker, by the loop): on CUDA, cudnn.benchmark."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input sizes: cuDNN times its algorithms once, then reuses
+    return device
+
+
 @contextlib.contextmanager
 def ray_worker_env(config: dict, find_unused_parameters: bool = False) -> Iterator[WorkerEnv]:
     """The WorkerEnv of a Ray Train worker: its rank, device, DDP wrapping, reporting, and the checkpoint to
