@@ -206,6 +206,12 @@ def test_loss_objectives_and_metrics():
                                      LossConfig(render_size=(16, 44), opacity_weight=0.1))  # fmt: skip
     torch.testing.assert_close(sparse.total, both.total + 0.1 * g.opacities.mean())
     with torch.no_grad():
+        covered = reconstruction_loss(g, images, depth, intrinsics, cam2lidar,
+                                      LossConfig(render_size=(16, 44), coverage_weight=0.2))  # fmt: skip
+    lidar = both.target_depth > 0
+    assert 0 < lidar.sum() < lidar.numel()  # the term reads the pixels with a return only
+    torch.testing.assert_close(covered.total, both.total + 0.2 * (1 - both.render.alpha[lidar]).mean())
+    with torch.no_grad():
         expected = reconstruction_loss(g, images, depth, intrinsics, cam2lidar,
                                        LossConfig(render_size=(16, 44), depth_mode="expected"))  # fmt: skip
     torch.testing.assert_close(expected.render.depth, both.render.depth / both.render.alpha.clamp_min(1e-2))

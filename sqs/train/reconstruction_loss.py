@@ -3,7 +3,9 @@
     L = ω₁ · L1(rendered RGB, image) + ω₂ · L1(rendered depth, LiDAR depth at pixels with a return)
 
 ω₁ = 1.0 and ω₂ = 0.05 (paper; the SQS fork's PhotometricLoss and DepthLoss). An optional ω₃ · mean opacity
-(LossConfig.opacity_weight, 0 in the paper's recipe) makes the Gaussians no camera needs transparent. `objective` picks the terms
+(LossConfig.opacity_weight, 0 in the paper's recipe) makes the Gaussians no camera needs transparent, and an
+optional ω₄ · mean (1 - alpha) over the pixels with a LiDAR return (LossConfig.coverage_weight, 0 in the paper's)
+makes them opaque where a surface is seen. `objective` picks the terms
 ("rgb", "depth" or "both", the paper's Table 3); both terms are always computed for logging.
 
 The last layer's Gaussians are rendered into every camera at `render_size` with the renderer
@@ -114,16 +116,22 @@ def reconstruction_loss(gaussians: Gaussians, images: Tensor, depth: Tensor, int
         total = total + cfg.depth_weight * depth_term
     if cfg.opacity_weight > 0:
         total = total + cfg.opacity_weight * gaussians.opacities.mean()
+    if cfg.coverage_weight > 0:
+        total = total + cfg.coverage_weight * masked_mean(1 - rendered.alpha, target_depth > 0)
     return LossOutput(total=total, rgb=rgb, depth=depth_term, render=rendered, target_rgb=target_rgb,
                       target_depth=target_depth)  # fmt: skip
 
 
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """Mean of `values` where `mask` holds; 0 (still differentiable) where it holds nowhere."""
+    if not bool(mask.any()):
+        return (values * 0).sum()
+    return values[mask].mean()
+
+
 def masked_l1(pred: Tensor, target: Tensor) -> Tensor:
     """Mean |pred - target| over pixels with target > 0; 0 (still differentiable) when there are none."""
-    mask = target > 0
-    if not bool(mask.any()):
-        return (pred * 0).sum()
-    return (pred[mask] - target[mask]).abs().mean()
+    return masked_mean((pred - target).abs(), target > 0)
 
 
 def psnr(pred: Tensor, target: Tensor) -> Tensor:

@@ -27,7 +27,12 @@ class LossConfig:
         what the pixel shows whatever its opacity.
     opacity_weight: ω₃ of a sparsity term ω₃ · mean opacity (0, the paper's loss, leaves it out): a Gaussian that
         no camera sees gets no other gradient, keeps the opacity its head gives it and floats off every surface;
-        the term makes such Gaussians transparent, which fine-tuning's opacity threshold then filters."""
+        the term makes such Gaussians transparent, which fine-tuning's opacity threshold then filters.
+    coverage_weight: ω₄ of a coverage term ω₄ · mean (1 - α) over the pixels with a LiDAR return (0, the paper's
+        loss, leaves it out). A return says the pixel shows a surface, so its alpha should be 1; under the
+        accumulated depth Σ z α T a pixel at α = 0.55 matches its LiDAR depth with Gaussians 1.8 x as far
+        (measured on pipelines/geometry.toml: docs/results.md, "The amortised gate"), and the term takes that
+        way out away."""
 
     objective: str = "both"
     rgb_weight: Annotated[float, NON_NEGATIVE] = 1.0
@@ -39,6 +44,7 @@ class LossConfig:
     backend: Annotated[str, OneOf(BACKENDS)] = "auto"
     opacity_weight: Annotated[float, NON_NEGATIVE] = 0.0
     depth_mode: Annotated[str, OneOf(DEPTH_MODES)] = "accumulated"
+    coverage_weight: Annotated[float, NON_NEGATIVE] = 0.0
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
