@@ -54,6 +54,7 @@ def test_floors_geometry_and_gates_of_a_frozen_network(three_scenes, pretrained)
     # On the samples it was fitted to, the per-pixel median beats any constant (L1-optimal pixel by pixel).
     assert train["per_pixel_median"]["l1"] <= train["constant_depth"]["l1"] + 1e-6
     assert 0 < train["constant_depth"]["value_m"] < 50
+    assert 0 < val["network"]["alpha_median"] <= 1 and val["network"]["shown_depth_ratio"] > 0
     geo = ev["geometry"]
     assert geo["position_spread_m"] is None  # one held-out sample: no spread to measure
     for value in [*geo["surface_share"].values(), *geo["train_surface_share"].values()]:

@@ -41,6 +41,16 @@ def test_constant_colour_and_psnr():
     assert sg.psnr_db(torch.full_like(rgb, 0.5), rgb) == pytest.approx(-10 * math.log10(0.25))
 
 
+def test_coverage_reads_the_alpha_and_the_shown_depth_where_the_lidar_has_returns():
+    # Three pixels with returns (10, 20, 40 m), one without; alpha 0.5 / 1 / 0.5 and accumulated depths that match
+    # the returns: what the half-opaque pixels show lies twice as far, the opaque one on its surface.
+    target = torch.tensor([10.0, 20.0, 40.0, 0.0])
+    alpha = torch.tensor([0.5, 1.0, 0.5, 0.9])
+    out = sg.coverage(target.clone(), alpha, target)
+    assert out == {"alpha_median": 0.5, "shown_depth_ratio": 2.0}
+    assert all(v != v for v in sg.coverage(target, alpha, torch.zeros(4)).values())  # NaN without returns
+
+
 def test_position_spread_is_the_rms_distance_from_the_mean_position():
     means = torch.zeros(2, 3, 3)
     means[0, :, 0], means[1, :, 0] = 1.0, -1.0  # every Gaussian 1 m either side of its average

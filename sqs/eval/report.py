@@ -282,7 +282,10 @@ def learnt_vs_floor(node: str, ev: dict) -> list:
     geo = ev["geometry"]
     share, auc = geo["surface_share"], geo["probe_auc"]
     train_share = geo.get("train_surface_share", {})  # absent from evaluations written before it existed
+    net = ev[split]["network"]
     facts = [["position spread across samples (m, median)", _num(geo["position_spread_m"], 2)],
+             ["render alpha where the LiDAR has a return / depth shown there ÷ LiDAR depth (medians)",
+              f"{_num(net.get('alpha_median'), 2)} / {_num(net.get('shown_depth_ratio'), 2)}"],
              ["surface share: own scene / other scene", f"{_num(share['own'], 3)} / {_num(share['other_scene'], 3)}"],
              ["surface share on the train subset: own scene / other scene",
               f"{_num(train_share.get('own'), 3)} / {_num(train_share.get('other_scene'), 3)}"],

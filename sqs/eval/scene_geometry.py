@@ -47,6 +47,21 @@ def depth_errors(pred: Tensor, target: Tensor) -> dict[str, float]:
     return {"l1": float(diff.mean()), "abs_rel": float((diff / target[mask]).mean())}
 
 
+def coverage(depth: Tensor, alpha: Tensor, target: Tensor) -> dict[str, float]:
+    """How opaque the render is where the LiDAR sees a surface, and how far what it shows lies there.
+
+    depth: the accumulated depth Σ z α T; alpha: the accumulated opacity; target: LiDAR depth (0 = no return); one
+    shape. Returns the median alpha over the pixels with a return and the median of (depth / alpha) / target
+    there: the depth of what the pixel shows over the surface's (1 when the Gaussians sit on the surfaces; an
+    accumulated depth that matches its target at alpha 0.5 puts them twice as far). NaN without returns."""
+    mask = target > 0
+    if not bool(mask.any()):
+        return {"alpha_median": float("nan"), "shown_depth_ratio": float("nan")}
+    a = alpha[mask]
+    shown = depth[mask] / a.clamp_min(1e-3)
+    return {"alpha_median": float(a.median()), "shown_depth_ratio": float((shown / target[mask]).median())}
+
+
 def psnr_db(pred: Tensor, target: Tensor) -> float:
     """PSNR in dB of colours in [0, 1] (pred clamped first), over every element."""
     mse = (pred.clamp(0, 1) - target).square().mean()

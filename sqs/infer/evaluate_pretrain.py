@@ -49,12 +49,14 @@ PROBE_ROWS = 20_000  # Gaussians the probe is fitted on at most (a random subset
 class Views:
     """One split's renders and Gaussians, S samples of N cameras at the render size h x w.
 
-    depth, target_depth (S, N, h, w) metres (0 = no return); rgb, target_rgb (S, N, h, w, 3) in [0, 1];
+    depth, target_depth (S, N, h, w) metres (0 = no return); alpha (S, N, h, w) the render's accumulated opacity;
+    rgb, target_rgb (S, N, h, w, 3) in [0, 1];
     means (S, K, 3) metres; opacities (S, K); queries (S, K, D); grids: S (X, Y, Z) bool surface grids; scenes: S
     scene names.
     """
 
     depth: Tensor
+    alpha: Tensor
     rgb: Tensor
     target_depth: Tensor
     target_rgb: Tensor
@@ -85,6 +87,7 @@ def run_network(model: SQSPretrainer, dataset: ShardDataset, positions: list[int
         g = out.gaussians
         render = render_views(g, batch["intrinsics"], batch["cam2lidar"], tuple(batch["images"].shape[2:4]), loss)
         parts["depth"].append(render.depth[0])
+        parts["alpha"].append(render.alpha[0])
         parts["rgb"].append(render.rgb[0].clamp(0, 1))
         parts["target_depth"].append(downsample_depth(batch["depth"][0], loss.render_size, loss.depth_range))
         parts["target_rgb"].append(resize_images(batch["images"], loss.render_size)[0])
@@ -107,7 +110,8 @@ def image_figures(views: Views, train: Views) -> dict:
     colour = sg.best_constant_colour(train.target_rgb)
     return {
         "samples": n,
-        "network": {**sg.depth_errors(views.depth, target), "psnr": sg.psnr_db(views.rgb, views.target_rgb)},
+        "network": {**sg.depth_errors(views.depth, target), "psnr": sg.psnr_db(views.rgb, views.target_rgb),
+                    **sg.coverage(views.depth, views.alpha, target)},
         "constant_depth": {**sg.depth_errors(torch.full_like(target, constant), target), "value_m": constant},
         "per_pixel_median": sg.depth_errors(median.expand_as(target), target),
         "mean_render": {**sg.depth_errors(mean_depth.expand_as(target), target),
