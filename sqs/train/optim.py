@@ -69,8 +69,8 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.01, bac
     """AdamW over the trainable parameters of `model` in groups: "backbone" (the parameters under
     `model.backbone`, LR x backbone_lr_mult), one group per `name_mults` key (parameters whose dotted name has
     `key` as one or more whole parts, "anchors" matching "anchors.anchor", LR x its value: SparseBEV's paramwise_cfg
-    gives the sampling offsets 0.1) and "rest". Frozen
-    parameters (requires_grad False) are left out; empty groups too.
+    gives the sampling offsets 0.1) and "rest". Frozen parameters (requires_grad False) are left out; empty groups
+    too.
 
     Weight decay applies to every parameter, norms and biases included, as in GaussianFormer's config.
     The update is torch's fused AdamW (one kernel over all the parameters; on CPU ~10x faster than the loop over

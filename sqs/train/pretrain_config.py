@@ -27,7 +27,8 @@ class PretrainConfig(Recipe):
         more than a GPU holds are refused (sqs/train/memory_floor.py).
     anchor_lr_mult: the LR factor of the K learnable anchors (`anchors.anchor`, shared by every sample) against
         the rest of the network; 1 is the paper's. Below 1 the per-sample refinement has to do more of the
-        placing (docs/results.md, "The amortised gate"); 0 keeps the anchors at their initialisation.
+        placing; 0 keeps the anchors at their initialisation (on pipelines/geometry.toml that moved the Gaussians
+        more between samples and no nearer the surfaces: docs/results.md, "The next changes on the pool").
     preview_every: steps between render previews (the last step always writes one); preview_cameras: cameras
         of the first sample shown per preview.
     data_fraction, data_seed, load_interval: the share of the split pre-trained on (sqs.train.samples.data_subset):
