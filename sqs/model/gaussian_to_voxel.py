@@ -233,8 +233,8 @@ def splat_semantics(means: Tensor, scales: Tensor, quats: Tensor, opacities: Ten
 
 
 def empty_falloff(pc_min: Sequence[float], voxel_size: float, grid: Sequence[int]) -> Tensor:
-    """(X * Y * Z,) float32 exp(-½ dᵀ Σ⁻¹ d) of the empty Gaussian (EMPTY_MEAN, EMPTY_SCALE, no rotation) at every
-    voxel centre, x-major; pc_min metres, voxel_size metres, grid (X, Y, Z) voxels."""
+    """(X * Y * Z,) float32 exp(-½ dᵀ Σ⁻¹ d) of the empty Gaussian (EMPTY_MEAN, EMPTY_SCALE, no rotation) at
+    every voxel centre, x-major; pc_min metres, voxel_size metres, grid (X, Y, Z) voxels."""
     axes = [lo + voxel_size * (torch.arange(n, dtype=torch.float32) + 0.5) for lo, n in zip(pc_min, grid)]
     centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     z = (centres - torch.tensor(EMPTY_MEAN)) / torch.tensor(EMPTY_SCALE)

@@ -6,8 +6,8 @@
 The image encoder, anchors and decoder are the pre-training network itself (pretrainer.SQSPretrainer, the same
 classes and the same construction), with a different anchor layout: each Gaussian carries 16 class scores
 (softplus) instead of a colour, as GaussianFormer-25600's anchors do; or, without the head's empty Gaussian
-(`empty_gaussian=False`, GaussianFormer-144000), 18 scores that include the empty class (NUM_DIRECT_SEMANTICS). The occupancy model has its own anchors
-and decoder weights; what it can take from pre-training is
+(`empty_gaussian=False`, GaussianFormer-144000), 18 scores that include the empty class (NUM_DIRECT_SEMANTICS).
+The occupancy model has its own anchors and decoder weights; what it can take from pre-training is
 - the backbone + FPN weights (`load_backbone`, the `backbone` and `sqs` variants), and
 - the frozen model's exported Gaussian queries (sqs/infer/export.py), which the query interaction
   (sqs/model/interaction.py) lets each task query read from its k nearest pre-trained Gaussians (the `queries`

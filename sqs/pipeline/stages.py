@@ -233,7 +233,8 @@ def evaluate_occupancy(ctx: StageContext, p: EvaluateOccupancyParams, ingest: Da
     floors = {name: {k: clean(v) for k, v in value.items()} if isinstance(value, dict) else value
               for name, value in floors.items()}
     return {"iou": result["iou"], "miou": result["miou"], "miou_present": clean(result["miou_present"]),
-            "per_class": result["per_class"], "absent": result["absent"], "samples": metric.samples, "split": p.split, "floors": floors}
+            "per_class": result["per_class"], "absent": result["absent"], "samples": metric.samples, "split": p.split,
+            "floors": floors}
 
 
 def finetune_detection(ctx: StageContext, p: DetectionFinetuneConfig, ingest: Dataset,

@@ -117,11 +117,10 @@ class Occupancy(Head):
     def losses(self, cfg: OccupancyFinetuneConfig, model):
         def step(model, batch: dict):
             images, intrinsics = network_inputs(batch["images"], batch["intrinsics"], cfg.input_size)
-            if not cfg.loss.all_layers:
-                out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"))
-                return occupancy_loss(out.logits, batch["occupancy"], cfg.loss), out
-            out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"), all_layers=True)
-            return occupancy_loss_over_layers(out.layer_logits, batch["occupancy"], cfg.loss), out
+            out = model(images, intrinsics, batch["cam2lidar"], batch.get("pretrained"), all_layers=cfg.loss.all_layers)
+            if cfg.loss.all_layers:
+                return occupancy_loss_over_layers(out.layer_logits, batch["occupancy"], cfg.loss), out
+            return occupancy_loss(out.logits, batch["occupancy"], cfg.loss), out
 
         return step
 
